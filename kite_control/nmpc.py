@@ -1,0 +1,209 @@
+"""Economic NMPC over a scenario tree, solved with IPOPT (SPEC section 2).
+
+A tree with one scenario is the nominal economic NMPC; a branching tree is the
+multi-stage NMPC. Both share the transcription of :mod:`kite_control.transcription`.
+
+``u = controller.step(x)``: one receding-horizon step from the measured state
+``x = [theta, phi, psi]`` [rad]; warm-started from the shifted previous solution.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Literal
+
+import casadi as ca
+import numpy as np
+
+from kite_control.transcription import (CollocationNLP, OCPDescription, build_collocation_nlp,
+                                        shift_solution, trajectories)
+
+#: IPOPT return statuses that mean the NLP has no feasible point.
+INFEASIBLE_STATUSES = {'Infeasible_Problem_Detected', 'Restoration_Failed',
+                       'Not_Enough_Degrees_Of_Freedom'}
+#: IPOPT return statuses accepted as a solution.
+SUCCESS_STATUSES = {'Solve_Succeeded', 'Solved_To_Acceptable_Level'}
+
+
+@dataclass(frozen=True)
+class IpoptOptions:
+    """IPOPT settings: ``tol``, ``max_iter`` per step (``first_max_iter`` for the cold
+    first step), ``linear_solver``; ``extra`` passes further ``ipopt.*`` options."""
+
+    tol: float = 1e-8
+    max_iter: int = 1000
+    first_max_iter: int = 3000
+    linear_solver: str = 'mumps'
+    extra: dict = field(default_factory=dict)
+
+    def casadi_options(self, max_iter: int) -> dict:
+        opts = {
+            'ipopt.tol': self.tol,
+            'ipopt.max_iter': max_iter,
+            'ipopt.linear_solver': self.linear_solver,
+            'ipopt.print_level': 0,
+            'ipopt.sb': 'yes',
+            'print_time': False,
+            'record_time': True,
+            'error_on_fail': False,
+        }
+        opts.update({f'ipopt.{k}': v for k, v in self.extra.items()})
+        return opts
+
+
+@dataclass(frozen=True)
+class StepResult:
+    """Outcome of one NMPC step.
+
+    ``u`` the input to apply (always finite and within bounds), ``status`` the IPOPT
+    return status, ``success``/``infeasible`` flags, ``fallback`` whether ``u`` comes
+    from the fallback policy instead of this solve, ``iterations``, ``solve_time_s``
+    [s] wall time of the solve, ``predicted_min_height_m`` [m] over all scenarios and
+    predicted samples 1..N, ``predicted_avg_thrust_kN`` [kN] objective value.
+    """
+
+    u: float
+    status: str
+    success: bool
+    infeasible: bool
+    fallback: bool
+    iterations: int
+    solve_time_s: float
+    predicted_min_height_m: float
+    predicted_avg_thrust_kN: float
+
+
+def initial_guess(nlp: CollocationNLP, x0: np.ndarray, u: float = 0.0) -> np.ndarray:
+    """A guess from simulating each scenario with constant input ``u`` (RK4 per point)."""
+    desc = nlp.description
+    lay = nlp.layout
+    w = np.zeros(lay.n_w)
+    d, n_el = desc.degree, desc.elements
+    _, _, tau = _coefficients(desc)
+    h_el = desc.Ts / n_el
+    ode = desc.model.ode
+    for s in range(desc.tree.n_scenarios):
+        x = np.array(x0, dtype=float)
+        w[lay.x[s][0]] = x
+        for k in range(desc.N):
+            p = desc.tree.parameters(s, k)
+            for e in range(n_el):
+                xs = x.copy()
+                for j in range(d):
+                    w[lay.xc[s][k, e, j]] = _rk4(ode, xs, u, p, h_el * tau[j + 1])
+                x = _rk4(ode, xs, u, p, h_el)
+                if e < n_el - 1:
+                    w[lay.xe[s][k, e]] = x
+            x = np.clip(x, [1e-3, -np.pi / 2, -np.inf], [np.pi / 2 - 1e-3, np.pi / 2, np.inf])
+            if not desc.periodic or k < desc.N - 1:
+                w[lay.x[s][k + 1]] = x
+    w[lay.u_index] = u
+    return np.clip(w, nlp.lbw, nlp.ubw)
+
+
+def _coefficients(desc: OCPDescription):
+    from kite_control.transcription import collocation_coefficients
+    return collocation_coefficients(desc.degree, desc.scheme)
+
+
+def _rk4(ode: ca.Function, x: np.ndarray, u: float, p: np.ndarray, h: float, steps: int = 4):
+    if h == 0:
+        return x.copy()
+    dt = h / steps
+    x = x.copy()
+    for _ in range(steps):
+        k1 = np.asarray(ode(x, u, p)).ravel()
+        k2 = np.asarray(ode(x + dt / 2 * k1, u, p)).ravel()
+        k3 = np.asarray(ode(x + dt / 2 * k2, u, p)).ravel()
+        k4 = np.asarray(ode(x + dt * k3, u, p)).ravel()
+        x = x + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    return x
+
+
+class EconomicNMPC:
+    """Receding-horizon economic NMPC (nominal or multi-stage) with IPOPT.
+
+    ``fallback``: what to apply when a solve fails. ``'shifted_plan'`` applies the next
+    input of the previous successful plan (then its last input); ``'last_iterate'``
+    applies the solver's returned first input, clipped to the bounds (the behaviour
+    of the published study).
+    """
+
+    def __init__(self, desc: OCPDescription, ipopt: IpoptOptions | None = None,
+                 fallback: Literal['shifted_plan', 'last_iterate'] = 'shifted_plan') -> None:
+        self.desc = desc
+        self.ipopt = ipopt or IpoptOptions()
+        self.fallback = fallback
+        self.nlp = build_collocation_nlp(desc)
+        self._solver = ca.nlpsol('kite_nmpc', 'ipopt', self.nlp.nlp,
+                                 self.ipopt.casadi_options(self.ipopt.max_iter))
+        self._first_solver = None
+        self._w: np.ndarray | None = None       # last accepted solution
+        self._plan: np.ndarray | None = None    # remaining inputs of the last good plan
+        self._lam_g: np.ndarray | None = None
+
+    @property
+    def u_max(self) -> float:
+        return self.desc.u_max
+
+    def reset(self) -> None:
+        self._w = None
+        self._plan = None
+
+    def _solve(self, x0: np.ndarray, w0: np.ndarray, first: bool):
+        solver = self._solver
+        if first and self.ipopt.first_max_iter != self.ipopt.max_iter:
+            if self._first_solver is None:
+                self._first_solver = ca.nlpsol(
+                    'kite_nmpc_first', 'ipopt', self.nlp.nlp,
+                    self.ipopt.casadi_options(self.ipopt.first_max_iter))
+            solver = self._first_solver
+        t0 = time.perf_counter()
+        sol = solver(x0=w0, p=x0, lbx=self.nlp.lbw, ubx=self.nlp.ubw,
+                     lbg=self.nlp.lbg, ubg=self.nlp.ubg)
+        elapsed = time.perf_counter() - t0
+        return sol, solver.stats(), elapsed
+
+    def step(self, x0) -> StepResult:
+        x0 = np.asarray(x0, dtype=float).ravel()
+        if x0.shape != (3,) or not np.isfinite(x0).all():
+            raise ValueError(f"state must be 3 finite numbers [theta, phi, psi], got {x0}")
+        first = self._w is None
+        w0 = initial_guess(self.nlp, x0) if first else shift_solution(self.nlp, self._w)
+        sol, stats, elapsed = self._solve(x0, w0, first)
+        status = str(stats.get('return_status', 'unknown'))
+        iterations = int(stats.get('iter_count', -1))
+        w = np.asarray(sol['x']).ravel()
+        success = bool(stats.get('success', False)) or status in SUCCESS_STATUSES
+        finite = bool(np.isfinite(w).all())
+        success = success and finite
+        infeasible = status in INFEASIBLE_STATUSES
+        heights = np.asarray(self.nlp.heights(w)) if finite else np.full((1, 2), np.nan)
+        pred_min_h = float(np.min(heights[:, 1:])) if finite else math.nan
+        pred_thrust = float(self.nlp.avg_thrust(w)) / 1e3 if finite else math.nan
+        _, us = trajectories(self.nlp, w) if finite else (None, None)
+        fallback = False
+        if success:
+            u = float(us[0, 0])
+            self._w = w
+            self._plan = us[0, 1:].copy()
+        else:
+            fallback = True
+            if self.fallback == 'last_iterate' and finite:
+                u = float(us[0, 0])
+                self._w = w
+            elif self._plan is not None and self._plan.size:
+                u = float(self._plan[0])
+                self._plan = self._plan[1:] if self._plan.size > 1 else self._plan
+                if self._w is not None:
+                    self._w = shift_solution(self.nlp, self._w)
+            else:
+                u = 0.0
+                self._w = w if finite else None
+        u = float(np.clip(u if math.isfinite(u) else 0.0, -self.u_max, self.u_max))
+        return StepResult(u=u, status=status, success=success, infeasible=infeasible,
+                          fallback=fallback, iterations=iterations, solve_time_s=elapsed,
+                          predicted_min_height_m=pred_min_h,
+                          predicted_avg_thrust_kN=pred_thrust)

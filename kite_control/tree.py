@@ -1,0 +1,111 @@
+"""Scenario trees for multi-stage NMPC (SPEC section 2).
+
+Each parameter of ``p = [E0, c_tilde, v0]`` has a set of values; one *branch* is one
+combination of them. The tree branches into every combination at each of the first
+``R`` stages (the robust horizon) and keeps the parameters of the last branch
+afterwards, so there are ``s**R`` scenarios for ``s`` combinations.
+
+Non-anticipativity: the input at stage ``k`` is shared by all scenarios with the same
+branch history over stages ``0 .. min(k, R) - 1``; the first input is common to all.
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+
+from kite_plant.model import UNCERTAIN_NAMES
+from kite_plant.params import SettingsError
+
+
+@dataclass(frozen=True)
+class ScenarioTree:
+    """A scenario tree over a horizon of ``N`` stages.
+
+    ``branch_values``: (s, 3) array, one row ``[E0, c_tilde, v0]`` per branch.
+    ``histories``: (S, R) int array, the branch taken at each robust stage per scenario.
+    ``weights``: (S,) scenario weights summing to 1.
+    """
+
+    N: int
+    robust_horizon: int
+    branch_values: np.ndarray
+    histories: np.ndarray
+    weights: np.ndarray
+
+    @classmethod
+    def build(cls, N: int, values: dict[str, Sequence[float]], robust_horizon: int = 1,
+              weights: Sequence[float] | None = None) -> 'ScenarioTree':
+        """Build the tree from per-parameter value sets.
+
+        ``values`` maps each of ``E0``, ``c_tilde``, ``v0`` to a non-empty list of values.
+        With one value each the tree has a single scenario (the nominal problem).
+        """
+        for name in values:
+            if name not in UNCERTAIN_NAMES:
+                raise SettingsError(f"uncertainty.{name}", values[name],
+                                    f"one of the parameters {list(UNCERTAIN_NAMES)}")
+        sets = []
+        for name in UNCERTAIN_NAMES:
+            vals = values.get(name)
+            if vals is None or len(vals) == 0:
+                raise SettingsError(f"uncertainty.{name}", vals, "a non-empty list of values")
+            sets.append([float(v) for v in vals])
+        branch_values = np.array(list(itertools.product(*sets)), dtype=float)
+        s = len(branch_values)
+        if s == 1:
+            robust_horizon = 0
+        if robust_horizon < 0 or robust_horizon > N:
+            raise SettingsError('robust_horizon', robust_horizon, f"an integer in [0, {N}]")
+        R = robust_horizon
+        if R == 0:
+            histories = np.zeros((1, 0), dtype=int)
+        else:
+            histories = np.array(list(itertools.product(range(s), repeat=R)), dtype=int)
+        n_scen = max(1, len(histories))
+        if weights is None:
+            w = np.full(n_scen, 1.0 / n_scen)
+        else:
+            w = np.asarray(weights, dtype=float)
+            if w.shape != (n_scen,) or np.any(w < 0) or not np.isfinite(w).all() or w.sum() <= 0:
+                raise SettingsError('weights', list(weights),
+                                    f"{n_scen} non-negative finite numbers, not all zero")
+            w = w / w.sum()
+        if n_scen > 4096:
+            raise SettingsError('robust_horizon', robust_horizon,
+                                f"values giving at most 4096 scenarios (here {n_scen})")
+        return cls(N=N, robust_horizon=R, branch_values=branch_values,
+                   histories=histories, weights=w)
+
+    @classmethod
+    def nominal(cls, N: int, p: Sequence[float]) -> 'ScenarioTree':
+        return cls.build(N, {n: [v] for n, v in zip(UNCERTAIN_NAMES, p)})
+
+    @property
+    def n_scenarios(self) -> int:
+        return len(self.weights)
+
+    def parameters(self, scenario: int, stage: int) -> np.ndarray:
+        """``[E0, c_tilde, v0]`` that scenario uses over stage ``stage``."""
+        if self.robust_horizon == 0:
+            return self.branch_values[0]
+        branch = self.histories[scenario, min(stage, self.robust_horizon - 1)]
+        return self.branch_values[branch]
+
+    def input_node(self, scenario: int, stage: int) -> tuple:
+        """Key of the input shared at ``stage``: the branch history that precedes it.
+
+        Scenarios with equal keys share the input (non-anticipativity). For stages at
+        or after the robust horizon the key is the whole history plus the stage, so
+        each scenario has its own input there.
+        """
+        prefix = tuple(int(b) for b in self.histories[scenario, :min(stage, self.robust_horizon)])
+        return (stage,) + prefix
+
+    def input_nodes(self) -> list[tuple]:
+        """All distinct input nodes, ordered by stage then history."""
+        keys = {self.input_node(s, k) for s in range(self.n_scenarios) for k in range(self.N)}
+        return sorted(keys)

@@ -1,0 +1,147 @@
+"""Conversions between the core's values and the standard ROS 2 messages of the topic
+table (:mod:`kite_plant.topics`). Imports message packages, not rclpy."""
+
+from __future__ import annotations
+
+import importlib
+import math
+from typing import Any, Mapping
+
+from builtin_interfaces.msg import Time
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from geometry_msgs.msg import PointStamped, Vector3Stamped, WrenchStamped
+from sensor_msgs.msg import JointState
+
+from kite_plant.topics import SHIP_FRAME, STATE_JOINTS, STEERING_JOINT
+
+LEVELS = {'OK': DiagnosticStatus.OK, 'WARN': DiagnosticStatus.WARN,
+          'ERROR': DiagnosticStatus.ERROR, 'STALE': DiagnosticStatus.STALE}
+
+
+def message_class(type_name: str):
+    """``'sensor_msgs/msg/JointState'`` -> the message class."""
+    pkg, sub, name = type_name.split('/')
+    return getattr(importlib.import_module(f'{pkg}.{sub}'), name)
+
+
+def time_msg(t: float) -> Time:
+    """Seconds -> builtin_interfaces/Time (rounded to the nanosecond)."""
+    ns = int(round(t * 1e9))
+    return Time(sec=ns // 1_000_000_000, nanosec=ns % 1_000_000_000)
+
+
+def stamp_seconds(stamp: Time) -> float:
+    return stamp.sec + stamp.nanosec * 1e-9
+
+
+def stamp_ns(stamp: Time) -> int:
+    return stamp.sec * 1_000_000_000 + stamp.nanosec
+
+
+def state_msg(t: float, x) -> JointState:
+    msg = JointState()
+    msg.header.stamp = time_msg(t)
+    msg.header.frame_id = SHIP_FRAME
+    msg.name = list(STATE_JOINTS)
+    msg.position = [float(v) for v in x]
+    return msg
+
+
+def state_from_msg(msg: JointState) -> list[float]:
+    """[theta, phi, psi] from a state message, by joint name. Raises ValueError when a
+    joint is missing."""
+    if list(msg.name) == list(STATE_JOINTS) and len(msg.position) == 3:
+        return [float(v) for v in msg.position]
+    values = dict(zip(msg.name, msg.position))
+    try:
+        return [float(values[n]) for n in STATE_JOINTS]
+    except KeyError as err:
+        raise ValueError(f"state message lacks joint {err.args[0]!r}") from None
+
+
+def position_msg(t: float, x, L: float) -> PointStamped:
+    theta, phi = float(x[0]), float(x[1])
+    msg = PointStamped()
+    msg.header.stamp = time_msg(t)
+    msg.header.frame_id = SHIP_FRAME
+    msg.point.x = L * math.cos(theta)
+    msg.point.y = L * math.sin(theta) * math.sin(phi)
+    msg.point.z = L * math.sin(theta) * math.cos(phi)
+    return msg
+
+
+def wind_msg(t: float, v0: float) -> Vector3Stamped:
+    msg = Vector3Stamped()
+    msg.header.stamp = time_msg(t)
+    msg.header.frame_id = SHIP_FRAME
+    msg.vector.x = float(v0)
+    return msg
+
+
+def thrust_msg(t: float, thrust: float) -> WrenchStamped:
+    msg = WrenchStamped()
+    msg.header.stamp = time_msg(t)
+    msg.header.frame_id = SHIP_FRAME
+    msg.wrench.force.x = float(thrust)
+    return msg
+
+
+def steering_msg(stamp: Time, u: float) -> JointState:
+    msg = JointState()
+    msg.header.stamp = stamp
+    msg.name = [STEERING_JOINT]
+    msg.position = [float(u)]
+    return msg
+
+
+def steering_from_msg(msg: JointState) -> float:
+    if list(msg.name) == [STEERING_JOINT] and len(msg.position) == 1:
+        return float(msg.position[0])
+    values = dict(zip(msg.name, msg.position))
+    if STEERING_JOINT not in values:
+        raise ValueError(f"steering message lacks joint {STEERING_JOINT!r}")
+    return float(values[STEERING_JOINT])
+
+
+def _format(value: Any) -> str:
+    if isinstance(value, bool):
+        return 'true' if value else 'false'
+    if isinstance(value, float):
+        return repr(value)
+    return str(value)
+
+
+def status_array(stamp: Time, name: str, level: str, message: str,
+                 values: Mapping[str, Any], hardware_id: str = '') -> DiagnosticArray:
+    """A DiagnosticArray with one status; floats are written with full precision."""
+    status = DiagnosticStatus()
+    status.level = LEVELS[level]
+    status.name = name
+    status.message = message
+    status.hardware_id = hardware_id
+    status.values = [KeyValue(key=k, value=_format(v)) for k, v in values.items()]
+    arr = DiagnosticArray()
+    arr.header.stamp = stamp
+    arr.status = [status]
+    return arr
+
+
+def parse_value(text: str) -> Any:
+    """Inverse of the status formatting: 'true'/'false' -> bool, numbers -> int/float."""
+    if text == 'true':
+        return True
+    if text == 'false':
+        return False
+    try:
+        return int(text)
+    except ValueError:
+        pass
+    try:
+        return float(text)
+    except ValueError:
+        return text
+
+
+def status_values(status) -> dict[str, Any]:
+    """Key/values of a DiagnosticStatus (parsed)."""
+    return {kv.key: parse_value(kv.value) for kv in status.values}
