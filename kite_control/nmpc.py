@@ -75,7 +75,18 @@ class StepResult:
     predicted_avg_thrust_kN: float
 
 
-def initial_guess(nlp: CollocationNLP, x0: np.ndarray, u: float = 0.0) -> np.ndarray:
+def constant_guess(nlp: CollocationNLP, x0: np.ndarray, u: float = 0.0) -> np.ndarray:
+    """Every state of every scenario at ``x0``, every input at ``u``."""
+    lay = nlp.layout
+    w = np.zeros(lay.n_w)
+    for s in range(len(lay.x)):
+        for idx in (lay.x[s], lay.xc[s].reshape(-1, 3), lay.xe[s].reshape(-1, 3)):
+            w[idx] = x0
+    w[lay.u_index] = u
+    return np.clip(w, nlp.lbw, nlp.ubw)
+
+
+def simulated_guess(nlp: CollocationNLP, x0: np.ndarray, u: float = 0.0) -> np.ndarray:
     """A guess from simulating each scenario with constant input ``u`` (RK4 per point)."""
     desc = nlp.description
     lay = nlp.layout
@@ -171,8 +182,12 @@ class EconomicNMPC:
         if x0.shape != (3,) or not np.isfinite(x0).all():
             raise ValueError(f"state must be 3 finite numbers [theta, phi, psi], got {x0}")
         first = self._w is None
-        w0 = initial_guess(self.nlp, x0) if first else shift_solution(self.nlp, self._w)
+        w0 = constant_guess(self.nlp, x0) if first else shift_solution(self.nlp, self._w)
         sol, stats, elapsed = self._solve(x0, w0, first)
+        if first and not stats.get('success', False):
+            # A cold start can fail from the constant guess: try a simulated one.
+            sol, stats, more = self._solve(x0, simulated_guess(self.nlp, x0), first)
+            elapsed += more
         status = str(stats.get('return_status', 'unknown'))
         iterations = int(stats.get('iter_count', -1))
         w = np.asarray(sol['x']).ravel()

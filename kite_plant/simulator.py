@@ -84,10 +84,10 @@ class PlantSimulator:
             check_real(f'noise_std[{i}]', s, 0.0, 1.0)
         self.model = KiteModel.create(self.params)
         x = ca.SX.sym('x', 3)
-        pu = ca.SX.sym('pu', 4)  # [u, E0, c_tilde, v0]
-        dae = {'x': x, 'p': pu, 'ode': self.model.ode(x, pu[0], pu[1:]),
-               'quad': self.model.thrust(x, pu[0], pu[1:])}
-        self._integrator = ca.integrator('kite_plant', 'cvodes', dae, 0.0, self.Ts,
+        pu = ca.SX.sym('pu', 5)  # [u, E0, c_tilde, v0, duration]
+        # Time scaled to [0, 1] so one integrator serves any (sub-)interval length.
+        dae = {'x': x, 'p': pu, 'ode': pu[4] * self.model.ode(x, pu[0], pu[1:4])}
+        self._integrator = ca.integrator('kite_plant', 'cvodes', dae, 0.0, 1.0,
                                          {'abstol': self.tol, 'reltol': self.tol,
                                           'max_num_steps': 100000})
         self.reset()
@@ -118,17 +118,36 @@ class PlantSimulator:
         s = self.current
         return self.model.thrust_value(s.x, u, [s.E0, s.c_tilde, s.v0])
 
-    def step(self, u: float) -> Transition:
-        """Apply ``u`` over one sample; returns the thrust at the sample start and the
-        next sample."""
+    def _clip(self, u: float) -> float:
         u = float(u)
         if not math.isfinite(u):
             raise ValueError(f"input u must be finite, got {u}")
-        u = float(np.clip(u, -self.params.u_max, self.params.u_max))
+        return float(np.clip(u, -self.params.u_max, self.params.u_max))
+
+    def step(self, u: float) -> Transition:
+        """Apply ``u`` over one sample; returns the thrust at the sample start and the
+        next sample."""
+        return self.step_piecewise([(0.0, u)])
+
+    def step_piecewise(self, inputs: list[tuple[float, float]]) -> Transition:
+        """Advance one sample with the input switching within it.
+
+        ``inputs``: ``(offset [s], u)`` pairs sorted by offset, the first at offset 0;
+        each input holds from its offset until the next one (real-time mode, where a
+        command takes effect when it arrives). The thrust is taken at the sample start
+        with the first input.
+        """
+        if not inputs or inputs[0][0] != 0.0:
+            raise ValueError("inputs must start at offset 0")
+        pieces = [(min(max(float(t), 0.0), self.Ts), self._clip(u)) for t, u in inputs]
         s = self.current
-        thrust = self.thrust(u)
-        res = self._integrator(x0=s.x, p=[u, s.E0, s.c_tilde, s.v0])
-        self._x = np.asarray(res['xf']).ravel()
+        thrust = self.thrust(pieces[0][1])
+        x = s.x
+        ends = [t for t, _ in pieces[1:]] + [self.Ts]
+        for (t0, u), t1 in zip(pieces, ends):
+            if t1 > t0:
+                x = self._integrator(x0=x, p=[u, s.E0, s.c_tilde, s.v0, t1 - t0])['xf']
+        self._x = np.asarray(x).ravel()
         self._k += 1
         self.current = self._sample()
-        return Transition(u=u, thrust=thrust, next=self.current)
+        return Transition(u=pieces[-1][1], thrust=thrust, next=self.current)

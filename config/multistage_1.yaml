@@ -1,0 +1,15 @@
+# Robust multi-stage NMPC: the 8 corner scenarios, robust horizon 1 (SPEC section 3).
+name: multistage_1
+horizon: 40
+Ts: 0.3
+collocation: {scheme: radau, degree: 3, elements: 1}
+cost_sample: start
+model: {E0: 5.0, c_tilde: 0.028, v0: 10.0}
+uncertainty:
+  E0: [3.0, 7.0]
+  c_tilde: [0.005, 0.04]
+  v0: [5.0, 15.0]
+robust_horizon: 1
+weights: null
+solver: {backend: ipopt, tol: 1.0e-8, max_iter: 1000, first_max_iter: 3000}
+fallback: shifted_plan

@@ -1,0 +1,107 @@
+"""Controller node ``kite_nmpc``: economic or multi-stage NMPC on the kite state.
+
+Subscribes to /kite/state, publishes /kite/steering_cmd (stamped with the state it
+answers) and /kite/controller/status (IPOPT status, iterations, solve time, predicted
+minimum height). Parameter ``design``: a design name from config/ or a YAML path.
+
+It subscribes to the state only once its publishers have ``command_subscribers`` and
+``status_subscribers`` subscribers, so a plant that waits for its state subscribers knows that the
+controller's answers will reach everyone.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+
+from diagnostic_msgs.msg import DiagnosticArray
+from rclpy.duration import Duration
+from rclpy.node import Node
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import JointState
+
+from kite_control.controllers import build_controller
+from kite_control.settings import load_controller_settings
+from kite_plant import messages, topics
+from kite_plant.ros_params import declare_int, declare_string, run_node
+
+QOS = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
+STATE_QOS = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE)
+
+
+class NMPCNode(Node):
+    def __init__(self, **node_kwargs) -> None:
+        super().__init__('kite_nmpc', **node_kwargs)
+        design = declare_string(self, 'design', 'standard_1',
+                                'controller design: name in config/ or YAML path')
+        self.command_subscribers = declare_int(
+            self, 'command_subscribers', 1, 0, 100,
+            'subscribers to wait for on /kite/steering_cmd before listening to the state')
+        self.status_subscribers = declare_int(
+            self, 'status_subscribers', 0, 0, 100,
+            'subscribers to wait for on /kite/controller/status before listening')
+        self.settings = load_controller_settings(design)
+        self.controller = build_controller(self.settings)
+        self.pub_cmd = self.create_publisher(JointState, topics.STEERING_CMD, QOS)
+        self.pub_status = self.create_publisher(DiagnosticArray, topics.CONTROLLER_STATUS, QOS)
+        self.sub_state = None
+        self.steps = 0
+        self.rejected_states = 0
+        self.wait_timer = self.create_timer(0.01, self.on_wait)
+        self.get_logger().info(
+            f"design {self.settings.name}: N {self.settings.horizon}, "
+            f"{self.controller.desc.tree.n_scenarios} scenario(s), "
+            f"backend {self.settings.solver.backend}")
+
+    def on_wait(self) -> None:
+        if (self.pub_cmd.get_subscription_count() >= self.command_subscribers
+                and self.pub_status.get_subscription_count() >= self.status_subscribers):
+            self.wait_timer.cancel()
+            self.sub_state = self.create_subscription(JointState, topics.STATE, self.on_state,
+                                                      STATE_QOS)
+            self.get_logger().info('outputs matched; listening to the state')
+
+    def on_state(self, msg: JointState) -> None:
+        try:
+            x = messages.state_from_msg(msg)
+        except ValueError as err:
+            self.rejected_states += 1
+            self.get_logger().warning(f"state rejected: {err}")
+            return
+        if not all(math.isfinite(v) for v in x):
+            self.rejected_states += 1
+            self.get_logger().warning(f"state rejected: not finite {x}")
+            return
+        result = self.controller.step(x)
+        self.pub_cmd.publish(messages.steering_msg(msg.header.stamp, result.u))
+        level = 'OK' if result.success else ('ERROR' if result.infeasible else 'WARN')
+        self.pub_status.publish(messages.status_array(
+            msg.header.stamp, 'kite_nmpc', level, result.status, {
+                'step': self.steps, 'u': result.u, 'success': result.success,
+                'infeasible': result.infeasible, 'fallback': result.fallback,
+                'iterations': result.iterations, 'solve_time_s': result.solve_time_s,
+                'predicted_min_height_m': result.predicted_min_height_m,
+                'predicted_avg_thrust_kN': result.predicted_avg_thrust_kN,
+                'rejected_states': self.rejected_states,
+            }, hardware_id=self.settings.name))
+        self.steps += 1
+        prepare = getattr(self.controller, 'prepare', None)
+        if prepare is not None:
+            prepare()
+
+    def close(self) -> None:
+        if self.context.ok():
+            for pub in (self.pub_cmd, self.pub_status):
+                pub.wait_for_all_acked(Duration(seconds=2.0))
+            self.get_logger().info(f"{self.steps} steps, {self.rejected_states} states rejected")
+        else:
+            print(f"[kite_nmpc] {self.steps} steps, {self.rejected_states} states rejected",
+                  file=sys.stderr, flush=True)
+
+
+def main(args: list[str] | None = None) -> None:
+    sys.exit(run_node(NMPCNode, 'kite_nmpc', args))
+
+
+if __name__ == '__main__':
+    main()

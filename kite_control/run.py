@@ -1,0 +1,303 @@
+"""``kite-run``: one closed-loop run over ROS 2, recorded, with its summary and plot.
+
+Starts the recorder, the controller and the plant as separate processes (as
+``ros2 run kite_towing <exe>`` would) on a ROS domain of their own, waits for the
+plant to finish, stops the others cleanly, and writes into ``--out``:
+
+- ``bag/``: the rosbag2 recording (metadata.yaml + .mcap)
+- ``summary.json``: the run's figures, computed from the bag alone
+- ``trajectory.png``: phi-theta trajectory and time series
+- ``params/*.yaml``: the ROS parameter files each node was started with
+- ``logs/*.log``: each node's output
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import shutil
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import yaml
+
+from kite_control.launch import DomainLock, NodeProcess, node_command, ros_environment
+from kite_control.settings import load_controller_settings
+from kite_plant import topics
+from kite_plant.params import KiteParameters, SettingsError, check_real
+from kite_plant.simulator import DEFAULT_X_INIT_DEG
+
+
+@dataclass
+class RunConfig:
+    """A closed-loop run: controller design, true plant, wind, initial state, clock."""
+
+    controller: str = 'standard_1'
+    out: Path = Path('runs/standard_1')
+    true: dict = field(default_factory=lambda: {'E0': 5.0, 'c_tilde': 0.028})
+    wind: dict = field(default_factory=lambda: {'kind': 'sinusoid', 'mean': 10.0,
+                                                'amplitude': 5.0, 'frequency': 0.1})
+    x0_deg: tuple[float, float, float] = DEFAULT_X_INIT_DEG
+    noise_std_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    noise_seed: int = 0
+    drift: dict = field(default_factory=dict)
+    duration: float = 150.0
+    Ts: float = 0.3
+    clock: str = 'lockstep'
+    command_timeout: float = 10.0
+    domain_id: int | None = None
+    plot: bool = True
+    quiet: bool = False
+
+    def plant_parameters(self) -> dict:
+        p = {'clock_mode': self.clock, 'Ts': self.Ts, 'duration': self.duration,
+             'x0_deg': [float(v) for v in self.x0_deg],
+             'noise_std_deg': [float(v) for v in self.noise_std_deg],
+             'noise_seed': int(self.noise_seed),
+             'command_timeout': self.command_timeout,
+             'state_subscribers': 2, 'record_subscribers': 1}
+        p.update({k: float(v) for k, v in self.true.items()})
+        w = dict(self.wind)
+        turb = w.pop('turbulence', None)
+        for k, v in w.items():
+            p[f'wind.{k}'] = v if k == 'kind' else float(v)
+        if turb:
+            p['wind.turbulence.intensity'] = float(turb.get('intensity', 0.0))
+            p['wind.turbulence.length_scale'] = float(turb.get('length_scale', 200.0))
+            p['wind.turbulence.seed'] = int(turb.get('seed', 0))
+        for k, v in self.drift.items():
+            p[f'drift.{k}'] = float(v)
+        return p
+
+
+def validate(cfg: RunConfig) -> None:
+    """Refuse bad input before any process starts, naming the field and the range."""
+    load_controller_settings(cfg.controller)
+    KiteParameters(**cfg.true)
+    check_real('duration', cfg.duration, 0.0, 1e6, low_open=True)
+    check_real('Ts', cfg.Ts, 0.01, 10.0)
+    check_real('x0_deg.theta', cfg.x0_deg[0], 0.0, 90.0, low_open=True, high_open=True)
+    check_real('x0_deg.phi', cfg.x0_deg[1], -90.0, 90.0)
+    check_real('x0_deg.psi', cfg.x0_deg[2], -3600.0, 3600.0)
+    from kite_plant.wind import wind_from_settings
+    wind_from_settings(cfg.wind)
+    if cfg.clock not in ('lockstep', 'realtime'):
+        raise SettingsError('clock', cfg.clock, "one of ['lockstep', 'realtime']")
+
+
+def _write_params(path: Path, node: str, params: dict) -> Path:
+    with open(path, 'w', encoding='utf-8') as f:
+        yaml.safe_dump({node: {'ros__parameters': params}}, f, sort_keys=False)
+    return path
+
+
+def run_closed_loop(cfg: RunConfig) -> dict:
+    """Run plant, controller and recorder; returns the summary (also in summary.json)."""
+    validate(cfg)
+    out = Path(cfg.out)
+    bag = out / 'bag'
+    if bag.exists():
+        shutil.rmtree(bag)
+    for sub in ('params', 'logs'):
+        (out / sub).mkdir(parents=True, exist_ok=True)
+    say = (lambda *a: None) if cfg.quiet else (lambda *a: print('[kite-run]', *a, flush=True))
+    steps = int(round(cfg.duration / cfg.Ts))
+    lockstep = cfg.clock == 'lockstep'
+    p_plant = _write_params(out / 'params' / 'plant.yaml', 'kite_plant',
+                            {**cfg.plant_parameters(), 'use_sim_time': False})
+    p_nmpc = _write_params(out / 'params' / 'nmpc.yaml', 'kite_nmpc',
+                           {'design': cfg.controller, 'command_subscribers': 2,
+                            'status_subscribers': 1,
+                            'use_sim_time': False})
+    p_rec = _write_params(out / 'params' / 'recorder.yaml', 'kite_recorder',
+                          {'output': str(bag.resolve()), 'topics': list(topics.RECORDED_TOPICS),
+                           'use_sim_time': lockstep})
+    with open(out / 'run.json', 'w', encoding='utf-8') as f:
+        json.dump({'controller': cfg.controller, 'true': cfg.true, 'wind': cfg.wind,
+                   'x0_deg': list(cfg.x0_deg), 'duration_s': cfg.duration, 'Ts_s': cfg.Ts,
+                   'clock': cfg.clock, 'noise_std_deg': list(cfg.noise_std_deg),
+                   'drift': cfg.drift}, f, indent=2)
+
+    progress = {'last': -1}
+
+    def on_line(name: str, line: str) -> None:
+        if name == 'plant' and 'progress' in line and not cfg.quiet:
+            print(f'[kite-run] {line.split("] ")[-1]}', flush=True)
+
+    t_wall = time.monotonic()
+    procs: dict[str, NodeProcess] = {}
+    errors: list[str] = []
+    with DomainLock(cfg.domain_id) as lock:
+        env = ros_environment(lock.domain, out / 'logs')
+        say(f"{cfg.controller} on E0 {cfg.true.get('E0')}, c_tilde {cfg.true.get('c_tilde')}, "
+            f"{cfg.wind.get('kind')} wind, {steps} samples, {cfg.clock}, "
+            f"ROS_DOMAIN_ID {lock.domain}")
+        try:
+            def start(name: str, exe: str, params: Path) -> NodeProcess:
+                argv = node_command(exe) + ['--ros-args', '--params-file', str(params)]
+                p = NodeProcess(name, argv, env, out / 'logs' / f'{name}.log', on_line)
+                procs[name] = p.start()
+                return p
+
+            rec = start('recorder', 'recorder_node', p_rec)
+            if not rec.wait_for_line('kite_recorder ready', 60.0):
+                raise RuntimeError('the recorder did not start: see ' + str(rec.log_path))
+            start('controller', 'nmpc_node', p_nmpc)
+            plant = start('plant', 'plant_node', p_plant)
+            budget = 120.0 + steps * (cfg.command_timeout + 1.0)
+            while plant.returncode is None:
+                for name in ('controller', 'recorder'):
+                    if procs[name].returncode is not None:
+                        raise RuntimeError(f"the {name} exited early with status "
+                                           f"{procs[name].returncode}: see {procs[name].log_path}")
+                if time.monotonic() - t_wall > budget:
+                    raise RuntimeError(f'the run took longer than {budget:.0f} s')
+                time.sleep(0.05)
+            if plant.returncode != 0:
+                errors.append(f'the plant exited with status {plant.returncode}: see '
+                              f'{plant.log_path}')
+        except (RuntimeError, KeyboardInterrupt) as err:
+            errors.append(str(err) or type(err).__name__)
+        finally:
+            # Stop the controller first, then the recorder, so it sees every message.
+            for name in ('plant', 'controller', 'recorder'):
+                if name in procs:
+                    code = procs[name].stop()
+                    if code not in (0, -2, 130) and name != 'plant':
+                        errors.append(f'the {name} stopped with status {code}: see '
+                                      f'{procs[name].log_path}')
+    wall = time.monotonic() - t_wall
+    if errors and not (bag / 'metadata.yaml').exists():
+        raise RuntimeError('; '.join(errors))
+    from kite_control.analysis import plot_trajectory, summarize
+    from kite_control.bag import read_run
+    record = read_run(bag)
+    summary = summarize(record)
+    summary['controller'] = cfg.controller
+    summary['true'] = cfg.true
+    summary['clock'] = cfg.clock
+    summary['wall_time_s'] = wall
+    summary['messages'] = {'state': len(record.state.t), 'command': len(record.steering.t)}
+    complete = len(record.state.t) == steps and len(record.steering.t) >= steps
+    summary['complete'] = bool(complete and not errors)
+    if errors:
+        summary['errors'] = errors
+    with open(out / 'summary.json', 'w', encoding='utf-8') as f:
+        json.dump(summary, f, indent=2)
+    if cfg.plot:
+        plot_trajectory(record, out / 'trajectory.png',
+                        title=f"{cfg.controller}, E0 {cfg.true.get('E0')}, "
+                              f"c_tilde {cfg.true.get('c_tilde')}")
+    say(f"done in {wall:.1f} s: avg thrust {summary['avg_thrust_kN']:.2f} kN, "
+        f"min height {summary['min_height_m']:.2f} m, "
+        f"below h_min {summary['time_below_hmin_s']:.1f} s, "
+        f"infeasible {summary['infeasible_steps']}, failed {summary['failed_steps']}, "
+        f"solve median {summary['solve_time_s']['median'] * 1e3:.1f} ms -> {out}")
+    return summary
+
+
+def _triple(text: str) -> tuple[float, float, float]:
+    parts = [float(v) for v in text.replace(',', ' ').split()]
+    if len(parts) != 3:
+        raise argparse.ArgumentTypeError('three numbers "theta,phi,psi" in degrees')
+    return parts[0], parts[1], parts[2]
+
+
+def parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(
+        prog='kite-run',
+        description='One closed-loop run over ROS 2 (plant, controller, recorder as separate '
+                    'processes on their own ROS domain); writes OUT/bag, OUT/summary.json and '
+                    'OUT/trajectory.png.')
+    ap.add_argument('--controller', default='standard_1',
+                    help='design name in config/ (standard_1, standard_2, standard_3, '
+                         'multistage_1, multistage_2) or a YAML path (default standard_1)')
+    ap.add_argument('--out', type=Path, default=None, help='output folder (default runs/<controller>)')
+    d = KiteParameters()
+    g = ap.add_argument_group('true plant')
+    g.add_argument('--E0', type=float, default=5.0, help='true glide ratio [-] (default 5)')
+    g.add_argument('--c-tilde', type=float, default=0.028,
+                   help='true steering loss coefficient [-] (default 0.028)')
+    for name, unit in (('L', 'm'), ('A', 'm^2'), ('h_min', 'm'), ('rho', 'kg/m^3')):
+        g.add_argument(f"--{name.replace('_', '-')}", dest=name, type=float, default=None,
+                       help=f'true {name} [{unit}] (default {getattr(d, name):g})')
+    g.add_argument('--x0', type=_triple, default=DEFAULT_X_INIT_DEG,
+                   help='initial state "theta,phi,psi" [deg] (default 20,30,0)')
+    g.add_argument('--noise-std', type=_triple, default=(0.0, 0.0, 0.0),
+                   help='measurement noise std "theta,phi,psi" [deg] (default none)')
+    g.add_argument('--noise-seed', type=int, default=0, help='measurement noise seed')
+    g.add_argument('--drift-E0', type=float, default=0.0, help='E0 drift [1/s]')
+    g.add_argument('--drift-c-tilde', type=float, default=0.0, help='c_tilde drift [1/s]')
+    w = ap.add_argument_group('wind')
+    w.add_argument('--wind', choices=('constant', 'sinusoid'), default='sinusoid',
+                   help='wind model (default sinusoid: 10 + 5 sin(0.2 pi t) m/s)')
+    w.add_argument('--wind-mean', type=float, default=10.0, help='mean wind [m/s]')
+    w.add_argument('--wind-amplitude', type=float, default=5.0, help='sinusoid amplitude [m/s]')
+    w.add_argument('--wind-frequency', type=float, default=0.1, help='sinusoid frequency [Hz]')
+    w.add_argument('--turbulence', type=float, default=0.0,
+                   help='turbulence intensity (std / mean wind) [-], 0 = off')
+    w.add_argument('--turbulence-length', type=float, default=200.0,
+                   help='turbulence length scale [m]')
+    w.add_argument('--seed', type=int, default=0, help='turbulence seed')
+    r = ap.add_argument_group('run')
+    r.add_argument('--duration', type=float, default=150.0, help='run length [s] (default 150)')
+    r.add_argument('--clock', choices=('lockstep', 'realtime'), default='lockstep',
+                   help='lockstep (deterministic) or realtime (wall clock at Ts)')
+    r.add_argument('--command-timeout', type=float, default=10.0,
+                   help='lock-step: wall time the plant waits for a command [s]')
+    r.add_argument('--domain-id', type=int, default=None,
+                   help='ROS_DOMAIN_ID (default: a free one in 1..100)')
+    r.add_argument('--no-plot', action='store_true', help='skip trajectory.png')
+    r.add_argument('--quiet', action='store_true', help='print only errors')
+    r.add_argument('--json', action='store_true', help='print the summary as JSON')
+    return ap
+
+
+def config_from_args(args: argparse.Namespace) -> RunConfig:
+    true = {'E0': args.E0, 'c_tilde': args.c_tilde}
+    for name in ('L', 'A', 'h_min', 'rho'):
+        if getattr(args, name) is not None:
+            true[name] = getattr(args, name)
+    wind = {'kind': args.wind, 'mean': args.wind_mean}
+    if args.wind == 'sinusoid':
+        wind.update(amplitude=args.wind_amplitude, frequency=args.wind_frequency)
+    if args.turbulence > 0:
+        wind['turbulence'] = {'intensity': args.turbulence,
+                              'length_scale': args.turbulence_length, 'seed': args.seed}
+    drift = {}
+    if args.drift_E0:
+        drift['E0_rate'] = args.drift_E0
+    if args.drift_c_tilde:
+        drift['c_tilde_rate'] = args.drift_c_tilde
+    name = Path(args.controller).stem
+    return RunConfig(controller=args.controller, out=args.out or Path('runs') / name,
+                     true=true, wind=wind, x0_deg=args.x0, noise_std_deg=args.noise_std,
+                     noise_seed=args.noise_seed, drift=drift, duration=args.duration,
+                     clock=args.clock, command_timeout=args.command_timeout,
+                     domain_id=args.domain_id, plot=not args.no_plot,
+                     quiet=args.quiet or args.json)
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = parser().parse_args(argv)
+    try:
+        summary = run_closed_loop(config_from_args(args))
+    except SettingsError as err:
+        print(f'kite-run: {err}', file=sys.stderr)
+        sys.exit(2)
+    except RuntimeError as err:
+        print(f'kite-run: {err}', file=sys.stderr)
+        sys.exit(1)
+    if args.json:
+        print(json.dumps(summary, indent=2))
+    if not summary.get('complete'):
+        print('kite-run: the run is incomplete: ' + '; '.join(summary.get('errors', [])),
+              file=sys.stderr)
+        sys.exit(1)
+
+
+if __name__ == '__main__':
+    main()

@@ -1,0 +1,223 @@
+"""The one place where YAML becomes validated settings.
+
+A controller design file (``config/<design>.yaml``)::
+
+    name: standard_1
+    horizon: 40                 # N, samples
+    Ts: 0.3                     # s
+    collocation: {scheme: radau, degree: 3, elements: 1}
+    cost_sample: start          # thrust at the start (or end) of each sample
+    model: {E0: 5.0, c_tilde: 0.028, v0: 10.0}   # the controller's nominal model
+    uncertainty:                # optional: multi-stage scenario values per parameter
+      E0: [3.0, 7.0]
+      c_tilde: [0.005, 0.04]
+      v0: [5.0, 15.0]
+    robust_horizon: 1
+    weights: null               # scenario weights (equal when null)
+    solver: {backend: ipopt, tol: 1.0e-8, max_iter: 1000, first_max_iter: 3000}
+    fallback: shifted_plan      # shifted_plan | last_iterate
+
+Every field is checked; a bad one raises :class:`SettingsError` naming the field,
+the value and the allowed range.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Mapping
+
+import yaml
+
+from kite_plant.model import KiteModel, UNCERTAIN_NAMES
+from kite_plant.params import KiteParameters, SettingsError, check_int, check_real
+
+PACKAGE = 'kite_towing'
+SOLVER_BACKENDS = ('ipopt', 'fast')
+FALLBACKS = ('shifted_plan', 'last_iterate')
+SCHEMES = ('radau', 'legendre')
+COST_SAMPLES = ('start', 'end')
+
+
+def config_dir() -> Path:
+    """The package's config folder: the source tree's ``config/``, else the installed
+    ``share/kite_towing/config``."""
+    src = Path(__file__).resolve().parents[1] / 'config'
+    if src.is_dir():
+        return src
+    for prefix in [sys.prefix, *os.environ.get('AMENT_PREFIX_PATH', '').split(os.pathsep)]:
+        if prefix:
+            p = Path(prefix) / 'share' / PACKAGE / 'config'
+            if p.is_dir():
+                return p
+    raise SettingsError('config_dir', str(src), f"a folder holding the {PACKAGE} config files")
+
+
+def available_designs() -> list[str]:
+    return sorted(p.stem for p in config_dir().glob('*.yaml') if not p.stem.startswith('scenario'))
+
+
+def resolve_design(design: str) -> Path:
+    """A design name (``standard_1``) or a path to a YAML file -> the file's path."""
+    p = Path(design)
+    if p.suffix in ('.yaml', '.yml'):
+        if not p.is_file():
+            raise SettingsError('design', design, "an existing YAML file")
+        return p
+    candidate = config_dir() / f'{design}.yaml'
+    if not candidate.is_file():
+        raise SettingsError('design', design, f"one of {available_designs()} or a YAML file path")
+    return candidate
+
+
+def load_yaml(path: Path) -> dict:
+    try:
+        with open(path, encoding='utf-8') as f:
+            data = yaml.safe_load(f)
+    except yaml.YAMLError as err:
+        raise SettingsError('file', str(path), f"valid YAML ({err})") from None
+    except OSError as err:
+        raise SettingsError('file', str(path), f"a readable file ({err.strerror})") from None
+    if not isinstance(data, dict):
+        raise SettingsError('file', str(path), "a YAML mapping at the top level")
+    return data
+
+
+@dataclass(frozen=True)
+class SolverSettings:
+    backend: str = 'ipopt'
+    tol: float = 1e-8
+    max_iter: int = 1000
+    first_max_iter: int = 3000
+    options: dict = field(default_factory=dict)  # backend-specific extras
+
+
+@dataclass(frozen=True)
+class ControllerSettings:
+    """A validated controller design."""
+
+    name: str
+    horizon: int
+    Ts: float
+    scheme: str
+    degree: int
+    elements: int
+    cost_sample: str
+    model: KiteParameters
+    uncertainty: dict[str, list[float]] | None
+    robust_horizon: int
+    weights: list[float] | None
+    solver: SolverSettings
+    fallback: str
+
+    @property
+    def multistage(self) -> bool:
+        return self.uncertainty is not None
+
+    def scenario_values(self) -> dict[str, list[float]]:
+        """Per-parameter value sets of the tree (the nominal value where not uncertain)."""
+        nominal = KiteModel.uncertain_vector(self.model)
+        values = {n: [float(v)] for n, v in zip(UNCERTAIN_NAMES, nominal)}
+        if self.uncertainty:
+            values.update(self.uncertainty)
+        return values
+
+    def as_dict(self) -> dict:
+        return {
+            'name': self.name, 'horizon': self.horizon, 'Ts': self.Ts,
+            'collocation': {'scheme': self.scheme, 'degree': self.degree,
+                            'elements': self.elements},
+            'cost_sample': self.cost_sample, 'model': self.model.as_dict(),
+            'uncertainty': self.uncertainty, 'robust_horizon': self.robust_horizon,
+            'weights': self.weights,
+            'solver': {'backend': self.solver.backend, 'tol': self.solver.tol,
+                       'max_iter': self.solver.max_iter,
+                       'first_max_iter': self.solver.first_max_iter, **self.solver.options},
+            'fallback': self.fallback,
+        }
+
+    @classmethod
+    def from_mapping(cls, data: Mapping[str, Any]) -> 'ControllerSettings':
+        data = dict(data)
+        known = {'name', 'horizon', 'Ts', 'collocation', 'cost_sample', 'model', 'uncertainty',
+                 'robust_horizon', 'weights', 'solver', 'fallback', 'description'}
+        for key in data:
+            if key not in known:
+                raise SettingsError(key, data[key], f"one of the keys {sorted(known)}")
+        name = data.get('name', 'controller')
+        if not isinstance(name, str) or not name:
+            raise SettingsError('name', name, "a non-empty string")
+        horizon = check_int('horizon', data.get('horizon', 40), 1, 1000)
+        Ts = check_real('Ts', data.get('Ts', 0.3), 0.0, 10.0, low_open=True)
+        coll = data.get('collocation') or {}
+        if not isinstance(coll, Mapping):
+            raise SettingsError('collocation', coll, "a mapping with scheme, degree, elements")
+        scheme = coll.get('scheme', 'radau')
+        if scheme not in SCHEMES:
+            raise SettingsError('collocation.scheme', scheme, f"one of {list(SCHEMES)}")
+        degree = check_int('collocation.degree', coll.get('degree', 3), 1, 9)
+        elements = check_int('collocation.elements', coll.get('elements', 1), 1, 20)
+        cost_sample = data.get('cost_sample', 'start')
+        if cost_sample not in COST_SAMPLES:
+            raise SettingsError('cost_sample', cost_sample, f"one of {list(COST_SAMPLES)}")
+        model = KiteParameters.from_mapping(data.get('model') or {}, where='model')
+        unc = data.get('uncertainty')
+        uncertainty = None
+        if unc:
+            if not isinstance(unc, Mapping):
+                raise SettingsError('uncertainty', unc, "a mapping of parameter -> list of values")
+            uncertainty = {}
+            for key, vals in unc.items():
+                if key not in UNCERTAIN_NAMES:
+                    raise SettingsError(f'uncertainty.{key}', vals,
+                                        f"one of the parameters {list(UNCERTAIN_NAMES)}")
+                if not isinstance(vals, (list, tuple)) or not vals:
+                    raise SettingsError(f'uncertainty.{key}', vals, "a non-empty list of values")
+                checked = []
+                for i, v in enumerate(vals):
+                    # Each value must make a valid parameter set on its own.
+                    try:
+                        model.replace(**{key: v})
+                    except SettingsError as err:
+                        raise SettingsError(f'uncertainty.{key}[{i}]', v, err.allowed) from None
+                    checked.append(float(v))
+                uncertainty[key] = checked
+        robust_horizon = check_int('robust_horizon', data.get('robust_horizon', 1), 0, horizon)
+        if uncertainty and robust_horizon == 0:
+            raise SettingsError('robust_horizon', 0, f"an integer in [1, {horizon}] when "
+                                "uncertainty is given")
+        weights = data.get('weights')
+        if weights is not None:
+            if not isinstance(weights, (list, tuple)):
+                raise SettingsError('weights', weights, "null or a list of non-negative numbers")
+            weights = [check_real(f'weights[{i}]', w, 0.0, 1e9) for i, w in enumerate(weights)]
+        solver = _solver_settings(data.get('solver') or {})
+        fallback = data.get('fallback', 'shifted_plan')
+        if fallback not in FALLBACKS:
+            raise SettingsError('fallback', fallback, f"one of {list(FALLBACKS)}")
+        return cls(name=name, horizon=horizon, Ts=Ts, scheme=scheme, degree=degree,
+                   elements=elements, cost_sample=cost_sample, model=model,
+                   uncertainty=uncertainty, robust_horizon=robust_horizon, weights=weights,
+                   solver=solver, fallback=fallback)
+
+
+def _solver_settings(data: Mapping[str, Any]) -> SolverSettings:
+    if not isinstance(data, Mapping):
+        raise SettingsError('solver', data, "a mapping")
+    data = dict(data)
+    backend = data.pop('backend', 'ipopt')
+    if backend not in SOLVER_BACKENDS:
+        raise SettingsError('solver.backend', backend, f"one of {list(SOLVER_BACKENDS)}")
+    tol = check_real('solver.tol', data.pop('tol', 1e-8), 0.0, 1.0, low_open=True)
+    max_iter = check_int('solver.max_iter', data.pop('max_iter', 1000), 1, 100000)
+    first = check_int('solver.first_max_iter', data.pop('first_max_iter', 3000), 1, 100000)
+    return SolverSettings(backend=backend, tol=tol, max_iter=max_iter, first_max_iter=first,
+                          options=data)
+
+
+def load_controller_settings(design: str) -> ControllerSettings:
+    """Load and validate a design by name (``config/<name>.yaml``) or file path."""
+    path = resolve_design(design)
+    return ControllerSettings.from_mapping(load_yaml(path))

@@ -1,0 +1,229 @@
+"""Plant simulator node ``kite_plant``: the true kite integrated with CVODES.
+
+Publishes per sample /clock (lock-step), /kite/state, /kite/position, /kite/wind and,
+once the sample's input is applied, /kite/thrust and /kite/plant/status; subscribes to
+/kite/steering_cmd. See :mod:`kite_plant.topics` and the README for the topic table.
+
+Clock modes (parameter ``clock_mode``):
+- ``lockstep``: the plant is the clock; it publishes /clock and the state at t_k, waits
+  for the command stamped t_k (or ``command_timeout`` s of wall time: then the last
+  command is applied and counted), then integrates to t_k+1. Deterministic.
+- ``realtime``: samples follow the wall clock every Ts; the latest command is applied
+  from its arrival; the delay from state to command is measured.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+import time
+
+import numpy as np
+from rclpy.clock import Clock, ClockType
+from rclpy.duration import Duration
+from rclpy.node import Node
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from rosgraph_msgs.msg import Clock as ClockMsg
+from sensor_msgs.msg import JointState
+from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import PointStamped, Vector3Stamped, WrenchStamped
+
+from kite_plant import messages, topics
+from kite_plant.params import PARAMETER_RANGES, KiteParameters
+from kite_plant.ros_params import (declare_choice, declare_float, declare_floats, declare_int,
+                                   run_node)
+from kite_plant.session import AppliedSample, PlantSession
+from kite_plant.simulator import DEFAULT_X_INIT_DEG, Drift, PlantSimulator
+from kite_plant.wind import wind_from_settings
+
+QOS = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
+
+
+class PlantNode(Node):
+    def __init__(self, **node_kwargs) -> None:
+        super().__init__('kite_plant', **node_kwargs)
+        self.exit_code = 0
+        self.finished = False
+        d = KiteParameters()
+        self.mode = declare_choice(self, 'clock_mode', 'lockstep', ('lockstep', 'realtime'),
+                                   'lock-step with the controller or wall-clock real time')
+        Ts = declare_float(self, 'Ts', 0.3, 0.01, 10.0, 'sample time [s]')
+        duration = declare_float(self, 'duration', 150.0, 0.0, 1e6, 'run length [s]')
+        values = {}
+        for name, desc in (('E0', 'true glide ratio [-]'), ('c_tilde', 'true steering loss [-]'),
+                           ('L', 'tether length [m]'), ('A', 'kite area [m^2]'),
+                           ('h_min', 'minimum height [m]'), ('rho', 'air density [kg/m^3]'),
+                           ('beta', 'wind-to-ship angle [rad]'), ('u_max', 'input bound [-]')):
+            low, high, _ = PARAMETER_RANGES[name]
+            values[name] = declare_float(self, name, getattr(d, name), low, high, desc)
+        params = KiteParameters(**values)
+        wind_kind = declare_choice(self, 'wind.kind', 'sinusoid', ('constant', 'sinusoid'),
+                                   'wind model')
+        wind = {
+            'kind': wind_kind,
+            'mean': declare_float(self, 'wind.mean', 10.0, 0.01, 60.0, 'mean wind [m/s]'),
+            'amplitude': declare_float(self, 'wind.amplitude', 5.0, 0.0, 60.0,
+                                       'sinusoid amplitude [m/s]'),
+            'frequency': declare_float(self, 'wind.frequency', 0.1, 0.0, 100.0,
+                                       'sinusoid frequency [Hz]'),
+        }
+        intensity = declare_float(self, 'wind.turbulence.intensity', 0.0, 0.0, 2.0,
+                                  'turbulence std / mean wind [-]')
+        if intensity > 0:
+            wind['turbulence'] = {
+                'intensity': intensity,
+                'length_scale': declare_float(self, 'wind.turbulence.length_scale', 200.0, 1.0,
+                                              1e5, 'turbulence length scale [m]'),
+                'seed': declare_int(self, 'wind.turbulence.seed', 0, 0, 2 ** 31 - 1,
+                                    'turbulence seed'),
+            }
+        x0_deg = declare_floats(self, 'x0_deg', DEFAULT_X_INIT_DEG,
+                                'initial state [theta, phi, psi] [deg]', length=3)
+        noise_deg = declare_floats(self, 'noise_std_deg', [0.0, 0.0, 0.0],
+                                   'measurement noise std per state [deg]', length=3)
+        drift = Drift(
+            E0_rate=declare_float(self, 'drift.E0_rate', 0.0, -1.0, 1.0, 'E0 drift [1/s]'),
+            c_tilde_rate=declare_float(self, 'drift.c_tilde_rate', 0.0, -0.01, 0.01,
+                                       'c_tilde drift [1/s]'))
+        seed = declare_int(self, 'noise_seed', 0, 0, 2 ** 31 - 1, 'measurement noise seed')
+        self.command_timeout = declare_float(self, 'command_timeout', 10.0, 0.001, 3600.0,
+                                             'lock-step: wall time to wait for a command [s]')
+        self.state_subscribers = declare_int(self, 'state_subscribers', 1, 0, 100,
+                                             'subscribers to wait for on /kite/state')
+        self.record_subscribers = declare_int(self, 'record_subscribers', 0, 0, 100,
+                                              'subscribers to wait for on the other topics')
+        self.startup_timeout = declare_float(self, 'startup_timeout', 60.0, 0.1, 3600.0,
+                                             'wall time to wait for subscribers [s]')
+        sim = PlantSimulator(params=params, wind=wind_from_settings(wind),
+                             x0=np.radians(x0_deg), Ts=Ts, drift=drift,
+                             noise_std=tuple(math.radians(v) for v in noise_deg), seed=seed)
+        steps = int(round(duration / Ts))
+        self.session = PlantSession(sim, steps)
+        self.params = params
+        self.Ts = Ts
+
+        self.pub_clock = self.create_publisher(ClockMsg, topics.CLOCK, QOS)
+        self.pub_state = self.create_publisher(JointState, topics.STATE, QOS)
+        self.pub_position = self.create_publisher(PointStamped, topics.POSITION, QOS)
+        self.pub_wind = self.create_publisher(Vector3Stamped, topics.WIND, QOS)
+        self.pub_thrust = self.create_publisher(WrenchStamped, topics.THRUST, QOS)
+        self.pub_status = self.create_publisher(DiagnosticArray, topics.PLANT_STATUS, QOS)
+        self.create_subscription(JointState, topics.STEERING_CMD, self.on_command, QOS)
+
+        self.wall = Clock(clock_type=ClockType.STEADY_TIME)
+        self.started = False
+        self.t_start = time.monotonic()
+        self.sample_wall = 0.0
+        self.poll = self.create_timer(0.005, self.on_poll, clock=self.wall)
+        self.get_logger().info(
+            f"{self.mode}, {steps} samples of {Ts} s, E0 {params.E0}, c_tilde {params.c_tilde}, "
+            f"wind {wind_kind}; waiting for subscribers")
+
+    # --- start-up and lock-step timeout --------------------------------------------
+    def _ready(self) -> bool:
+        if self.pub_state.get_subscription_count() < self.state_subscribers:
+            return False
+        if self.count_publishers(topics.STEERING_CMD) < (1 if self.state_subscribers else 0):
+            return False
+        others = (self.pub_position, self.pub_wind, self.pub_thrust, self.pub_status)
+        if any(p.get_subscription_count() < self.record_subscribers for p in others):
+            return False
+        return True
+
+    def on_poll(self) -> None:
+        now = time.monotonic()
+        if not self.started:
+            if self._ready():
+                self.started = True
+                self.get_logger().info('subscribers matched; starting')
+                if self.mode == 'realtime':
+                    self.poll.cancel()
+                    self.tick = self.create_timer(self.Ts, self.on_tick, clock=self.wall)
+                self.publish_sample()
+            elif now - self.t_start > self.startup_timeout:
+                self.get_logger().error(
+                    f"no controller/recorder after {self.startup_timeout} s "
+                    f"(state subscribers {self.pub_state.get_subscription_count()} of "
+                    f"{self.state_subscribers})")
+                self.exit_code = 3
+                self.finish()
+            return
+        if self.mode == 'lockstep' and now - self.sample_wall > self.command_timeout:
+            self.end_sample()
+
+    # --- samples -----------------------------------------------------------------
+    def publish_sample(self) -> None:
+        s = self.session.current
+        stamp = messages.time_msg(s.t)
+        if self.mode == 'lockstep':
+            self.pub_clock.publish(ClockMsg(clock=stamp))
+        self.sample_wall = time.monotonic()
+        self.pub_position.publish(messages.position_msg(s.t, s.x, self.params.L))
+        self.pub_wind.publish(messages.wind_msg(s.t, s.v0))
+        self.pub_state.publish(messages.state_msg(s.t, s.y))
+
+    def on_command(self, msg: JointState) -> None:
+        if not self.started or self.session.done:
+            return
+        try:
+            u = messages.steering_from_msg(msg)
+        except ValueError as err:
+            self.get_logger().warning(f"command rejected: {err}")
+            self.session.rejected_commands += 1
+            return
+        offset = time.monotonic() - self.sample_wall
+        answers = self.session.command(messages.stamp_seconds(msg.header.stamp), u,
+                                       offset, offset)
+        if answers and self.mode == 'lockstep':
+            self.end_sample()
+
+    def on_tick(self) -> None:
+        if self.started and not self.session.done:
+            self.end_sample()
+
+    def end_sample(self) -> None:
+        applied = self.session.end_sample(realtime=self.mode == 'realtime')
+        self.publish_applied(applied)
+        k, n = self.session.current.k, self.session.steps
+        if n >= 10 and k % (n // 10) == 0:
+            self.get_logger().info(f"progress: t = {k * self.Ts:.1f} s of {n * self.Ts:.1f} s")
+        if self.session.done:
+            self.finish()
+        else:
+            self.publish_sample()
+
+    def publish_applied(self, a: AppliedSample) -> None:
+        s = a.sample
+        stamp = messages.time_msg(s.t)
+        self.pub_thrust.publish(messages.thrust_msg(s.t, a.transition.thrust))
+        level = 'OK' if a.source == 'controller' else 'WARN'
+        self.pub_status.publish(messages.status_array(
+            stamp, 'kite_plant', level, a.source, {
+                'step': s.k, 't_s': s.t, 'Ts_s': self.Ts, 'h_min_m': self.params.h_min,
+                'E0': s.E0, 'c_tilde': s.c_tilde, 'v0': s.v0, 'u_applied': a.transition.u,
+                'command_source': a.source, 'command_latency_s': a.latency_s,
+                'timeouts': a.timeouts, 'deadline_misses': a.deadline_misses,
+                'stale_commands': self.session.stale_commands,
+                'rejected_commands': self.session.rejected_commands,
+                'clock_mode': self.mode}))
+
+    def finish(self) -> None:
+        """Let the last messages reach every subscriber, then end the process."""
+        for pub in (self.pub_thrust, self.pub_status, self.pub_state, self.pub_position,
+                    self.pub_wind):
+            pub.wait_for_all_acked(Duration(seconds=5.0))
+        self.get_logger().info(
+            f"done: {self.session.current.k} samples, {self.session.timeouts} timeouts, "
+            f"{self.session.deadline_misses} deadline misses")
+        for timer in (self.poll, getattr(self, 'tick', None)):
+            if timer is not None:
+                timer.cancel()
+        self.finished = True
+
+
+def main(args: list[str] | None = None) -> None:
+    sys.exit(run_node(PlantNode, 'kite_plant', args))
+
+
+if __name__ == '__main__':
+    main()

@@ -1,0 +1,71 @@
+"""One NMPC step: feasible, within bounds, height held on the prediction; warm start."""
+
+import numpy as np
+import pytest
+
+from kite_control.controllers import build_controller, ocp_description
+from kite_control.nmpc import EconomicNMPC
+from kite_control.settings import load_controller_settings
+from kite_control.transcription import shift_solution, trajectories
+from kite_plant.simulator import PlantSimulator
+from kite_plant.wind import ConstantWind
+
+X_INIT = np.radians([20.0, 30.0, 0.0])
+
+
+@pytest.fixture(scope='module')
+def standard_1():
+    return build_controller(load_controller_settings('standard_1'))
+
+
+def test_first_step_from_x_init_is_feasible_and_keeps_h_min_on_the_prediction(standard_1):
+    standard_1.reset()
+    r = standard_1.step(X_INIT)
+    assert r.success and not r.infeasible and not r.fallback
+    assert -10.0 <= r.u <= 10.0
+    xs, us = trajectories(standard_1.nlp, standard_1._w)
+    h = 400.0 * np.sin(xs[0, 1:, 0]) * np.cos(xs[0, 1:, 1])
+    assert h.min() >= 100.0 - 1e-6
+    assert r.predicted_min_height_m == pytest.approx(h.min(), abs=1e-9)
+    assert np.abs(us).max() <= 10.0 + 1e-9
+    np.testing.assert_allclose(xs[0, 0], X_INIT, atol=1e-12)
+    # An economic NMPC flies for thrust: the predicted average is well above the
+    # 100 kN a kite parked at theta = atan(E) would give.
+    assert r.predicted_avg_thrust_kN > 200.0
+
+
+def test_height_constraint_is_not_imposed_on_the_measured_state(standard_1):
+    # theta such that h is 1e-3 m under h_min at phi = 0: the NLP must stay feasible.
+    theta = np.arcsin((100.0 - 1e-3) / 400.0)
+    standard_1.reset()
+    r = standard_1.step([theta, 0.0, 0.0])
+    assert r.success and r.predicted_min_height_m >= 100.0 - 1e-6
+
+
+def test_warm_started_closed_loop_converges_in_few_iterations(standard_1):
+    standard_1.reset()
+    sim = PlantSimulator(wind=ConstantWind(10.0))
+    iters = []
+    for _ in range(15):
+        r = standard_1.step(sim.current.x)
+        assert r.success
+        iters.append(r.iterations)
+        sim.step(r.u)
+    assert np.median(iters[1:]) < 40
+
+
+def test_shifted_warm_start_moves_every_trajectory_one_sample(standard_1):
+    standard_1.reset()
+    standard_1.step(X_INIT)
+    w = standard_1._w
+    xs, us = trajectories(standard_1.nlp, w)
+    xs2, us2 = trajectories(standard_1.nlp, shift_solution(standard_1.nlp, w))
+    np.testing.assert_array_equal(xs2[0, :-1], xs[0, 1:])
+    np.testing.assert_array_equal(us2[0, :-1], us[0, 1:])
+    np.testing.assert_array_equal(us2[0, -1], us[0, -1])
+
+
+def test_state_with_nan_is_refused():
+    ctrl = EconomicNMPC(ocp_description(load_controller_settings('standard_1')))
+    with pytest.raises(ValueError, match='finite'):
+        ctrl.step([np.nan, 0.0, 0.0])

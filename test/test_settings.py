@@ -1,0 +1,55 @@
+"""Controller designs: the shipped YAML files load, bad values are refused by name."""
+
+import pytest
+
+from kite_control.settings import ControllerSettings, load_controller_settings
+from kite_plant.params import SettingsError
+
+SPEC_DESIGNS = {
+    # name: (E0, c_tilde, v0, N, multistage)
+    'standard_1': (5.0, 0.028, 10.0, 40, False),
+    'standard_2': (3.0, 0.005, 10.0, 40, False),
+    'standard_3': (5.0, 0.028, 10.0, 60, False),
+    'multistage_1': (5.0, 0.028, 10.0, 40, True),
+    'multistage_2': (5.0, 0.028, 10.0, 60, True),
+}
+
+
+@pytest.mark.parametrize('name', sorted(SPEC_DESIGNS))
+def test_shipped_designs_match_spec_section_3(name):
+    s = load_controller_settings(name)
+    E0, c, v0, N, ms = SPEC_DESIGNS[name]
+    assert (s.model.E0, s.model.c_tilde, s.model.v0, s.horizon, s.multistage) == (E0, c, v0, N, ms)
+    assert s.Ts == 0.3 and s.scheme == 'radau' and s.degree == 3
+    if ms:
+        assert s.uncertainty == {'E0': [3.0, 7.0], 'c_tilde': [0.005, 0.04], 'v0': [5.0, 15.0]}
+        assert s.robust_horizon == 1
+
+
+@pytest.mark.parametrize('change,field,allowed', [
+    ({'horizon': 0}, 'horizon', '[1, 1000]'),
+    ({'horizon': 2.5}, 'horizon', 'integer'),
+    ({'Ts': -0.3}, 'Ts', '(0, 10]'),
+    ({'collocation': {'degree': 12}}, 'collocation.degree', '[1, 9]'),
+    ({'collocation': {'scheme': 'chebyshev'}}, 'collocation.scheme', 'radau'),
+    ({'model': {'E0': 100.0}}, 'model.E0', '[0.5, 30]'),
+    ({'uncertainty': {'E0': [3.0, 70.0]}}, 'uncertainty.E0[1]', '[0.5, 30]'),
+    ({'uncertainty': {'wind': [1.0]}}, 'uncertainty.wind', 'E0'),
+    ({'uncertainty': {'E0': [3.0]}, 'robust_horizon': 0}, 'robust_horizon', '[1, 40]'),
+    ({'solver': {'backend': 'snopt'}}, 'solver.backend', 'ipopt'),
+    ({'solver': {'tol': 0.0}}, 'solver.tol', '(0, 1]'),
+    ({'fallback': 'pray'}, 'fallback', 'shifted_plan'),
+    ({'horizn': 40}, 'horizn', 'one of the keys'),
+])
+def test_bad_design_values_are_refused_naming_field_and_range(change, field, allowed):
+    data = {'name': 'x', 'horizon': 40}
+    data.update(change)
+    with pytest.raises(SettingsError) as err:
+        ControllerSettings.from_mapping(data)
+    assert err.value.field == field
+    assert allowed in str(err.value)
+
+
+def test_unknown_design_name_lists_the_shipped_ones():
+    with pytest.raises(SettingsError, match='standard_1'):
+        load_controller_settings('standard_9')
