@@ -33,6 +33,7 @@ setup(
             # Commands
             'kite-run = kite_control.run:main',
             'kite-periodic = kite_control.periodic_cli:main',
+            'kite-study = kite_control.study:main',
         ],
     },
 )

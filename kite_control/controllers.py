@@ -17,7 +17,8 @@ def ocp_description(settings: ControllerSettings) -> OCPDescription:
     return OCPDescription(model=KiteModel.create(settings.model), tree=tree, Ts=settings.Ts,
                           degree=settings.degree, elements=settings.elements,
                           scheme=settings.scheme, h_min=settings.model.h_min,
-                          u_max=settings.model.u_max, cost_sample=settings.cost_sample)
+                          u_max=settings.model.u_max, cost_sample=settings.cost_sample,
+                          nominal_p=tuple(KiteModel.uncertain_vector(settings.model)))
 
 
 def build_controller(settings: ControllerSettings):

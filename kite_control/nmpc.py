@@ -9,6 +9,7 @@ multi-stage NMPC. Both share the transcription of :mod:`kite_control.transcripti
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from dataclasses import dataclass, field
@@ -19,6 +20,7 @@ import numpy as np
 
 from kite_control.transcription import (CollocationNLP, OCPDescription, build_collocation_nlp,
                                         shift_solution, trajectories)
+from kite_control.tree import ScenarioTree
 
 #: IPOPT return statuses that mean the NLP has no feasible point.
 INFEASIBLE_STATUSES = {'Infeasible_Problem_Detected', 'Restoration_Failed',
@@ -83,6 +85,19 @@ def constant_guess(nlp: CollocationNLP, x0: np.ndarray, u: float = 0.0) -> np.nd
         for idx in (lay.x[s], lay.xc[s].reshape(-1, 3), lay.xe[s].reshape(-1, 3)):
             w[idx] = x0
     w[lay.u_index] = u
+    return np.clip(w, nlp.lbw, nlp.ubw)
+
+
+def tree_guess_from(nlp: CollocationNLP, nominal: CollocationNLP, w_nom: np.ndarray) -> np.ndarray:
+    """Every scenario of ``nlp`` starts from the one-scenario solution ``w_nom``."""
+    lay, src = nlp.layout, nominal.layout
+    w = np.zeros(lay.n_w)
+    for s in range(len(lay.x)):
+        w[lay.x[s]] = w_nom[src.x[0]]
+        w[lay.xc[s]] = w_nom[src.xc[0]]
+        if lay.xe[s].size:
+            w[lay.xe[s]] = w_nom[src.xe[0]]
+        w[lay.u[s]] = w_nom[src.u[0]]
     return np.clip(w, nlp.lbw, nlp.ubw)
 
 
@@ -177,13 +192,32 @@ class EconomicNMPC:
         elapsed = time.perf_counter() - t0
         return sol, solver.stats(), elapsed
 
+    def _nominal_seed(self, x0: np.ndarray) -> tuple[np.ndarray, float]:
+        d = self.desc
+        nominal = EconomicNMPC(
+            dataclasses.replace(d, tree=ScenarioTree.nominal(d.N, d.nominal_parameters())),
+            self.ipopt, self.fallback)
+        r = nominal.step(x0)
+        if nominal._w is None:
+            return constant_guess(self.nlp, x0), r.solve_time_s
+        return tree_guess_from(self.nlp, nominal.nlp, nominal._w), r.solve_time_s
+
     def step(self, x0) -> StepResult:
         x0 = np.asarray(x0, dtype=float).ravel()
         if x0.shape != (3,) or not np.isfinite(x0).all():
             raise ValueError(f"state must be 3 finite numbers [theta, phi, psi], got {x0}")
         first = self._w is None
-        w0 = constant_guess(self.nlp, x0) if first else shift_solution(self.nlp, self._w)
-        sol, stats, elapsed = self._solve(x0, w0, first)
+        elapsed = 0.0
+        if not first:
+            w0 = shift_solution(self.nlp, self._w)
+        elif self.desc.tree.n_scenarios > 1:
+            # Cold start of a tree: solve the nominal problem first, start every
+            # scenario from its solution.
+            w0, elapsed = self._nominal_seed(x0)
+        else:
+            w0 = constant_guess(self.nlp, x0)
+        sol, stats, t_solve = self._solve(x0, w0, first)
+        elapsed += t_solve
         if first and not stats.get('success', False):
             # A cold start can fail from the constant guess: try a simulated one.
             sol, stats, more = self._solve(x0, simulated_guess(self.nlp, x0), first)

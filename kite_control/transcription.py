@@ -32,7 +32,8 @@ class OCPDescription:
 
     ``Ts`` [s] sample time, ``tree`` the scenario tree (horizon ``tree.N``),
     ``degree``/``elements`` of the collocation, ``h_min`` [m], ``u_max`` input bound,
-    ``periodic``: x(N) = x(0) with x(0) free (periodic OCP) instead of x(0) fixed.
+    ``periodic``: x(N) = x(0) with x(0) free (periodic OCP) instead of x(0) fixed;
+    ``nominal_p``: the design's nominal ``[E0, c_tilde, v0]`` (seeds a tree's cold start).
     """
 
     model: KiteModel
@@ -45,10 +46,17 @@ class OCPDescription:
     u_max: float = 10.0
     cost_sample: Literal['start', 'end'] = 'start'
     periodic: bool = False
+    nominal_p: tuple[float, float, float] | None = None
 
     @property
     def N(self) -> int:
         return self.tree.N
+
+    def nominal_parameters(self) -> np.ndarray:
+        """The design's nominal ``[E0, c_tilde, v0]`` (the mean of the branches if unset)."""
+        if self.nominal_p is not None:
+            return np.asarray(self.nominal_p, dtype=float)
+        return self.tree.branch_values.mean(axis=0)
 
 
 @dataclass

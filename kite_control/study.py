@@ -1,0 +1,468 @@
+"""``kite-study``: the closed-loop study of SPEC section 3 through the real nodes.
+
+- ``kite-study table2 --out DIR``: the settled orbit's average thrust per period for
+  N = 20 .. 100 (exact model, constant wind 10 m/s) beside the periodic OCP.
+- ``kite-study table4 --out DIR``: nine true-parameter cases by five controllers,
+  sinusoidal wind, 150 s.
+- ``kite-study grid FILE --out DIR``: a custom grid (YAML) of cases by controllers.
+
+Every run is one ``kite-run`` process (lock-step, its own ROS domain, its own bag in
+DIR/runs/<id>/); up to ``--jobs`` run at once; a run with a complete summary.json and
+the same configuration is not run again (resumable).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import subprocess
+import sys
+import threading
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+
+from kite_control.settings import load_controller_settings, load_yaml, resolve_design
+from kite_plant.params import KiteParameters, SettingsError, check_int, check_real
+from kite_plant.simulator import DEFAULT_X_INIT_DEG
+from kite_plant.wind import wind_from_settings
+
+TABLE2_REFERENCE_KN = {20: 243.11, 40: 250.21, 60: 241.24, 80: 255.10, 100: 252.35}
+PERIODIC_REFERENCE_KN = 256.18
+TABLE4_CONTROLLERS = ('standard_1', 'standard_2', 'standard_3', 'multistage_1', 'multistage_2')
+TABLE4_CASES = [(E0, c) for E0 in (3.0, 5.0, 7.0) for c in (0.005, 0.028, 0.04)]
+SINUSOID = {'kind': 'sinusoid', 'mean': 10.0, 'amplitude': 5.0, 'frequency': 0.1}
+
+
+@dataclass(frozen=True)
+class StudyRun:
+    """One closed-loop run of a study."""
+
+    run_id: str
+    controller: str
+    true: dict
+    wind: dict = field(default_factory=lambda: dict(SINUSOID))
+    duration: float = 150.0
+    x0_deg: tuple = DEFAULT_X_INIT_DEG
+    monitor: str = 'observe'
+
+    def argv(self, out: Path) -> list[str]:
+        a = ['--controller', self.controller, '--out', str(out), '--duration', str(self.duration),
+             '--x0', ','.join(str(v) for v in self.x0_deg), '--quiet', '--no-plot']
+        for key, flag in (('E0', '--E0'), ('c_tilde', '--c-tilde'), ('L', '--L'),
+                          ('A', '--A'), ('h_min', '--h-min'), ('rho', '--rho')):
+            if key in self.true:
+                a += [flag, str(self.true[key])]
+        w = self.wind
+        a += ['--wind', w.get('kind', 'sinusoid'), '--wind-mean', str(w.get('mean', 10.0))]
+        if w.get('kind', 'sinusoid') == 'sinusoid':
+            a += ['--wind-amplitude', str(w.get('amplitude', 5.0)),
+                  '--wind-frequency', str(w.get('frequency', 0.1))]
+        turb = w.get('turbulence') or {}
+        if turb.get('intensity', 0.0) > 0:
+            a += ['--turbulence', str(turb['intensity']),
+                  '--turbulence-length', str(turb.get('length_scale', 200.0)),
+                  '--seed', str(turb.get('seed', 0))]
+        if monitor_supported():
+            a += ['--monitor', self.monitor]
+        return a
+
+    def config(self) -> dict:
+        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(self).items()}
+
+
+def kite_run_command() -> list[str]:
+    script = Path(sys.executable).parent / 'kite-run'
+    return [str(script)] if script.is_file() else [sys.executable, '-m', 'kite_control.run']
+
+
+def monitor_supported() -> bool:
+    import importlib.util
+    return importlib.util.find_spec('kite_control.monitor_node') is not None
+
+
+class Study:
+    """Runs a list of StudyRuns in DIR/runs with resumption and progress lines."""
+
+    def __init__(self, out: Path, jobs: int = 1) -> None:
+        self.out = Path(out)
+        self.jobs = jobs
+        self._lock = threading.Lock()
+        self._done = 0
+
+    def run_dir(self, run: StudyRun) -> Path:
+        return self.out / 'runs' / run.run_id
+
+    def _finished(self, run: StudyRun) -> dict | None:
+        d = self.run_dir(run)
+        try:
+            summary = json.loads((d / 'summary.json').read_text())
+            config = json.loads((d / 'study_run.json').read_text())
+        except (OSError, ValueError):
+            return None
+        return summary if summary.get('complete') and config == run.config() else None
+
+    def _execute(self, run: StudyRun, total: int) -> dict:
+        summary = self._finished(run)
+        t0 = time.monotonic()
+        resumed = summary is not None
+        if summary is None:
+            d = self.run_dir(run)
+            d.mkdir(parents=True, exist_ok=True)
+            (d / 'study_run.json').write_text(json.dumps(run.config(), indent=2))
+            proc = subprocess.run(kite_run_command() + run.argv(d), capture_output=True,
+                                  text=True, stdin=subprocess.DEVNULL)
+            (d / 'kite-run.log').write_text(proc.stdout + proc.stderr)
+            try:
+                summary = json.loads((d / 'summary.json').read_text())
+            except (OSError, ValueError):
+                summary = {'complete': False, 'errors': [proc.stderr.strip()[-500:]]}
+        with self._lock:
+            self._done += 1
+            how = 'resumed' if resumed else f'{time.monotonic() - t0:.0f} s'
+            if summary.get('avg_thrust_kN') is not None:
+                inf = summary.get('infeasible_steps', 0)
+                text = (f"{summary['avg_thrust_kN']:.2f} kN, min h {summary['min_height_m']:.2f} m,"
+                        f" below h_min {summary['time_below_hmin_s']:.1f} s, infeasible {inf}, "
+                        f"solve median {summary['solve_time_s']['median'] * 1e3:.0f} ms")
+            else:
+                text = 'FAILED: ' + '; '.join(summary.get('errors', []))
+            print(f"[kite-study] {self._done}/{total} {run.run_id}: {text} ({how})", flush=True)
+        return summary
+
+    def run_all(self, runs: list[StudyRun]) -> list[dict]:
+        self.out.mkdir(parents=True, exist_ok=True)
+        with ThreadPoolExecutor(max_workers=self.jobs) as pool:
+            return list(pool.map(lambda r: self._execute(r, len(runs)), runs))
+
+
+# --------------------------------------------------------------------------- table 2
+
+def table2(out: Path, jobs: int, horizons: list[int], duration: float) -> dict:
+    from kite_control.bag import read_run
+    from kite_control.orbit import DETECTION_TEXT, settled_orbit
+    from kite_control.periodic import solve_periodic
+    designs = out / 'designs'
+    designs.mkdir(parents=True, exist_ok=True)
+    base = load_yaml(resolve_design('standard_1'))
+    runs = []
+    for N in horizons:
+        path = designs / f'nominal_N{N}.yaml'
+        path.write_text(yaml.safe_dump({**base, 'name': f'nominal_N{N}', 'horizon': N},
+                                       sort_keys=False))
+        runs.append(StudyRun(run_id=f'N{N}', controller=str(path.resolve()),
+                             true={'E0': 5.0, 'c_tilde': 0.028},
+                             wind={'kind': 'constant', 'mean': 10.0}, duration=duration))
+    print(f"[kite-study] table2: {len(runs)} runs of {duration:g} s, constant wind 10 m/s, "
+          f"exact model; {DETECTION_TEXT}", flush=True)
+    Study(out, jobs).run_all(runs)
+    orbit = solve_periodic(80)
+    rows, orbits = [], {}
+    for N, run in zip(horizons, runs):
+        record = read_run(out / 'runs' / run.run_id / 'bag')
+        so = settled_orbit(record.state.phi, record.thrust.T_F)
+        orbits[N] = (record, so)
+        ref = TABLE2_REFERENCE_KN.get(N)
+        rows.append({'N': N, 'avg_thrust_kN': so.avg_thrust_kN, 'reference_kN': ref,
+                     'deviation_percent': None if ref is None else
+                     100 * (so.avg_thrust_kN - ref) / ref,
+                     'periods': len(so.periods), 'period_samples': so.period_samples,
+                     'period_spread_kN': so.spread_kN})
+    result = {'rows': rows, 'periodic_kN': orbit.avg_thrust_kN,
+              'periodic_reference_kN': PERIODIC_REFERENCE_KN, 'periodic_samples': 80,
+              'detection': DETECTION_TEXT, 'duration_s': duration}
+    (out / 'table2.json').write_text(json.dumps(result, indent=2))
+    lines = ['| N | settled avg thrust [kN] | reference [kN] | deviation | periods | '
+             'period [samples] | spread [kN] |', '|---|---|---|---|---|---|---|']
+    for r in rows:
+        dev = '' if r['deviation_percent'] is None else f"{r['deviation_percent']:+.2f} %"
+        lines.append(f"| {r['N']} | {r['avg_thrust_kN']:.2f} | {r['reference_kN'] or ''} | {dev} |"
+                     f" {r['periods']} | {r['period_samples']:.1f} | {r['period_spread_kN']:.2f} |")
+    dev = 100 * (orbit.avg_thrust_kN - PERIODIC_REFERENCE_KN) / PERIODIC_REFERENCE_KN
+    lines.append(f"| periodic OCP (80) | {orbit.avg_thrust_kN:.2f} | {PERIODIC_REFERENCE_KN} | "
+                 f"{dev:+.2f} % | | 80 | |")
+    text = '\n'.join(lines) + f"\n\n{DETECTION_TEXT}.\n"
+    (out / 'table2.md').write_text(text)
+    print(text, flush=True)
+    _plot_table2(out / 'table2_orbits.png', orbits, orbit)
+    return result
+
+
+def _plot_table2(path: Path, orbits: dict, periodic) -> None:
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+    from kite_control.analysis import phi_theta_axes
+    fig = Figure(figsize=(8, 6), layout='constrained')
+    FigureCanvasAgg(fig)
+    ax = fig.add_subplot()
+    phi_theta_axes(ax, phi_lim_deg=(-70, 70), theta_lim_deg=(10, 45))
+    for N, (record, so) in orbits.items():
+        if so.periods:
+            a, b = so.periods[-1]
+            ax.plot(np.degrees(record.state.phi[a:b + 1]), np.degrees(record.state.theta[a:b + 1]),
+                    label=f'N = {N}: {so.avg_thrust_kN:.2f} kN')
+    ax.plot(np.degrees(periodic.x[:, 1]), np.degrees(periodic.x[:, 0]), 'k--', linewidth=2,
+            label=f'periodic OCP: {periodic.avg_thrust_kN:.2f} kN')
+    ax.legend(fontsize='small', loc='upper right')
+    ax.set_title('settled closed-loop orbits (last period) and the periodic OCP')
+    fig.savefig(path, dpi=120)
+
+
+# --------------------------------------------------------------------------- table 4
+
+def case_tag(true: dict) -> str:
+    """Folder-name part of a case: ``E0-3_c_tilde-0.04``."""
+    return '_'.join(f'{k}-{v:g}' for k, v in true.items())
+
+
+def grid_runs(controllers, cases, duration, wind, monitor) -> list[StudyRun]:
+    runs = []
+    for case in cases:
+        for ctrl in controllers:
+            name = Path(ctrl).stem
+            true = {k: v for k, v in case.items() if k in ('E0', 'c_tilde', 'L', 'A', 'h_min', 'rho')}
+            tag = case_tag(true)
+            extra = case.get('id')
+            runs.append(StudyRun(run_id=f"{name}__{extra or tag}", controller=ctrl, true=true,
+                                 wind=case.get('wind', wind), duration=case.get('duration', duration),
+                                 x0_deg=tuple(case.get('x0_deg', DEFAULT_X_INIT_DEG)),
+                                 monitor=monitor))
+    return runs
+
+
+def tabulate(out: Path, name: str, runs: list[StudyRun], summaries: list[dict]) -> dict:
+    """Write DIR/<name>.md, .csv, .json: thrust per case and controller, `inf.` where a run
+    had an infeasible solve, and the average over cases where no controller did."""
+    rows = []
+    for run, s in zip(runs, summaries):
+        rows.append({'run_id': run.run_id, 'controller': Path(run.controller).stem,
+                     **{k: float(v) for k, v in run.true.items()},
+                     'avg_thrust_kN': s.get('avg_thrust_kN'), 'min_height_m': s.get('min_height_m'),
+                     'time_below_hmin_s': s.get('time_below_hmin_s'),
+                     'infeasible_steps': s.get('infeasible_steps'),
+                     'failed_steps': s.get('failed_steps'),
+                     'solve_time_s': {k: (s.get('solve_time_s') or {}).get(k)
+                                      for k in ('median', 'p95', 'max')},
+                     'complete': bool(s.get('complete'))})
+    controllers = list(dict.fromkeys(r['controller'] for r in rows))
+    case_key = lambda r: tuple((k, r[k]) for k in ('E0', 'c_tilde', 'L', 'A', 'h_min', 'rho') if k in r)
+    cases = list(dict.fromkeys(case_key(r) for r in rows))
+    cell = {(case_key(r), r['controller']): r for r in rows}
+    clean = [c for c in cases if all(
+        (c, ctrl) in cell and cell[(c, ctrl)]['complete'] and not cell[(c, ctrl)]['infeasible_steps']
+        for ctrl in controllers)]
+    average = {}
+    for ctrl in controllers:
+        vals = [cell[(c, ctrl)]['avg_thrust_kN'] for c in clean]
+        average[ctrl] = float(np.mean(vals)) if vals else None
+    excluded = [dict(c) for c in cases if c not in clean]
+    result = {'runs': rows, 'average_row': average, 'average_over_cases': [dict(c) for c in clean],
+              'excluded_cases': excluded}
+    (out / f'{name}.json').write_text(json.dumps(result, indent=2))
+    with open(out / f'{name}.csv', 'w', newline='', encoding='utf-8') as f:
+        w = csv.writer(f)
+        w.writerow(['controller', 'E0', 'c_tilde', 'avg_thrust_kN', 'min_height_m',
+                    'time_below_hmin_s', 'infeasible_steps', 'failed_steps', 'solve_median_s',
+                    'solve_p95_s', 'solve_max_s'])
+        for r in rows:
+            w.writerow([r['controller'], r.get('E0'), r.get('c_tilde'), r['avg_thrust_kN'],
+                        r['min_height_m'], r['time_below_hmin_s'], r['infeasible_steps'],
+                        r['failed_steps'], *r['solve_time_s'].values()])
+
+    def fmt(r, key, spec):
+        v = r.get(key)
+        return '-' if v is None else format(v, spec)
+    head = '| case (E0, c_tilde) | ' + ' | '.join(controllers) + ' |'
+    sep = '|---' * (len(controllers) + 1) + '|'
+    md = [f'## Average thrust over the run [kN] (`inf.`: a solve was infeasible)', '', head, sep]
+    for c in cases:
+        cells = []
+        for ctrl in controllers:
+            r = cell.get((c, ctrl))
+            if r is None or not r['complete']:
+                cells.append('failed')
+            elif r['infeasible_steps']:
+                cells.append(f"inf. ({r['avg_thrust_kN']:.2f})")
+            else:
+                cells.append(f"{r['avg_thrust_kN']:.2f}")
+        md.append(f"| {', '.join(f'{v:g}' for _, v in c)} | " + ' | '.join(cells) + ' |')
+    md.append('| **average performance** | ' + ' | '.join(
+        '-' if average[c] is None else f'**{average[c]:.2f}**' for c in controllers) + ' |')
+    md += ['', f"Average over the {len(clean)} cases where no controller went infeasible; "
+           f"excluded: {', '.join(str(tuple(d.values())) for d in excluded) or 'none'}.", '',
+           '## Minimum height [m] / time below h_min [s] / infeasible steps', '', head, sep]
+    for c in cases:
+        cells = []
+        for ctrl in controllers:
+            r = cell.get((c, ctrl))
+            cells.append('failed' if r is None or not r['complete'] else
+                         f"{fmt(r, 'min_height_m', '.2f')} / {fmt(r, 'time_below_hmin_s', '.1f')} / "
+                         f"{r['infeasible_steps']}")
+        md.append(f"| {', '.join(f'{v:g}' for _, v in c)} | " + ' | '.join(cells) + ' |')
+    md += ['', '## Solve time per step [ms]: median / p95 / max', '', head, sep]
+    for c in cases:
+        cells = []
+        for ctrl in controllers:
+            r = cell.get((c, ctrl))
+            st = r['solve_time_s'] if r else {}
+            cells.append('-' if not r or st.get('median') is None else
+                         f"{st['median'] * 1e3:.0f} / {st['p95'] * 1e3:.0f} / {st['max'] * 1e3:.0f}")
+        md.append(f"| {', '.join(f'{v:g}' for _, v in c)} | " + ' | '.join(cells) + ' |')
+    text = '\n'.join(md) + '\n'
+    (out / f'{name}.md').write_text(text)
+    print(text, flush=True)
+    return result
+
+
+def table4(out: Path, jobs: int, controllers, duration: float, monitor: str) -> dict:
+    cases = [{'E0': E0, 'c_tilde': c} for E0, c in TABLE4_CASES]
+    runs = grid_runs(controllers, cases, duration, dict(SINUSOID), monitor)
+    print(f"[kite-study] table4: {len(runs)} runs ({len(cases)} cases x {len(controllers)} "
+          f"controllers) of {duration:g} s, {jobs} at a time", flush=True)
+    t0 = time.monotonic()
+    summaries = Study(out, jobs).run_all(runs)
+    result = tabulate(out, 'table4', runs, summaries)
+    result['wall_time_s'] = time.monotonic() - t0
+    _plot_table4(out, runs)
+    print(f"[kite-study] table4 done in {result['wall_time_s']:.0f} s -> {out}", flush=True)
+    return result
+
+
+def _plot_table4(out: Path, runs: list[StudyRun]) -> None:
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+    from kite_control.analysis import phi_theta_axes, plot_phi_theta
+    from kite_control.bag import read_run
+    by_id = {r.run_id: r for r in runs}
+
+    def record(ctrl, E0, c):
+        rid = f"{ctrl}__{case_tag({'E0': E0, 'c_tilde': c})}"
+        if rid not in by_id:
+            return None
+        try:
+            return read_run(out / 'runs' / rid / 'bag')
+        except Exception:  # noqa: BLE001 (a failed run has no figure)
+            return None
+
+    fig = Figure(figsize=(8, 6), layout='constrained')
+    FigureCanvasAgg(fig)
+    ax = fig.add_subplot()
+    phi_theta_axes(ax, phi_lim_deg=(-80, 80), theta_lim_deg=(0, 60))
+    for ctrl in ('standard_1', 'multistage_1'):
+        r = record(ctrl, 3.0, 0.04)
+        if r is not None:
+            plot_phi_theta(ax, r, label=ctrl)
+    ax.legend(fontsize='small')
+    ax.set_title('true plant E0 = 3, c_tilde = 0.04')
+    fig.savefig(out / 'table4_trajectories_E0_3_c_0.04.png', dpi=120)
+
+    fig = Figure(figsize=(10, 8), layout='constrained')
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(4, 1, sharex=True)
+    for ctrl in ('standard_2', 'multistage_1'):
+        r = record(ctrl, 7.0, 0.028)
+        if r is None:
+            continue
+        axes[0].plot(r.state.t, np.degrees(r.state.psi), label=ctrl)
+        axes[1].plot(r.thrust.t, r.thrust.T_F / 1e3, label=ctrl)
+        u = r.plant_status.get('u_applied')
+        if u is not None:
+            axes[2].step(r.plant_status.t, u, where='post', label=ctrl)
+        axes[3].plot(r.wind.t, r.wind.v0, color='tab:gray')
+    for ax, lab in zip(axes, ('psi [deg]', 'thrust [kN]', 'u [-]', 'v0 [m/s]')):
+        ax.set_ylabel(lab)
+        ax.grid(True, alpha=0.3)
+    axes[0].legend(fontsize='small')
+    axes[-1].set_xlabel('t [s]')
+    fig.suptitle('true plant E0 = 7, c_tilde = 0.028')
+    fig.savefig(out / 'table4_timeseries_E0_7_c_0.028.png', dpi=120)
+
+
+# --------------------------------------------------------------------------- grid file
+
+def load_grid(path: Path) -> tuple[list, list, float, dict]:
+    """A custom study: ``controllers`` (names or paths), ``cases`` (list of mappings with
+    E0, c_tilde and optionally L, A, h_min, rho, x0_deg, wind, duration, id),
+    ``duration`` [s] and ``wind`` (defaults for every case)."""
+    data = load_yaml(path)
+    controllers = data.get('controllers', list(TABLE4_CONTROLLERS))
+    if not isinstance(controllers, list) or not controllers:
+        raise SettingsError('controllers', controllers, 'a non-empty list of design names')
+    for c in controllers:
+        load_controller_settings(c)
+    duration = check_real('duration', data.get('duration', 150.0), 0.0, 1e6, low_open=True)
+    wind = data.get('wind', dict(SINUSOID))
+    wind_from_settings(wind)
+    cases = data.get('cases')
+    if not isinstance(cases, list) or not cases:
+        raise SettingsError('cases', cases, 'a non-empty list of mappings with E0 and c_tilde')
+    for i, case in enumerate(cases):
+        if not isinstance(case, dict):
+            raise SettingsError(f'cases[{i}]', case, 'a mapping with E0 and c_tilde')
+        true = {k: v for k, v in case.items() if k in ('E0', 'c_tilde', 'L', 'A', 'h_min', 'rho')}
+        try:
+            KiteParameters(**true)
+            if 'wind' in case:
+                wind_from_settings(case['wind'])
+        except SettingsError as err:
+            raise SettingsError(f'cases[{i}].{err.field}', err.value, err.allowed) from None
+        unknown = set(case) - {'E0', 'c_tilde', 'L', 'A', 'h_min', 'rho', 'x0_deg', 'wind',
+                               'duration', 'id'}
+        if unknown:
+            key = sorted(unknown)[0]
+            raise SettingsError(f'cases[{i}].{key}', case[key],
+                                'one of E0, c_tilde, L, A, h_min, rho, x0_deg, wind, duration, id')
+    return controllers, cases, duration, wind
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(prog='kite-study', description=__doc__.split('\n\n')[0])
+    sub = ap.add_subparsers(dest='study', required=True)
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument('--out', type=Path, required=True, help='study folder')
+    common.add_argument('--jobs', type=int, default=1, help='runs in parallel (default 1)')
+    t2 = sub.add_parser('table2', parents=[common], help='settled orbit per horizon N')
+    t2.add_argument('--horizons', default='20,40,60,80,100', help='comma-separated N values')
+    t2.add_argument('--duration', type=float, default=300.0, help='run length [s] (default 300)')
+    t4 = sub.add_parser('table4', parents=[common], help='nine cases x five controllers')
+    t4.add_argument('--controllers', default=','.join(TABLE4_CONTROLLERS),
+                    help='comma-separated designs')
+    t4.add_argument('--duration', type=float, default=150.0, help='run length [s] (default 150)')
+    g = sub.add_parser('grid', parents=[common], help='a custom grid file (YAML)')
+    g.add_argument('file', type=Path, help='YAML with controllers, cases, duration, wind')
+    for p in (t4, g):
+        p.add_argument('--monitor', choices=('observe', 'gate', 'off'), default='observe',
+                       help='height-safety monitor mode in each run (default observe)')
+    args = ap.parse_args(argv)
+    try:
+        check_int('jobs', args.jobs, 1, 64)
+        if getattr(args, 'monitor', 'observe') != 'observe' and not monitor_supported():
+            raise SettingsError('monitor', args.monitor, "'observe' (no monitor node installed)")
+        if args.study == 'table2':
+            horizons = [check_int('horizons', int(v), 1, 1000) for v in args.horizons.split(',')]
+            table2(args.out, args.jobs, horizons, args.duration)
+        elif args.study == 'table4':
+            controllers = [c for c in args.controllers.split(',') if c]
+            for c in controllers:
+                load_controller_settings(c)
+            table4(args.out, args.jobs, controllers, args.duration, args.monitor)
+        else:
+            controllers, cases, duration, wind = load_grid(args.file)
+            runs = grid_runs(controllers, cases, duration, wind, args.monitor)
+            args.out.mkdir(parents=True, exist_ok=True)
+            summaries = Study(args.out, args.jobs).run_all(runs)
+            tabulate(args.out, 'grid', runs, summaries)
+    except SettingsError as err:
+        print(f'kite-study: {err}', file=sys.stderr)
+        sys.exit(2)
+
+
+if __name__ == '__main__':
+    main()

@@ -1,0 +1,58 @@
+"""Multi-stage NMPC: reduction to the nominal NMPC, robustness of the prediction."""
+
+import numpy as np
+import pytest
+
+from kite_control.controllers import build_controller
+from kite_control.nmpc import EconomicNMPC, IpoptOptions
+from kite_control.settings import ControllerSettings, load_controller_settings
+from kite_control.transcription import OCPDescription, trajectories
+from kite_control.tree import ScenarioTree
+from kite_plant.model import KiteModel
+
+X_INIT = np.radians([20.0, 30.0, 0.0])
+STATES = [X_INIT, np.radians([28.0, -20.0, 60.0]), np.radians([33.0, 40.0, -150.0])]
+
+
+TIGHT = IpoptOptions(tol=1e-12)
+
+
+def nominal(N=20, ipopt=None):
+    return EconomicNMPC(OCPDescription(model=KiteModel.create(),
+                                       tree=ScenarioTree.nominal(N, [5.0, 0.028, 10.0])), ipopt)
+
+
+@pytest.mark.parametrize('x0', STATES)
+def test_tree_of_identical_scenarios_gives_the_nominal_first_input_to_1e6(x0):
+    values = {'E0': [5.0, 5.0], 'c_tilde': [0.028, 0.028], 'v0': [10.0, 10.0]}
+    tree = ScenarioTree.build(20, values, robust_horizon=1)
+    assert tree.n_scenarios == 8
+    # Solved tightly: the duplicated scenarios only change the conditioning.
+    multi = EconomicNMPC(OCPDescription(model=KiteModel.create(), tree=tree), TIGHT)
+    a, b = nominal(ipopt=TIGHT).step(x0), multi.step(x0)
+    assert a.success and b.success
+    assert b.u == pytest.approx(a.u, abs=1e-6)
+    assert b.predicted_avg_thrust_kN == pytest.approx(a.predicted_avg_thrust_kN, rel=1e-6)
+
+
+def test_design_with_single_values_reduces_to_the_nominal_controller():
+    data = {'name': 'one', 'horizon': 20, 'uncertainty': {'E0': [5.0]}, 'robust_horizon': 1}
+    ctrl = build_controller(ControllerSettings.from_mapping(data))
+    assert ctrl.desc.tree.n_scenarios == 1
+    assert ctrl.step(X_INIT).u == pytest.approx(nominal().step(X_INIT).u, abs=1e-6)
+
+
+def test_multistage_1_keeps_h_min_in_every_scenario_and_shares_the_first_input():
+    ctrl = build_controller(load_controller_settings('multistage_1'))
+    r = ctrl.step(X_INIT)
+    assert r.success
+    xs, us = trajectories(ctrl.nlp, ctrl._w)
+    assert xs.shape == (8, 41, 3)
+    h = 400.0 * np.sin(xs[:, 1:, 0]) * np.cos(xs[:, 1:, 1])
+    assert h.min() >= 100.0 - 1e-6
+    np.testing.assert_allclose(us[:, 0], r.u, atol=0)
+    # Later inputs differ between scenarios (each reacts to its own parameters).
+    assert np.ptp(us[:, 10]) > 1e-3
+    # Every scenario's parameters are the corners of the box.
+    corners = {tuple(ctrl.desc.tree.parameters(s, 3)) for s in range(8)}
+    assert len(corners) == 8
