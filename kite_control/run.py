@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import shutil
 import sys
 import time
@@ -121,8 +120,6 @@ def run_closed_loop(cfg: RunConfig) -> dict:
                    'clock': cfg.clock, 'noise_std_deg': list(cfg.noise_std_deg),
                    'drift': cfg.drift}, f, indent=2)
 
-    progress = {'last': -1}
-
     def on_line(name: str, line: str) -> None:
         if name == 'plant' and 'progress' in line and not cfg.quiet:
             print(f'[kite-run] {line.split("] ")[-1]}', flush=True)
@@ -191,11 +188,14 @@ def run_closed_loop(cfg: RunConfig) -> dict:
         plot_trajectory(record, out / 'trajectory.png',
                         title=f"{cfg.controller}, E0 {cfg.true.get('E0')}, "
                               f"c_tilde {cfg.true.get('c_tilde')}")
-    say(f"done in {wall:.1f} s: avg thrust {summary['avg_thrust_kN']:.2f} kN, "
-        f"min height {summary['min_height_m']:.2f} m, "
-        f"below h_min {summary['time_below_hmin_s']:.1f} s, "
-        f"infeasible {summary['infeasible_steps']}, failed {summary['failed_steps']}, "
-        f"solve median {summary['solve_time_s']['median'] * 1e3:.1f} ms -> {out}")
+    if summary['avg_thrust_kN'] is None:
+        say(f"done in {wall:.1f} s: no samples recorded -> {out}")
+    else:
+        say(f"done in {wall:.1f} s: avg thrust {summary['avg_thrust_kN']:.2f} kN, "
+            f"min height {summary['min_height_m']:.2f} m, "
+            f"below h_min {summary['time_below_hmin_s']:.1f} s, "
+            f"infeasible {summary['infeasible_steps']}, failed {summary['failed_steps']}, "
+            f"solve median {summary['solve_time_s']['median'] * 1e3:.1f} ms -> {out}")
     return summary
 
 

@@ -16,7 +16,6 @@ from __future__ import annotations
 import argparse
 import csv
 import json
-import math
 import subprocess
 import sys
 import threading
@@ -24,7 +23,6 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import yaml
@@ -281,7 +279,7 @@ def tabulate(out: Path, name: str, runs: list[StudyRun], summaries: list[dict]) 
         return '-' if v is None else format(v, spec)
     head = '| case (E0, c_tilde) | ' + ' | '.join(controllers) + ' |'
     sep = '|---' * (len(controllers) + 1) + '|'
-    md = [f'## Average thrust over the run [kN] (`inf.`: a solve was infeasible)', '', head, sep]
+    md = ['## Average thrust over the run [kN] (`inf.`: a solve was infeasible)', '', head, sep]
     for c in cases:
         cells = []
         for ctrl in controllers:

@@ -5,6 +5,7 @@ Shared by the nodes of this package; the only rclpy-dependent helpers besides th
 
 from __future__ import annotations
 
+import signal
 import sys
 from typing import Callable, Sequence
 
@@ -12,10 +13,15 @@ import rclpy
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
 from rclpy.exceptions import (InvalidParameterTypeException, InvalidParameterValueException,
                               ParameterUninitializedException)
-from rclpy.executors import ExternalShutdownException
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
+from rclpy.signals import SignalHandlerOptions
 
 from kite_plant.params import SettingsError
+
+#: Exceptions that mean "bad configuration": the node stops with one line.
+SETTINGS_ERRORS = (SettingsError, InvalidParameterValueException, InvalidParameterTypeException,
+                   ParameterUninitializedException)
 
 
 def declare_float(node: Node, name: str, default: float, low: float, high: float,
@@ -61,19 +67,45 @@ def declare_floats(node: Node, name: str, default: Sequence[float], description:
     return value
 
 
-def run_node(make_node: Callable[[], Node], name: str, args: list[str] | None = None) -> int:
-    """init, build the node, spin until shutdown or until the node sets ``finished``;
-    a bad parameter or setting ends the process with one line naming it (exit 2).
-    The exit status is the node's ``exit_code`` otherwise."""
-    rclpy.init(args=args)
+class _StopRequest:
+    """Signal handler that only records the request (see :func:`run_node`)."""
+
+    def __init__(self) -> None:
+        self.requested = False
+
+    def __call__(self, signum, frame) -> None:
+        self.requested = True
+
+
+def run_node(make_node: Callable[[], Node], name: str, args: list[str] | None = None,
+             errors: tuple[type[BaseException], ...] = ()) -> int:
+    """init, build the node, spin until SIGINT/SIGTERM or until the node sets
+    ``finished``, then close it; returns the exit status.
+
+    A bad parameter or setting ends the process with one line naming it (status 2).
+    rclpy's own signal handlers shut the context down from another thread, which races
+    the executor (seen here: "context is not valid" errors and a segfault when a signal
+    arrives early); here the handlers only set a flag, the loop spins in steps of at
+    most 0.1 s, and the node's ``close()`` runs while the context is still valid.
+    ``errors``: further exception types reported the same way. A node with a
+    ``ready_line`` attribute has it printed once it is built.
+    """
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    stop = _StopRequest()
+    previous = {sig: signal.signal(sig, stop) for sig in (signal.SIGINT, signal.SIGTERM)}
+    executor = SingleThreadedExecutor()
     node = None
     code = 0
     try:
         node = make_node()
-        while rclpy.ok() and not getattr(node, 'finished', False):
-            rclpy.spin_once(node, timeout_sec=0.1)
-    except (SettingsError, InvalidParameterValueException, InvalidParameterTypeException,
-            ParameterUninitializedException) as err:
+        executor.add_node(node)
+        ready = getattr(node, 'ready_line', None)
+        if ready:
+            print(ready, flush=True)
+        while (not stop.requested and executor.context.ok()
+               and not getattr(node, 'finished', False)):
+            executor.spin_once(timeout_sec=0.1)
+    except SETTINGS_ERRORS + tuple(errors) as err:
         print(f"{name}: {err}", file=sys.stderr, flush=True)
         code = 2
     except (KeyboardInterrupt, ExternalShutdownException):
@@ -81,10 +113,13 @@ def run_node(make_node: Callable[[], Node], name: str, args: list[str] | None = 
     finally:
         if node is not None:
             close = getattr(node, 'close', None)
-            if close is not None:
+            if close is not None and executor.context.ok():
                 close()
             code = code or int(getattr(node, 'exit_code', 0))
+        executor.shutdown()
+        if node is not None:
             node.destroy_node()
-        if rclpy.ok():
-            rclpy.shutdown()
+        rclpy.try_shutdown()
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
     return code
