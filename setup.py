@@ -30,10 +30,17 @@ setup(
             'plant_node = kite_plant.plant_node:main',
             'nmpc_node = kite_control.nmpc_node:main',
             'recorder_node = kite_control.recorder_node:main',
+            'monitor_node = kite_control.monitor_node:main',
+            'replay_node = kite_control.replay_node:main',
             # Commands
             'kite-run = kite_control.run:main',
             'kite-periodic = kite_control.periodic_cli:main',
             'kite-study = kite_control.study:main',
+            'kite-bench = kite_control.bench:main',
+            'kite-chaos = kite_control.chaos:main',
+            'kite-replay = kite_control.replay_node:main',
+            'kite-analyze = kite_control.analyze_cli:main',
+            'kite-bag = kite_control.bag_cli:main',
         ],
     },
 )
