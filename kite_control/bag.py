@@ -28,6 +28,10 @@ CONTROLLER_STATUS_KEYS: dict[str, type] = {
     'step': int, 'u': float, 'success': bool, 'infeasible': bool, 'fallback': bool,
     'iterations': int, 'solve_time_s': float, 'predicted_min_height_m': float,
     'predicted_avg_thrust_kN': float}
+#: Monitor status keys and their types (height-safety monitor node).
+MONITOR_STATUS_KEYS: dict[str, type] = {
+    'height_m': float, 'predicted_min_height_m': float, 'controller_u': float,
+    'controller_healthy': bool, 'u': float, 'override': bool, 'overrides': int}
 
 
 class BagReadError(Exception):
@@ -117,6 +121,7 @@ class RunRecord:
     thrust: ThrustSeries = field(default_factory=ThrustSeries)
     plant_status: StatusSeries = field(default_factory=StatusSeries)
     controller_status: StatusSeries = field(default_factory=StatusSeries)
+    monitor_status: StatusSeries = field(default_factory=StatusSeries)
     steering: SteeringSeries = field(default_factory=SteeringSeries)
     counts: dict[str, int] = field(default_factory=dict)
 
@@ -210,5 +215,6 @@ def read_run(bag_dir: str | os.PathLike[str]) -> RunRecord:
                             table(T.THRUST, lambda m: (m.wrench.force.x,), 1)[:, 0]),
         plant_status=_status_series(statuses(T.PLANT_STATUS), PLANT_STATUS_KEYS),
         controller_status=_status_series(statuses(T.CONTROLLER_STATUS), CONTROLLER_STATUS_KEYS),
+        monitor_status=_status_series(statuses(T.MONITOR_STATUS), MONITOR_STATUS_KEYS),
         steering=SteeringSeries(stamps(T.STEERING_CMD), steer[:, 0]),
         counts=counts)

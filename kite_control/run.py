@@ -21,6 +21,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
 import yaml
 
 from kite_control.launch import DomainLock, NodeProcess, node_command, ros_environment
@@ -28,6 +29,9 @@ from kite_control.settings import load_controller_settings
 from kite_plant import topics
 from kite_plant.params import KiteParameters, SettingsError, check_real
 from kite_plant.simulator import DEFAULT_X_INIT_DEG
+
+
+MONITOR_MODES = ('gate', 'observe', 'off')
 
 
 @dataclass
@@ -47,6 +51,7 @@ class RunConfig:
     Ts: float = 0.3
     clock: str = 'lockstep'
     command_timeout: float = 10.0
+    monitor: str = 'gate'
     domain_id: int | None = None
     plot: bool = True
     quiet: bool = False
@@ -85,6 +90,8 @@ def validate(cfg: RunConfig) -> None:
     wind_from_settings(cfg.wind)
     if cfg.clock not in ('lockstep', 'realtime'):
         raise SettingsError('clock', cfg.clock, "one of ['lockstep', 'realtime']")
+    if cfg.monitor not in MONITOR_MODES:
+        raise SettingsError('monitor', cfg.monitor, f"one of {list(MONITOR_MODES)}")
 
 
 def _write_params(path: Path, node: str, params: dict) -> Path:
@@ -105,19 +112,37 @@ def run_closed_loop(cfg: RunConfig) -> dict:
     say = (lambda *a: None) if cfg.quiet else (lambda *a: print('[kite-run]', *a, flush=True))
     steps = int(round(cfg.duration / cfg.Ts))
     lockstep = cfg.clock == 'lockstep'
+    monitor = cfg.monitor != 'off'
+    gate = cfg.monitor == 'gate'
+    # Who listens to what: the recorder hears everything; the monitor hears the state and
+    # the controller's command (gate: on its own topic, remapped) and feeds the plant.
+    plant_params = cfg.plant_parameters()
+    plant_params['state_subscribers'] = 2 + int(monitor)
     p_plant = _write_params(out / 'params' / 'plant.yaml', 'kite_plant',
-                            {**cfg.plant_parameters(), 'use_sim_time': False})
+                            {**plant_params, 'use_sim_time': False})
     p_nmpc = _write_params(out / 'params' / 'nmpc.yaml', 'kite_nmpc',
-                           {'design': cfg.controller, 'command_subscribers': 2,
-                            'status_subscribers': 1,
-                            'use_sim_time': False})
+                           {'design': cfg.controller,
+                            'command_subscribers': 2 + int(cfg.monitor == 'observe'),
+                            'status_subscribers': 1, 'use_sim_time': False})
+    recorded = list(topics.RECORDED_TOPICS)
+    if monitor:
+        recorded += list(topics.MONITOR_TOPICS)
+    if gate:
+        recorded.append(topics.NMPC_COMMAND)
     p_rec = _write_params(out / 'params' / 'recorder.yaml', 'kite_recorder',
-                          {'output': str(bag.resolve()), 'topics': list(topics.RECORDED_TOPICS),
+                          {'output': str(bag.resolve()), 'topics': recorded,
+                           'use_sim_time': lockstep})
+    true = KiteParameters(**cfg.true)
+    p_mon = _write_params(out / 'params' / 'monitor.yaml', 'kite_monitor',
+                          {'mode': 'gate' if gate else 'observe', 'clock_mode': cfg.clock,
+                           'Ts': cfg.Ts, 'h_min': true.h_min, 'L': true.L,
+                           'u_max': true.u_max, 'output_subscribers': 2,
                            'use_sim_time': lockstep})
     with open(out / 'run.json', 'w', encoding='utf-8') as f:
         json.dump({'controller': cfg.controller, 'true': cfg.true, 'wind': cfg.wind,
                    'x0_deg': list(cfg.x0_deg), 'duration_s': cfg.duration, 'Ts_s': cfg.Ts,
-                   'clock': cfg.clock, 'noise_std_deg': list(cfg.noise_std_deg),
+                   'clock': cfg.clock, 'monitor': cfg.monitor,
+                   'noise_std_deg': list(cfg.noise_std_deg),
                    'drift': cfg.drift}, f, indent=2)
 
     def on_line(name: str, line: str) -> None:
@@ -133,8 +158,9 @@ def run_closed_loop(cfg: RunConfig) -> dict:
             f"{cfg.wind.get('kind')} wind, {steps} samples, {cfg.clock}, "
             f"ROS_DOMAIN_ID {lock.domain}")
         try:
-            def start(name: str, exe: str, params: Path) -> NodeProcess:
-                argv = node_command(exe) + ['--ros-args', '--params-file', str(params)]
+            def start(name: str, exe: str, params: Path, extra=()) -> NodeProcess:
+                argv = node_command(exe) + ['--ros-args', '--params-file', str(params),
+                                            *extra]
                 p = NodeProcess(name, argv, env, out / 'logs' / f'{name}.log', on_line)
                 procs[name] = p.start()
                 return p
@@ -142,11 +168,14 @@ def run_closed_loop(cfg: RunConfig) -> dict:
             rec = start('recorder', 'recorder_node', p_rec)
             if not rec.wait_for_line('kite_recorder ready', 60.0):
                 raise RuntimeError('the recorder did not start: see ' + str(rec.log_path))
-            start('controller', 'nmpc_node', p_nmpc)
+            if monitor:
+                start('monitor', 'monitor_node', p_mon)
+            start('controller', 'nmpc_node', p_nmpc,
+                  ['-r', f'{topics.STEERING_CMD}:={topics.NMPC_COMMAND}'] if gate else ())
             plant = start('plant', 'plant_node', p_plant)
             budget = 120.0 + steps * (cfg.command_timeout + 1.0)
             while plant.returncode is None:
-                for name in ('controller', 'recorder'):
+                for name in [n for n in ('controller', 'monitor', 'recorder') if n in procs]:
                     if procs[name].returncode is not None:
                         raise RuntimeError(f"the {name} exited early with status "
                                            f"{procs[name].returncode}: see {procs[name].log_path}")
@@ -159,8 +188,8 @@ def run_closed_loop(cfg: RunConfig) -> dict:
         except (RuntimeError, KeyboardInterrupt) as err:
             errors.append(str(err) or type(err).__name__)
         finally:
-            # Stop the controller first, then the recorder, so it sees every message.
-            for name in ('plant', 'controller', 'recorder'):
+            # Stop the recorder last, so it sees every message.
+            for name in ('plant', 'controller', 'monitor', 'recorder'):
                 if name in procs:
                     code = procs[name].stop()
                     if code not in (0, -2, 130) and name != 'plant':
@@ -178,6 +207,11 @@ def run_closed_loop(cfg: RunConfig) -> dict:
     summary['clock'] = cfg.clock
     summary['wall_time_s'] = wall
     summary['messages'] = {'state': len(record.state.t), 'command': len(record.steering.t)}
+    summary['monitor'] = cfg.monitor
+    if monitor:
+        ov = record.monitor_status.get('override')
+        summary['monitor_overrides'] = int(np.count_nonzero(np.asarray(ov, dtype=bool))) \
+            if ov is not None else 0
     complete = len(record.state.t) == steps and len(record.steering.t) >= steps
     summary['complete'] = bool(complete and not errors)
     if errors:
@@ -248,6 +282,9 @@ def parser() -> argparse.ArgumentParser:
                    help='lockstep (deterministic) or realtime (wall clock at Ts)')
     r.add_argument('--command-timeout', type=float, default=10.0,
                    help='lock-step: wall time the plant waits for a command [s]')
+    r.add_argument('--monitor', choices=MONITOR_MODES, default='gate',
+                   help='height-safety monitor: gate (between controller and plant, '
+                        'overrides when needed; default), observe (reports only), off')
     r.add_argument('--domain-id', type=int, default=None,
                    help='ROS_DOMAIN_ID (default: a free one in 1..100)')
     r.add_argument('--no-plot', action='store_true', help='skip trajectory.png')
@@ -277,6 +314,7 @@ def config_from_args(args: argparse.Namespace) -> RunConfig:
                      true=true, wind=wind, x0_deg=args.x0, noise_std_deg=args.noise_std,
                      noise_seed=args.noise_seed, drift=drift, duration=args.duration,
                      clock=args.clock, command_timeout=args.command_timeout,
+                     monitor=args.monitor,
                      domain_id=args.domain_id, plot=not args.no_plot,
                      quiet=args.quiet or args.json)
 

@@ -8,8 +8,11 @@
 | /kite/wind | geometry_msgs/msg/Vector3Stamped | plant | t_k; x = wind speed at the boat v0 [m/s] |
 | /kite/thrust | geometry_msgs/msg/WrenchStamped | plant | t_k, when u_k is applied; force.x = tether thrust T_F [N] |
 | /kite/plant/status | diagnostic_msgs/msg/DiagnosticArray | plant | t_k, per applied sample: applied input, command source, latency |
-| /kite/steering_cmd | sensor_msgs/msg/JointState | controller | stamp = stamp of the state answered; name [steering], position [u] |
+| /kite/steering_cmd | sensor_msgs/msg/JointState | controller (the monitor when it gates) | stamp = stamp of the state answered; name [steering], position [u] |
 | /kite/controller/status | diagnostic_msgs/msg/DiagnosticArray | controller | stamp = state answered; IPOPT status, iterations, solve time, predicted min height |
+| /kite/nmpc/steering_cmd | sensor_msgs/msg/JointState | controller (monitor gating) | the controller's command, remapped, before the monitor |
+| /kite/monitor/status | diagnostic_msgs/msg/DiagnosticArray | monitor | stamp = state decided; height, worst-case prediction, override |
+| /diagnostics | diagnostic_msgs/msg/DiagnosticArray | monitor | 1 Hz and on every level change (OK, WARN, ERROR, STALE) |
 """
 
 from __future__ import annotations
@@ -22,6 +25,9 @@ THRUST = '/kite/thrust'
 PLANT_STATUS = '/kite/plant/status'
 STEERING_CMD = '/kite/steering_cmd'
 CONTROLLER_STATUS = '/kite/controller/status'
+NMPC_COMMAND = '/kite/nmpc/steering_cmd'
+MONITOR_STATUS = '/kite/monitor/status'
+DIAGNOSTICS = '/diagnostics'
 
 #: topic -> ROS 2 message type name
 TOPIC_TYPES: dict[str, str] = {
@@ -33,11 +39,16 @@ TOPIC_TYPES: dict[str, str] = {
     PLANT_STATUS: 'diagnostic_msgs/msg/DiagnosticArray',
     STEERING_CMD: 'sensor_msgs/msg/JointState',
     CONTROLLER_STATUS: 'diagnostic_msgs/msg/DiagnosticArray',
+    NMPC_COMMAND: 'sensor_msgs/msg/JointState',
+    MONITOR_STATUS: 'diagnostic_msgs/msg/DiagnosticArray',
+    DIAGNOSTICS: 'diagnostic_msgs/msg/DiagnosticArray',
 }
 
-#: The topics a closed-loop run records by default.
+#: The topics a closed-loop run records by default (kite-run adds the monitor's).
 RECORDED_TOPICS: tuple[str, ...] = (STATE, POSITION, WIND, THRUST, PLANT_STATUS,
                                     STEERING_CMD, CONTROLLER_STATUS)
+
+MONITOR_TOPICS: tuple[str, ...] = (MONITOR_STATUS, DIAGNOSTICS)
 
 STATE_JOINTS = ('theta', 'phi', 'psi')
 STEERING_JOINT = 'steering'

@@ -1,0 +1,213 @@
+"""Height-safety monitor node ``kite_monitor`` (between controller and plant).
+
+``mode: gate``: subscribes to the controller's command on ``input_topic`` (default
+/kite/nmpc/steering_cmd; the controller's /kite/steering_cmd is remapped there) and
+publishes the command the plant applies on /kite/steering_cmd: the controller's, or the
+recovery law's when the kite is predicted to cross h_min or the controller is stale.
+``mode: observe``: listens to /kite/steering_cmd and reports what it would do.
+
+Each state is answered once: when the controller's command for it arrives, or when
+none came within the answer timeout (lock-step: ``answer_timeout_s`` of wall time once
+the controller has answered once, ``startup_timeout_s`` before; real-time:
+``stale_command_s``, default 2 Ts). Publishes /diagnostics (DiagnosticArray, 1 Hz and
+on every level change) and /kite/monitor/status (one DiagnosticArray per decision).
+The checks and the recovery law live in :mod:`kite_control.monitor`.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+
+from diagnostic_msgs.msg import DiagnosticArray
+from rclpy.clock import Clock, ClockType
+from rclpy.duration import Duration
+from rclpy.node import Node
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import JointState
+
+from kite_control.monitor import STALE, HeightMonitor, MonitorSettings
+from kite_plant import messages, topics
+from kite_plant.ros_params import (declare_choice, declare_float, declare_floats, declare_int,
+                                   declare_string, run_node)
+
+QOS = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
+NMPC_COMMAND, MONITOR_STATUS, DIAGNOSTICS = (topics.NMPC_COMMAND, topics.MONITOR_STATUS,
+                                             topics.DIAGNOSTICS)
+
+
+class MonitorNode(Node):
+    def __init__(self, **node_kwargs) -> None:
+        super().__init__('kite_monitor', **node_kwargs)
+        self.finished = False
+        self.mode = declare_choice(self, 'mode', 'gate', ('gate', 'observe'),
+                                   'gate: forward or override; observe: report only')
+        default_in = NMPC_COMMAND if self.mode == 'gate' else topics.STEERING_CMD
+        input_topic = declare_string(self, 'input_topic', default_in, "controller's command")
+        self.clock_mode = declare_choice(self, 'clock_mode', 'lockstep', ('lockstep', 'realtime'),
+                                         'how staleness is judged')
+        Ts = declare_float(self, 'Ts', 0.3, 0.01, 10.0, 'sample time [s]')
+        settings = MonitorSettings(
+            h_min=declare_float(self, 'h_min', 100.0, 0.0, 5000.0, 'minimum height [m]'),
+            warn_margin_m=declare_float(self, 'warn_margin_m', 10.0, 0.0, 1000.0,
+                                        'WARN below h_min + this [m]'),
+            prediction_s=declare_float(self, 'prediction_s', 4.0, 0.0, 60.0,
+                                       'recovery flight in the worst-case prediction [s]'),
+            E0_range=tuple(declare_floats(self, 'E0_range', [3.0, 7.0], 'E0 [low, high]', 2)),
+            c_tilde_range=tuple(declare_floats(self, 'c_tilde_range', [0.005, 0.04],
+                                               'c_tilde [low, high]', 2)),
+            v0_range=tuple(declare_floats(self, 'v0_range', [5.0, 15.0], 'v0 [low, high] [m/s]',
+                                          2)),
+            Ts=Ts,
+            stale_command_s=declare_float(self, 'stale_command_s', 2 * Ts, 0.001, 3600.0,
+                                          'real-time: a command older than this is stale [s]'),
+            stale_state_s=declare_float(self, 'stale_state_s', 2 * Ts, 0.001, 3600.0,
+                                        'a state older than this is stale [s]'),
+            safe_band_m=declare_float(self, 'safe_band_m', 20.0, 0.0, 1000.0,
+                                      'hand back above h_min + this [m]'),
+            hold_samples=declare_int(self, 'hold_samples', 3, 0, 1000,
+                                     'healthy samples before handing back'),
+            k_psi=declare_float(self, 'k_psi', 8.0, 0.001, 1000.0, 'recovery gain [1/rad]'),
+            k_phi=declare_float(self, 'k_phi', 1.0, 0.0, 100.0, 'recovery phi gain [-]'),
+            u_max=declare_float(self, 'u_max', 10.0, 0.001, 100.0, 'input bound [-]'),
+            L=declare_float(self, 'L', 400.0, 1.0, 5000.0, 'tether length [m]'))
+        self.answer_timeout = declare_float(self, 'answer_timeout_s', 2.0, 0.001, 3600.0,
+                                            'lock-step: wall time to wait for the controller')
+        self.startup_timeout = declare_float(self, 'startup_timeout_s', 120.0, 0.001, 3600.0,
+                                             'wall time to wait for the first command')
+        self.output_subscribers = declare_int(self, 'output_subscribers', 1, 0, 100,
+                                              'subscribers to wait for on /kite/steering_cmd')
+        self.monitor = HeightMonitor(settings)
+        self.settings = settings
+        self.pub_cmd = (self.create_publisher(JointState, topics.STEERING_CMD, QOS)
+                        if self.mode == 'gate' else None)
+        self.pub_status = self.create_publisher(DiagnosticArray, MONITOR_STATUS, QOS)
+        self.pub_diag = self.create_publisher(DiagnosticArray, DIAGNOSTICS, QOS)
+        self.input_topic = input_topic
+        self.pending = None   # (stamp msg, stamp [s], wall time of arrival) of the latest state
+        self.decided_t: float | None = None    # stamp of the last state decided
+        self.published_t: float | None = None  # stamp of the last state answered
+        self.seen_command = False
+        self.last_state_wall: float | None = None
+        self.level = STALE
+        self.last = None
+        self.listening = False
+        self.wall = Clock(clock_type=ClockType.STEADY_TIME)
+        self.create_timer(0.02, self.on_poll, clock=self.wall)
+        self.create_timer(1.0, self.publish_diagnostics)
+        self.get_logger().info(f"mode {self.mode}, input {input_topic}, h_min {settings.h_min}")
+
+    def _listen(self) -> None:
+        self.create_subscription(JointState, topics.STATE, self.on_state, QOS)
+        self.create_subscription(JointState, self.input_topic, self.on_command, QOS)
+        self.listening = True
+        self.get_logger().info('output matched; listening')
+
+    # --- inputs -----------------------------------------------------------------------
+    def on_state(self, msg: JointState) -> None:
+        now = time.monotonic()
+        t = messages.stamp_seconds(msg.header.stamp)
+        try:
+            reason = self.monitor.state(t, messages.state_from_msg(msg))
+        except ValueError as err:
+            reason = str(err)
+        if reason:
+            self.get_logger().warning(f"state rejected: {reason}")
+        self.last_state_wall = now
+        if self.pending is not None and not self._decided():
+            self.answer(None, healthy=False)  # a new state came before the old one's answer
+        self.pending = (msg.header.stamp, t, now)
+        if self.clock_mode == 'realtime' and self.monitor.overriding and self.monitor.x is not None:
+            # While the recovery law flies, do not wait for the controller.
+            self.publish_command(self.monitor.recovery_input(self.monitor.x))
+
+    def on_command(self, msg: JointState) -> None:
+        now = time.monotonic()
+        try:
+            u = messages.steering_from_msg(msg)
+        except ValueError as err:
+            self.get_logger().warning(f"command rejected: {err}")
+            return
+        reason = self.monitor.check_command(u)
+        if reason:
+            self.get_logger().warning(f"command rejected: {reason}")
+            return
+        self.seen_command = True
+        t = messages.stamp_seconds(msg.header.stamp)
+        if self.pending is None or abs(t - self.pending[1]) > 1e-6 or self._decided():
+            return  # the answer to an older state: stale
+        late = (self.clock_mode == 'realtime'
+                and now - self.pending[2] > self.settings.stale_command_s)
+        self.answer(u, healthy=not late)
+
+    def _decided(self) -> bool:
+        return self.decided_t is not None and abs(self.decided_t - self.pending[1]) < 1e-6
+
+    def on_poll(self) -> None:
+        if not self.listening:
+            if self.pub_cmd is None or \
+                    self.pub_cmd.get_subscription_count() >= self.output_subscribers:
+                self._listen()
+            return
+        now = time.monotonic()
+        if self.pending is not None and not self._decided():
+            if self.clock_mode == 'realtime':
+                limit = self.settings.stale_command_s
+            else:
+                limit = self.answer_timeout if self.seen_command else self.startup_timeout
+            if now - self.pending[2] > limit:
+                self.answer(None, healthy=False)
+        if (self.clock_mode == 'realtime' and self.last_state_wall is not None
+                and now - self.last_state_wall > self.settings.stale_state_s
+                and self.level != STALE):
+            self.level = STALE
+            self.publish_diagnostics(
+                message=f'no state for {now - self.last_state_wall:.2f} s')
+
+    # --- output -----------------------------------------------------------------------
+    def publish_command(self, u: float) -> None:
+        stamp, t, _ = self.pending
+        if self.pub_cmd is not None and not (
+                self.published_t is not None and abs(self.published_t - t) < 1e-6):
+            self.pub_cmd.publish(messages.steering_msg(stamp, u))
+        self.published_t = t
+
+    def answer(self, u: float | None, healthy: bool) -> None:
+        stamp, t, _ = self.pending
+        n_switches = len(self.monitor.switches)
+        decision = self.monitor.decide(u, healthy)
+        self.publish_command(decision.u)
+        self.decided_t = t
+        for _, text in self.monitor.switches[n_switches:]:
+            self.get_logger().warning(f"t = {t:.1f} s: {text}")
+        self.last = decision
+        self.pub_status.publish(messages.status_array(
+            stamp, 'kite_monitor', decision.level, decision.message,
+            {**decision.values, 'mode': self.mode}))
+        if decision.level != self.level:
+            self.level = decision.level
+            self.publish_diagnostics()
+
+    def publish_diagnostics(self, message: str | None = None) -> None:
+        d = self.last
+        values = dict(d.values) if d is not None else {}
+        values['mode'] = self.mode
+        self.pub_diag.publish(messages.status_array(
+            self.get_clock().now().to_msg(), 'kite_monitor: height safety', self.level,
+            message or (d.message if d is not None else 'waiting for the first state'), values,
+            hardware_id='kite'))
+
+    def close(self) -> None:
+        for pub in (self.pub_cmd, self.pub_status, self.pub_diag):
+            if pub is not None:
+                pub.wait_for_all_acked(Duration(seconds=2.0))
+        self.get_logger().info(f"{self.monitor.overrides} samples overridden, "
+                               f"{len(self.monitor.switches)} switches")
+
+
+def main(args: list[str] | None = None) -> None:
+    sys.exit(run_node(MonitorNode, 'kite_monitor', args))
+
+
+if __name__ == '__main__':
+    main()

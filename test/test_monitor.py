@@ -1,0 +1,106 @@
+"""Height-safety monitor: every check, the recovery law's climb, the hand-back."""
+
+import math
+
+import numpy as np
+import pytest
+
+from kite_control.monitor import ERROR, OK, WARN, HeightMonitor, MonitorSettings
+from kite_plant.params import KiteParameters, SettingsError
+from kite_plant.simulator import PlantSimulator
+from kite_plant.wind import ConstantWind
+
+SAFE = np.radians([40.0, 0.0, 0.0])         # h = 257 m, heading up
+DIVING = np.radians([22.0, 35.0, 180.0])    # h = 123 m, heading down
+
+
+@pytest.fixture()
+def monitor():
+    return HeightMonitor(MonitorSettings())
+
+
+def test_safe_state_and_healthy_command_pass_through(monitor):
+    assert monitor.state(0.0, SAFE) is None
+    d = monitor.decide(2.5, controller_healthy=True)
+    assert d.u == 2.5 and not d.override and d.level == OK
+    assert d.values['predicted_min_height_m'] > 200.0
+
+
+def test_predicted_crossing_overrides_with_the_recovery_law(monitor):
+    monitor.state(0.0, DIVING)
+    d = monitor.decide(0.0, controller_healthy=True)
+    assert d.values['predicted_min_height_m'] < 100.0
+    assert d.override and d.level == WARN
+    assert d.u == pytest.approx(monitor.recovery_input(DIVING))
+    assert abs(d.u) == 10.0  # heading down: full deflection to turn up
+    assert 'worst-case height' in d.message
+
+
+def test_levels_follow_the_height_margin(monitor):
+    monitor.state(0.0, [math.asin(105.0 / 400.0), 0.0, 0.0])   # 105 m, heading up
+    assert monitor.decide(0.0, True).level == WARN              # within 10 m of h_min
+    m2 = HeightMonitor(MonitorSettings())
+    m2.state(0.0, [math.asin(95.0 / 400.0), 0.0, 0.0])          # 95 m
+    d = m2.decide(0.0, True)
+    assert d.level == ERROR and d.override
+
+
+def test_unhealthy_controller_is_overridden_and_handed_back_with_hysteresis():
+    m = HeightMonitor(MonitorSettings(hold_samples=3))
+    m.state(0.0, SAFE)
+    d = m.decide(None, controller_healthy=False)
+    assert d.override and 'controller stale' in d.message
+    # Healthy again: the override holds through hold_samples safe samples, then ends.
+    flags = []
+    for k in range(1, 7):
+        m.state(0.3 * k, SAFE)
+        flags.append(m.decide(1.0, controller_healthy=True).override)
+    assert flags == [True, True, True, False, False, False]
+    assert m.switches[0][1].startswith('override') and m.switches[1][1].startswith('hand back')
+    # An unsafe sample during the hold restarts the count.
+    m3 = HeightMonitor(MonitorSettings(hold_samples=2))
+    m3.state(0.0, SAFE)
+    m3.decide(None, False)
+    seq = [(SAFE, True), (SAFE, False), (SAFE, True), (SAFE, True), (SAFE, True)]
+    out = []
+    for k, (x, ok) in enumerate(seq, 1):
+        m3.state(0.3 * k, x)
+        out.append(m3.decide(1.0, ok).override)
+    assert out == [True, True, True, True, False]
+
+
+def test_bad_states_and_commands_are_rejected_and_counted(monitor):
+    assert 'not finite' in monitor.state(0.0, [math.nan, 0.0, 0.0])
+    assert monitor.state(1.0, SAFE) is None
+    assert 'backwards' in monitor.state(0.5, SAFE)
+    assert 'not finite' in monitor.check_command(math.inf)
+    assert 'outside [-10, 10]' in monitor.check_command(12.0)
+    assert monitor.check_command(-9.9) is None
+    assert monitor.rejected_states == 2 and monitor.rejected_commands == 2
+    # The last valid state is kept for the decision.
+    np.testing.assert_array_equal(monitor.x, SAFE)
+
+
+@pytest.mark.parametrize('E0,c_tilde,v0', [(3.0, 0.04, 5.0), (5.0, 0.028, 10.0), (7.0, 0.005, 15.0)])
+def test_recovery_law_climbs_to_the_safe_band_from_a_dive(E0, c_tilde, v0):
+    """From a dive the monitor's prediction calls recoverable, the recovery law keeps
+    the kite above h_min on every true plant of the box and reaches h_min + 20 m."""
+    m = HeightMonitor(MonitorSettings())
+    x0 = np.radians([30.0, 30.0, 180.0])    # 173 m, diving
+    assert m.predicted_min_height(x0, 0.0) > 100.0
+    sim = PlantSimulator(KiteParameters(E0=E0, c_tilde=c_tilde), ConstantWind(v0), x0=x0)
+    heights = []
+    for _ in range(40):  # 12 s
+        heights.append(sim.current.height)
+        sim.step(m.recovery_input(sim.current.x))
+    heights = np.array(heights)
+    assert heights.min() >= 100.0
+    assert heights[-1] >= 120.0 and heights[-1] > heights[0]
+
+
+def test_settings_refuse_inverted_ranges_by_name():
+    with pytest.raises(SettingsError, match='E0_range'):
+        MonitorSettings(E0_range=(7.0, 3.0))
+    with pytest.raises(SettingsError, match='prediction_s'):
+        MonitorSettings(prediction_s=-1.0)
+    assert MonitorSettings(Ts=0.3).stale_command_s == pytest.approx(0.6)
