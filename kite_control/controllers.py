@@ -30,4 +30,5 @@ def build_controller(settings: ControllerSettings):
     if settings.solver.backend == 'fast':
         from kite_control.fast_nmpc import FastNMPC  # noqa: PLC0415 (optional path)
         return FastNMPC.from_settings(desc, settings, ipopt)
-    return EconomicNMPC(desc, ipopt, fallback=settings.fallback)
+    return EconomicNMPC(desc, ipopt, fallback=settings.fallback,
+                        soft_weight=settings.soft_resolve_weight)

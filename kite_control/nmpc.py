@@ -154,12 +154,17 @@ class EconomicNMPC:
     ``fallback``: what to apply when a solve fails. ``'shifted_plan'`` applies the next
     input of the previous successful plan (then its last input); ``'last_iterate'``
     applies the solver's returned first input, clipped to the bounds (the behaviour
-    of the published study).
+    of the published study). ``soft_weight`` > 0: a failed solve is first re-solved
+    with the height constraint softened (L1 penalty of that weight per metre of mean
+    violation); its plan is flown, flagged as a fallback, when it succeeds.
     """
 
     def __init__(self, desc: OCPDescription, ipopt: IpoptOptions | None = None,
-                 fallback: Literal['shifted_plan', 'last_iterate'] = 'shifted_plan') -> None:
+                 fallback: Literal['shifted_plan', 'last_iterate'] = 'shifted_plan',
+                 soft_weight: float = 0.0) -> None:
         self.desc = desc
+        self.soft_weight = soft_weight
+        self._soft = None
         self.ipopt = ipopt or IpoptOptions()
         self.fallback = fallback
         self.nlp = build_collocation_nlp(desc)
@@ -191,6 +196,25 @@ class EconomicNMPC:
                      lbg=self.nlp.lbg, ubg=self.nlp.ubg)
         elapsed = time.perf_counter() - t0
         return sol, solver.stats(), elapsed
+
+    def _soft_solve(self, x0: np.ndarray, w0: np.ndarray) -> tuple[np.ndarray | None, float]:
+        """Re-solve with the height constraint softened; the solution or None."""
+        if self._soft is None:
+            desc = dataclasses.replace(self.desc, soft_height_weight=self.soft_weight)
+            nlp = build_collocation_nlp(desc)
+            solver = ca.nlpsol('kite_nmpc_soft', 'ipopt', nlp.nlp,
+                               self.ipopt.casadi_options(self.ipopt.max_iter))
+            self._soft = (nlp, solver)
+        nlp, solver = self._soft
+        w0_full = np.concatenate([w0, np.zeros(nlp.lbw.size - w0.size)])
+        t0 = time.perf_counter()
+        sol = solver(x0=np.clip(w0_full, nlp.lbw, nlp.ubw), p=x0, lbx=nlp.lbw, ubx=nlp.ubw,
+                     lbg=nlp.lbg, ubg=nlp.ubg)
+        elapsed = time.perf_counter() - t0
+        w = np.asarray(sol['x']).ravel()
+        if not solver.stats().get('success', False) or not np.isfinite(w).all():
+            return None, elapsed
+        return w, elapsed
 
     def _nominal_seed(self, x0: np.ndarray) -> tuple[np.ndarray, float]:
         d = self.desc
@@ -234,10 +258,26 @@ class EconomicNMPC:
         pred_thrust = float(self.nlp.avg_thrust(w)) / 1e3 if finite else math.nan
         _, us = trajectories(self.nlp, w) if finite else (None, None)
         fallback = False
+        soft = None
+        if not success and self.soft_weight > 0:
+            soft, t_soft = self._soft_solve(x0, w0)
+            elapsed += t_soft
         if success:
             u = float(us[0, 0])
             self._w = w
             self._plan = us[0, 1:].copy()
+        elif soft is not None:
+            # The soft-constrained re-solve succeeded: fly its plan, flagged.
+            fallback = True
+            w_soft = soft[:self.nlp.layout.n_w]
+            _, us_soft = trajectories(self.nlp, w_soft)
+            u = float(us_soft[0, 0])
+            self._w = w_soft
+            self._plan = us_soft[0, 1:].copy()
+            status = f'{status}; soft re-solve succeeded'
+            heights = np.asarray(self.nlp.heights(w_soft))
+            pred_min_h = float(np.min(heights[:, 1:]))
+            pred_thrust = float(self.nlp.avg_thrust(w_soft)) / 1e3
         else:
             fallback = True
             if self.fallback == 'last_iterate' and finite:

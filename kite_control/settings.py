@@ -16,6 +16,7 @@ A controller design file (``config/<design>.yaml``)::
     weights: null               # scenario weights (equal when null)
     solver: {backend: ipopt, tol: 1.0e-8, max_iter: 1000, first_max_iter: 3000}
     fallback: shifted_plan      # shifted_plan | last_iterate
+    soft_resolve_weight: 0.0    # > 0: re-solve a failed step with a soft height constraint
 
 Every field is checked; a bad one raises :class:`SettingsError` naming the field,
 the value and the allowed range.
@@ -111,6 +112,7 @@ class ControllerSettings:
     weights: list[float] | None
     solver: SolverSettings
     fallback: str
+    soft_resolve_weight: float = 0.0
 
     @property
     def multistage(self) -> bool:
@@ -135,14 +137,15 @@ class ControllerSettings:
             'solver': {'backend': self.solver.backend, 'tol': self.solver.tol,
                        'max_iter': self.solver.max_iter,
                        'first_max_iter': self.solver.first_max_iter, **self.solver.options},
-            'fallback': self.fallback,
+            'fallback': self.fallback, 'soft_resolve_weight': self.soft_resolve_weight,
         }
 
     @classmethod
     def from_mapping(cls, data: Mapping[str, Any]) -> 'ControllerSettings':
         data = dict(data)
         known = {'name', 'horizon', 'Ts', 'collocation', 'cost_sample', 'model', 'uncertainty',
-                 'robust_horizon', 'weights', 'solver', 'fallback', 'description'}
+                 'robust_horizon', 'weights', 'solver', 'fallback', 'soft_resolve_weight',
+                 'description'}
         for key in data:
             if key not in known:
                 raise SettingsError(key, data[key], f"one of the keys {sorted(known)}")
@@ -197,10 +200,11 @@ class ControllerSettings:
         fallback = data.get('fallback', 'shifted_plan')
         if fallback not in FALLBACKS:
             raise SettingsError('fallback', fallback, f"one of {list(FALLBACKS)}")
+        soft = check_real('soft_resolve_weight', data.get('soft_resolve_weight', 0.0), 0.0, 1e6)
         return cls(name=name, horizon=horizon, Ts=Ts, scheme=scheme, degree=degree,
                    elements=elements, cost_sample=cost_sample, model=model,
                    uncertainty=uncertainty, robust_horizon=robust_horizon, weights=weights,
-                   solver=solver, fallback=fallback)
+                   solver=solver, fallback=fallback, soft_resolve_weight=soft)
 
 
 def _solver_settings(data: Mapping[str, Any]) -> SolverSettings:

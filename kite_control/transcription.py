@@ -33,7 +33,9 @@ class OCPDescription:
     ``Ts`` [s] sample time, ``tree`` the scenario tree (horizon ``tree.N``),
     ``degree``/``elements`` of the collocation, ``h_min`` [m], ``u_max`` input bound,
     ``periodic``: x(N) = x(0) with x(0) free (periodic OCP) instead of x(0) fixed;
-    ``nominal_p``: the design's nominal ``[E0, c_tilde, v0]`` (seeds a tree's cold start).
+    ``nominal_p``: the design's nominal ``[E0, c_tilde, v0]`` (seeds a tree's cold start);
+    ``soft_height_weight`` > 0 makes the height constraint soft (L1 penalty per metre of
+    mean violation, in units of the scaled objective).
     """
 
     model: KiteModel
@@ -47,6 +49,7 @@ class OCPDescription:
     cost_sample: Literal['start', 'end'] = 'start'
     periodic: bool = False
     nominal_p: tuple[float, float, float] | None = None
+    soft_height_weight: float = 0.0
 
     @property
     def N(self) -> int:
@@ -163,6 +166,7 @@ def build_collocation_nlp(desc: OCPDescription) -> CollocationNLP:
     height_rows: list[int] = []
     thrust_terms: list[ca.SX] = []
     height_terms: list[ca.SX] = []
+    height_exprs: list[ca.SX] = []
 
     def add_g(expr: ca.SX, lb, ub) -> np.ndarray:
         nonlocal g_count
@@ -228,6 +232,7 @@ def build_collocation_nlp(desc: OCPDescription) -> CollocationNLP:
             # problem every sample of the orbit is predicted (samples 1..N include 0).
             rows = add_g(model.height(X[k + 1]), desc.h_min, np.inf)
             height_rows.extend(rows.tolist())
+            height_exprs.append(model.height(X[k + 1]))
         thrust_terms.append(ca.sum1(ca.vertcat(*scen_thrust)) / N)
         height_terms.append(ca.horzcat(*scen_height))
         layout.x.append(xi)
@@ -235,11 +240,21 @@ def build_collocation_nlp(desc: OCPDescription) -> CollocationNLP:
         layout.xe.append(xei)
         layout.u.append(ui)
 
-    w = ca.vertcat(*w_syms)
     avg = sum(float(tree.weights[s]) * thrust_terms[s] for s in range(S))
     layout.n_w = count
     layout.g_height = np.array(height_rows, dtype=int)
-    nlp = {'x': w, 'p': p_x0, 'f': -avg / THRUST_SCALE, 'g': ca.vertcat(*g)}
+    f = -avg / THRUST_SCALE
+    if desc.soft_height_weight > 0:
+        # Soft height constraint: h + slack >= h_min, slack >= 0, L1 penalty. The slacks
+        # come after every other variable, so the layout of the hard problem still holds.
+        slack, _ = new_var('height_slack', len(height_rows), 0.0, np.inf)
+        g_all = ca.vertcat(*g)
+        h_rows = ca.vertcat(*height_exprs)
+        g_all[layout.g_height.tolist()] = h_rows + slack
+        f = f + desc.soft_height_weight * ca.sum1(slack) / len(height_rows)
+        g = [g_all]
+    w = ca.vertcat(*w_syms)
+    nlp = {'x': w, 'p': p_x0, 'f': f, 'g': ca.vertcat(*g)}
     return CollocationNLP(
         nlp=nlp, lbw=np.array(lbw), ubw=np.array(ubw), lbg=np.array(lbg), ubg=np.array(ubg),
         layout=layout, description=desc,

@@ -69,3 +69,29 @@ def test_state_with_nan_is_refused():
     ctrl = EconomicNMPC(ocp_description(load_controller_settings('standard_1')))
     with pytest.raises(ValueError, match='finite'):
         ctrl.step([np.nan, 0.0, 0.0])
+
+
+def _infeasible_start():
+    # Low, fast and diving toward the water: no input keeps h >= h_min over the next sample.
+    return np.radians([15.0, 0.0, 180.0])
+
+
+def test_infeasible_step_falls_back_to_the_shifted_plan_never_garbage():
+    ctrl = EconomicNMPC(ocp_description(load_controller_settings('standard_1')))
+    good = ctrl.step(X_INIT)
+    assert good.success
+    plan = ctrl._plan.copy()
+    r = ctrl.step(_infeasible_start())
+    assert not r.success and r.fallback
+    assert r.u == pytest.approx(plan[0])          # the next input of the previous plan
+    assert np.isfinite(r.u) and abs(r.u) <= 10.0
+
+
+def test_soft_resolve_flies_a_soft_plan_when_the_hard_problem_is_infeasible():
+    ctrl = EconomicNMPC(ocp_description(load_controller_settings('standard_1')),
+                        soft_weight=1.0)
+    assert ctrl.step(X_INIT).success
+    r = ctrl.step(_infeasible_start())
+    assert not r.success and r.fallback and 'soft re-solve succeeded' in r.status
+    assert np.isfinite(r.u) and abs(r.u) <= 10.0
+    assert r.predicted_min_height_m < 100.0  # the soft plan admits the violation it must
