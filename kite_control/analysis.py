@@ -22,6 +22,8 @@ from kite_control.bag import RunRecord
 #: Tether length [m] and minimum height [m] used when a run does not say (SPEC Table 1).
 DEFAULT_L = 400.0
 DEFAULT_H_MIN = 100.0
+#: The monitor's status topic (kite_plant.topics.MONITOR_STATUS).
+MONITOR_STATUS_TOPIC = '/kite/monitor/status'
 #: A height this far under h_min [m] does not count as time below h_min.
 HEIGHT_TOLERANCE_M = 0.01
 
@@ -64,7 +66,9 @@ def summarize(record: RunRecord) -> dict[str, Any]:
     flies along, which is no violation); infeasible_steps; failed_steps
     (success false and not infeasible); command_timeouts (max of the plant's
     ``timeouts``); solve_time_s: median, p95 (linear), max [s] and steps; steps: thrust
-    samples; duration_s: steps * Ts [s].
+    samples; duration_s: steps * Ts [s]; deadline_misses (real-time: samples whose
+    answer came later than Ts, max of the plant's count); latency_s: median, p95, max of
+    the delay from state to command [s] (wall clock, measured by the plant).
     """
     thrust = np.asarray(record.thrust.T_F, dtype=float)
     z = np.asarray(record.position.z, dtype=float)
@@ -78,6 +82,10 @@ def summarize(record: RunRecord) -> dict[str, Any]:
     timeouts = np.asarray(record.plant_status.get('timeouts', np.zeros(0)), dtype=float)
     timeouts = timeouts[np.isfinite(timeouts)]
     steps = int(len(thrust))
+    latency = np.asarray(record.plant_status.get('command_latency_s', np.zeros(0)), dtype=float)
+    latency = latency[np.isfinite(latency)]
+    misses = np.asarray(record.plant_status.get('deadline_misses', np.zeros(0)), dtype=float)
+    misses = misses[np.isfinite(misses)]
     return {
         'avg_thrust_kN': float(np.mean(thrust)) / 1e3 if steps else None,
         'min_height_m': float(np.min(z)) if len(z) else None,
@@ -94,7 +102,30 @@ def summarize(record: RunRecord) -> dict[str, Any]:
         },
         'steps': steps,
         'duration_s': steps * Ts if Ts is not None else None,
+        'deadline_misses': int(np.max(misses)) if len(misses) else 0,
+        'latency_s': {
+            'median': float(np.median(latency)) if len(latency) else None,
+            'p95': float(np.percentile(latency, 95)) if len(latency) else None,
+            'max': float(np.max(latency)) if len(latency) else None,
+        },
     }
+
+
+def bag_figures(record: RunRecord) -> dict[str, Any]:
+    """The figures of kite-run's summary.json that the recording holds: :func:`summarize`,
+    ``messages`` ({state, command} counts) and, when the monitor status topic was
+    recorded, ``monitor_overrides`` (status messages with ``override`` true). The other
+    keys of summary.json describe the run's configuration and processes (controller,
+    true, clock, monitor, wall_time_s, complete, errors)."""
+    figures = summarize(record)
+    figures['messages'] = {'state': len(record.state.t), 'command': len(record.steering.t)}
+    monitor = getattr(record, 'monitor_status', None)  # read_run of bags with the monitor
+    if monitor is not None and MONITOR_STATUS_TOPIC in record.counts:
+        override = monitor.get('override')
+        figures['monitor_overrides'] = (
+            int(np.count_nonzero(np.asarray(override, dtype=bool))) if override is not None
+            else 0)
+    return figures
 
 
 # ----------------------------------------------------------------------------- plots

@@ -22,7 +22,8 @@ from kite_plant.messages import status_values
 #: Plant status keys and their types (kite_plant plant node).
 PLANT_STATUS_KEYS: dict[str, type] = {
     'step': int, 'Ts_s': float, 'h_min_m': float, 'E0': float, 'c_tilde': float,
-    'u_applied': float, 'command_source': str, 'command_latency_s': float, 'timeouts': int}
+    'u_applied': float, 'command_source': str, 'command_latency_s': float, 'timeouts': int,
+    'deadline_misses': int}
 #: Controller status keys and their types (NMPC node).
 CONTROLLER_STATUS_KEYS: dict[str, type] = {
     'step': int, 'u': float, 'success': bool, 'infeasible': bool, 'fallback': bool,

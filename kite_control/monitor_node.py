@@ -113,6 +113,7 @@ class MonitorNode(Node):
             reason = str(err)
         if reason:
             self.get_logger().warning(f"state rejected: {reason}")
+            return
         self.last_state_wall = now
         if self.pending is not None and not self._decided():
             self.answer(None, healthy=False)  # a new state came before the old one's answer

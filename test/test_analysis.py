@@ -15,7 +15,8 @@ from kite_control.bag import (PositionSeries, RunRecord, StateSeries, StatusSeri
                               SteeringSeries, ThrustSeries, WindSeries, read_run)
 
 KEYS = {'avg_thrust_kN', 'min_height_m', 'time_below_hmin_s', 'infeasible_steps',
-        'failed_steps', 'command_timeouts', 'solve_time_s', 'steps', 'duration_s'}
+        'failed_steps', 'command_timeouts', 'solve_time_s', 'steps', 'duration_s',
+        'deadline_misses', 'latency_s'}
 
 
 def synthetic_record() -> RunRecord:
@@ -28,7 +29,9 @@ def synthetic_record() -> RunRecord:
                                 np.array([150.0, 99.0, 120.0, 90.0, 99.995])),
         plant_status=StatusSeries(t, values={
             'Ts_s': np.full(5, 0.3), 'h_min_m': np.full(5, 100.0),
-            'timeouts': np.array([0, 0, 1, 3, 3])}),
+            'timeouts': np.array([0, 0, 1, 3, 3]),
+            'deadline_misses': np.array([0, 1, 1, 1, 2]),
+            'command_latency_s': np.array([np.nan, 0.1, 0.2, 0.4, 0.3])}),
         controller_status=StatusSeries(t, values={
             'success': np.array([True, False, False, True, True]),
             'infeasible': np.array([False, True, False, False, False]),
@@ -48,6 +51,8 @@ def test_summarize_gives_the_hand_computed_figures():
     assert s['solve_time_s'] == pytest.approx(
         {'median': 0.3, 'p95': 0.88, 'max': 1.0, 'steps': 5})  # 0.4 + 0.8 * (1.0 - 0.4)
     assert s['steps'] == 5
+    assert s['deadline_misses'] == 2
+    assert s['latency_s'] == pytest.approx({'median': 0.25, 'p95': 0.385, 'max': 0.4})
     assert s['duration_s'] == pytest.approx(1.5)
     json.dumps(s)  # plain Python numbers
 
