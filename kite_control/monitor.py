@@ -2,7 +2,7 @@
 under the worst case of the parameter ranges, and overrides the command with a
 recovery law when the kite is predicted to cross h_min or the controller is unhealthy.
 
-Checks per state: finite, not stale, time not going backwards, height against
+Checks per state: finite and physical (``state_problem``), not stale, time not going backwards, height against
 ``h_min + warn_margin_m`` (WARN) and ``h_min`` (ERROR), and a prediction: the model is
 integrated (RK4) for every corner of the box of ``E0``, ``c_tilde``, ``v0`` with the
 current command held for one sample and the recovery law flying for ``prediction_s``
@@ -28,7 +28,7 @@ from dataclasses import dataclass, field
 import casadi as ca
 import numpy as np
 
-from kite_plant.model import KiteModel
+from kite_plant.model import KiteModel, state_problem
 from kite_plant.params import KiteParameters, SettingsError, check_int, check_real
 
 OK, WARN, ERROR, STALE = 'OK', 'WARN', 'ERROR', 'STALE'
@@ -134,10 +134,11 @@ class HeightMonitor:
 
     def state(self, t: float, x) -> str | None:
         """Register a state; returns a rejection reason or None."""
-        x = np.asarray(x, dtype=float)
-        if x.shape != (3,) or not np.isfinite(x).all():
+        problem = state_problem(x)
+        if problem:
             self.rejected_states += 1
-            return f'state not finite ({x.tolist()})'
+            return problem
+        x = np.asarray(x, dtype=float)
         if self.last_state_t is not None and t < self.last_state_t:
             self.rejected_states += 1
             return f'state time went backwards ({t:g} s after {self.last_state_t:g} s)'

@@ -11,7 +11,6 @@ controller's answers will reach everyone.
 
 from __future__ import annotations
 
-import math
 import sys
 
 from diagnostic_msgs.msg import DiagnosticArray
@@ -23,10 +22,13 @@ from sensor_msgs.msg import JointState
 from kite_control.controllers import build_controller
 from kite_control.settings import load_controller_settings
 from kite_plant import messages, topics
+from kite_plant.model import state_problem
 from kite_plant.ros_params import declare_int, declare_string, run_node
 
 QOS = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
-STATE_QOS = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE)
+# A short queue: a stray message must not evict the state the plant waits for, and a
+# controller slower than Ts still answers the newest state soon.
+STATE_QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
 
 
 class NMPCNode(Node):
@@ -47,6 +49,7 @@ class NMPCNode(Node):
         self.sub_state = None
         self.steps = 0
         self.rejected_states = 0
+        self.last_t: float | None = None
         self.wait_timer = self.create_timer(0.01, self.on_wait)
         self.get_logger().info(
             f"design {self.settings.name}: N {self.settings.horizon}, "
@@ -68,10 +71,15 @@ class NMPCNode(Node):
             self.rejected_states += 1
             self.get_logger().warning(f"state rejected: {err}")
             return
-        if not all(math.isfinite(v) for v in x):
+        problem = state_problem(x)
+        t = messages.stamp_seconds(msg.header.stamp)
+        if problem is None and self.last_t is not None and t <= self.last_t:
+            problem = f'stamp {t:g} s is not after the last answered {self.last_t:g} s'
+        if problem:
             self.rejected_states += 1
-            self.get_logger().warning(f"state rejected: not finite {x}")
+            self.get_logger().warning(f"state rejected: {problem}")
             return
+        self.last_t = t
         result = self.controller.step(x)
         self.pub_cmd.publish(messages.steering_msg(msg.header.stamp, result.u))
         level = 'OK' if result.success else ('ERROR' if result.infeasible else 'WARN')

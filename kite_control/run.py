@@ -8,7 +8,7 @@ plant to finish, stops the others cleanly, and writes into ``--out``:
 - ``summary.json``: the run's figures, computed from the bag alone
 - ``trajectory.png``: phi-theta trajectory and time series
 - ``params/*.yaml``: the ROS parameter files each node was started with
-- ``logs/*.log``: each node's output
+- ``logs/*.log``: each node's output (``logs/ros/``: the ROS log files)
 """
 
 from __future__ import annotations
@@ -20,6 +20,7 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 import yaml
@@ -52,6 +53,7 @@ class RunConfig:
     clock: str = 'lockstep'
     command_timeout: float = 10.0
     monitor: str = 'gate'
+    monitor_params: dict = field(default_factory=dict)
     domain_id: int | None = None
     plot: bool = True
     quiet: bool = False
@@ -100,137 +102,197 @@ def _write_params(path: Path, node: str, params: dict) -> Path:
     return path
 
 
-def run_closed_loop(cfg: RunConfig) -> dict:
-    """Run plant, controller and recorder; returns the summary (also in summary.json)."""
-    validate(cfg)
-    out = Path(cfg.out)
-    bag = out / 'bag'
-    if bag.exists():
-        shutil.rmtree(bag)
-    for sub in ('params', 'logs'):
-        (out / sub).mkdir(parents=True, exist_ok=True)
-    say = (lambda *a: None) if cfg.quiet else (lambda *a: print('[kite-run]', *a, flush=True))
-    steps = int(round(cfg.duration / cfg.Ts))
-    lockstep = cfg.clock == 'lockstep'
-    monitor = cfg.monitor != 'off'
-    gate = cfg.monitor == 'gate'
-    # Who listens to what: the recorder hears everything; the monitor hears the state and
-    # the controller's command (gate: on its own topic, remapped) and feeds the plant.
-    plant_params = cfg.plant_parameters()
-    plant_params['state_subscribers'] = 2 + int(monitor)
-    p_plant = _write_params(out / 'params' / 'plant.yaml', 'kite_plant',
-                            {**plant_params, 'use_sim_time': False})
-    p_nmpc = _write_params(out / 'params' / 'nmpc.yaml', 'kite_nmpc',
-                           {'design': cfg.controller,
-                            'command_subscribers': 2 + int(cfg.monitor == 'observe'),
-                            'status_subscribers': 1, 'use_sim_time': False})
-    recorded = list(topics.RECORDED_TOPICS)
-    if monitor:
-        recorded += list(topics.MONITOR_TOPICS)
-    if gate:
-        recorded.append(topics.NMPC_COMMAND)
-    p_rec = _write_params(out / 'params' / 'recorder.yaml', 'kite_recorder',
-                          {'output': str(bag.resolve()), 'topics': recorded,
-                           'use_sim_time': lockstep})
-    true = KiteParameters(**cfg.true)
-    p_mon = _write_params(out / 'params' / 'monitor.yaml', 'kite_monitor',
-                          {'mode': 'gate' if gate else 'observe', 'clock_mode': cfg.clock,
-                           'Ts': cfg.Ts, 'h_min': true.h_min, 'L': true.L,
-                           'u_max': true.u_max, 'output_subscribers': 2,
-                           'use_sim_time': lockstep})
-    with open(out / 'run.json', 'w', encoding='utf-8') as f:
-        json.dump({'controller': cfg.controller, 'true': cfg.true, 'wind': cfg.wind,
-                   'x0_deg': list(cfg.x0_deg), 'duration_s': cfg.duration, 'Ts_s': cfg.Ts,
-                   'clock': cfg.clock, 'monitor': cfg.monitor,
-                   'noise_std_deg': list(cfg.noise_std_deg),
-                   'drift': cfg.drift}, f, indent=2)
+class ClosedLoop:
+    """The processes of one closed-loop run and their wiring.
 
-    def on_line(name: str, line: str) -> None:
-        if name == 'plant' and 'progress' in line and not cfg.quiet:
+    ``start()`` brings up recorder, monitor, controller and plant in that order;
+    ``wait()`` returns when the plant has finished (``on_tick`` is called every 50 ms,
+    e.g. by a fault injector); ``stop()`` ends the rest, recorder last. Processes
+    named in ``expected_exits`` may die without the run counting as failed.
+    """
+
+    def __init__(self, cfg: RunConfig) -> None:
+        validate(cfg)
+        self.cfg = cfg
+        self.out = out = Path(cfg.out)
+        self.bag = out / 'bag'
+        if self.bag.exists():
+            shutil.rmtree(self.bag)
+        for sub in ('params', 'logs'):
+            (out / sub).mkdir(parents=True, exist_ok=True)
+        self.steps = int(round(cfg.duration / cfg.Ts))
+        self.lockstep = cfg.clock == 'lockstep'
+        self.monitor = cfg.monitor != 'off'
+        self.gate = cfg.monitor == 'gate'
+        self.procs: dict[str, NodeProcess] = {}
+        self.errors: list[str] = []
+        self.expected_exits: set[str] = set()
+        self.say = (lambda *a: None) if cfg.quiet else (
+            lambda *a: print('[kite-run]', *a, flush=True))
+        # Who listens to what: the recorder hears everything; the monitor hears the state
+        # and the controller's command (gate: on its own topic, remapped), feeds the plant.
+        plant_params = cfg.plant_parameters()
+        plant_params['state_subscribers'] = 2 + int(self.monitor)
+        self.params = {
+            'plant': _write_params(out / 'params' / 'plant.yaml', 'kite_plant',
+                                   {**plant_params, 'use_sim_time': False}),
+            'controller': _write_params(
+                out / 'params' / 'nmpc.yaml', 'kite_nmpc',
+                {'design': cfg.controller,
+                 'command_subscribers': 2 + int(cfg.monitor == 'observe'),
+                 'status_subscribers': 1, 'use_sim_time': False}),
+        }
+        self.recorded = list(topics.RECORDED_TOPICS)
+        if self.monitor:
+            self.recorded += list(topics.MONITOR_TOPICS)
+        if self.gate:
+            self.recorded.append(topics.NMPC_COMMAND)
+        self.params['recorder'] = self.recorder_params(self.bag, 'recorder')
+        true = KiteParameters(**cfg.true)
+        self.params['monitor'] = _write_params(
+            out / 'params' / 'monitor.yaml', 'kite_monitor',
+            {'mode': 'gate' if self.gate else 'observe', 'clock_mode': cfg.clock,
+             'Ts': cfg.Ts, 'h_min': true.h_min, 'L': true.L, 'u_max': true.u_max,
+             'output_subscribers': 2, 'use_sim_time': self.lockstep, **cfg.monitor_params})
+        with open(out / 'run.json', 'w', encoding='utf-8') as f:
+            json.dump({'controller': cfg.controller, 'true': cfg.true, 'wind': cfg.wind,
+                       'x0_deg': list(cfg.x0_deg), 'duration_s': cfg.duration, 'Ts_s': cfg.Ts,
+                       'clock': cfg.clock, 'monitor': cfg.monitor,
+                       'noise_std_deg': list(cfg.noise_std_deg), 'drift': cfg.drift}, f,
+                      indent=2)
+        self._lock: DomainLock | None = None
+        self._starts: dict[str, int] = {}
+        self.env: dict[str, str] = {}
+
+    def recorder_params(self, bag: Path, name: str) -> Path:
+        return _write_params(self.out / 'params' / f'{name}.yaml', 'kite_recorder',
+                             {'output': str(bag.resolve()), 'topics': self.recorded,
+                              'use_sim_time': self.lockstep})
+
+    @property
+    def domain(self) -> int:
+        assert self._lock is not None and self._lock.domain is not None
+        return self._lock.domain
+
+    def _on_line(self, name: str, line: str) -> None:
+        if name == 'plant' and 'progress' in line and not self.cfg.quiet:
             print(f'[kite-run] {line.split("] ")[-1]}', flush=True)
 
-    t_wall = time.monotonic()
-    procs: dict[str, NodeProcess] = {}
-    errors: list[str] = []
-    with DomainLock(cfg.domain_id) as lock:
-        env = ros_environment(lock.domain, out / 'logs')
-        say(f"{cfg.controller} on E0 {cfg.true.get('E0')}, c_tilde {cfg.true.get('c_tilde')}, "
-            f"{cfg.wind.get('kind')} wind, {steps} samples, {cfg.clock}, "
-            f"ROS_DOMAIN_ID {lock.domain}")
-        try:
-            def start(name: str, exe: str, params: Path, extra=()) -> NodeProcess:
-                argv = node_command(exe) + ['--ros-args', '--params-file', str(params),
-                                            *extra]
-                p = NodeProcess(name, argv, env, out / 'logs' / f'{name}.log', on_line)
-                procs[name] = p.start()
-                return p
+    def start_node(self, name: str, params: Path | None = None) -> NodeProcess:
+        exe = {'plant': 'plant_node', 'controller': 'nmpc_node', 'monitor': 'monitor_node'
+               }.get(name, 'recorder_node')
+        extra = (['-r', f'{topics.STEERING_CMD}:={topics.NMPC_COMMAND}']
+                 if name == 'controller' and self.gate else [])
+        argv = node_command(exe) + ['--ros-args', '--params-file',
+                                    str(params or self.params[name]), *extra]
+        self._starts[name] = self._starts.get(name, 0) + 1
+        n = self._starts[name]
+        log = self.out / 'logs' / (f'{name}.log' if n == 1 else f'{name}.{n}.log')
+        proc = NodeProcess(name, argv, self.env, log, self._on_line).start()
+        self.procs[name] = proc
+        if exe == 'recorder_node' and not proc.wait_for_line('kite_recorder ready', 60.0):
+            raise RuntimeError(f'the {name} did not start: see {proc.log_path}')
+        return proc
 
-            rec = start('recorder', 'recorder_node', p_rec)
-            if not rec.wait_for_line('kite_recorder ready', 60.0):
-                raise RuntimeError('the recorder did not start: see ' + str(rec.log_path))
-            if monitor:
-                start('monitor', 'monitor_node', p_mon)
-            start('controller', 'nmpc_node', p_nmpc,
-                  ['-r', f'{topics.STEERING_CMD}:={topics.NMPC_COMMAND}'] if gate else ())
-            plant = start('plant', 'plant_node', p_plant)
-            budget = 120.0 + steps * (cfg.command_timeout + 1.0)
-            while plant.returncode is None:
-                for name in [n for n in ('controller', 'monitor', 'recorder') if n in procs]:
-                    if procs[name].returncode is not None:
-                        raise RuntimeError(f"the {name} exited early with status "
-                                           f"{procs[name].returncode}: see {procs[name].log_path}")
-                if time.monotonic() - t_wall > budget:
-                    raise RuntimeError(f'the run took longer than {budget:.0f} s')
-                time.sleep(0.05)
-            if plant.returncode != 0:
-                errors.append(f'the plant exited with status {plant.returncode}: see '
-                              f'{plant.log_path}')
+    def start(self) -> None:
+        self._lock = DomainLock(self.cfg.domain_id)
+        self.env = ros_environment(self.domain, self.out / 'logs' / 'ros')
+        cfg = self.cfg
+        self.say(f"{cfg.controller} on E0 {cfg.true.get('E0')}, c_tilde "
+                 f"{cfg.true.get('c_tilde')}, {cfg.wind.get('kind')} wind, {self.steps} "
+                 f"samples, {cfg.clock}, monitor {cfg.monitor}, ROS_DOMAIN_ID {self.domain}")
+        self.t_start = time.monotonic()
+        self.start_node('recorder')
+        if self.monitor:
+            self.start_node('monitor')
+        self.start_node('controller')
+        self.start_node('plant')
+
+    def wait(self, on_tick: Callable[[], None] | None = None) -> None:
+        plant = self.procs['plant']
+        budget = 120.0 + self.steps * (self.cfg.command_timeout + 1.0)
+        while plant.returncode is None:
+            for name, proc in self.procs.items():
+                if name != 'plant' and name not in self.expected_exits \
+                        and proc.returncode is not None:
+                    raise RuntimeError(f"the {name} exited early with status "
+                                       f"{proc.returncode}: see {proc.log_path}")
+            if time.monotonic() - self.t_start > budget:
+                raise RuntimeError(f'the run took longer than {budget:.0f} s')
+            if on_tick is not None:
+                on_tick()
+            time.sleep(0.05)
+        if plant.returncode != 0:
+            self.errors.append(f'the plant exited with status {plant.returncode}: see '
+                               f'{plant.log_path}')
+
+    def stop(self) -> None:
+        """Stop every process, the recorder(s) last, so they see every message."""
+        order = sorted(self.procs, key=lambda n: n.startswith('recorder'))
+        for name in order:
+            proc = self.procs[name]
+            expected = name in self.expected_exits and proc.returncode is not None
+            code = proc.stop()
+            if code not in (0, -2, 130) and name != 'plant' and not expected:
+                self.errors.append(f'the {name} stopped with status {code}: see '
+                                   f'{proc.log_path}')
+        if self._lock is not None:
+            self._lock.release()
+        self.wall_time = time.monotonic() - self.t_start
+
+    def run(self, on_tick: Callable[[], None] | None = None) -> None:
+        try:
+            self.start()
+            self.wait(on_tick)
         except (RuntimeError, KeyboardInterrupt) as err:
-            errors.append(str(err) or type(err).__name__)
+            self.errors.append(str(err) or type(err).__name__)
         finally:
-            # Stop the recorder last, so it sees every message.
-            for name in ('plant', 'controller', 'monitor', 'recorder'):
-                if name in procs:
-                    code = procs[name].stop()
-                    if code not in (0, -2, 130) and name != 'plant':
-                        errors.append(f'the {name} stopped with status {code}: see '
-                                      f'{procs[name].log_path}')
-    wall = time.monotonic() - t_wall
-    if errors and not (bag / 'metadata.yaml').exists():
-        raise RuntimeError('; '.join(errors))
+            self.stop()
+
+
+def run_summary(loop: ClosedLoop, bag: Path | None = None) -> dict:
+    """The run's figures from its bag, written to summary.json (and the plot)."""
     from kite_control.analysis import plot_trajectory, summarize
     from kite_control.bag import read_run
+    cfg, bag = loop.cfg, bag or loop.bag
+    if loop.errors and not (bag / 'metadata.yaml').exists():
+        raise RuntimeError('; '.join(loop.errors))
     record = read_run(bag)
     summary = summarize(record)
-    summary['controller'] = cfg.controller
-    summary['true'] = cfg.true
-    summary['clock'] = cfg.clock
-    summary['wall_time_s'] = wall
-    summary['messages'] = {'state': len(record.state.t), 'command': len(record.steering.t)}
-    summary['monitor'] = cfg.monitor
-    if monitor:
+    summary.update(controller=cfg.controller, true=cfg.true, clock=cfg.clock,
+                   wall_time_s=loop.wall_time,
+                   messages={'state': len(record.state.t), 'command': len(record.steering.t)},
+                   monitor=cfg.monitor)
+    if loop.monitor:
         ov = record.monitor_status.get('override')
         summary['monitor_overrides'] = int(np.count_nonzero(np.asarray(ov, dtype=bool))) \
             if ov is not None else 0
-    complete = len(record.state.t) == steps and len(record.steering.t) >= steps
-    summary['complete'] = bool(complete and not errors)
-    if errors:
-        summary['errors'] = errors
-    with open(out / 'summary.json', 'w', encoding='utf-8') as f:
+    complete = len(record.state.t) == loop.steps and len(record.steering.t) >= loop.steps
+    summary['complete'] = bool(complete and not loop.errors)
+    if loop.errors:
+        summary['errors'] = loop.errors
+    with open(loop.out / 'summary.json', 'w', encoding='utf-8') as f:
         json.dump(summary, f, indent=2)
     if cfg.plot:
-        plot_trajectory(record, out / 'trajectory.png',
+        plot_trajectory(record, loop.out / 'trajectory.png',
                         title=f"{cfg.controller}, E0 {cfg.true.get('E0')}, "
                               f"c_tilde {cfg.true.get('c_tilde')}")
     if summary['avg_thrust_kN'] is None:
-        say(f"done in {wall:.1f} s: no samples recorded -> {out}")
+        loop.say(f"done in {loop.wall_time:.1f} s: no samples recorded -> {loop.out}")
     else:
-        say(f"done in {wall:.1f} s: avg thrust {summary['avg_thrust_kN']:.2f} kN, "
-            f"min height {summary['min_height_m']:.2f} m, "
-            f"below h_min {summary['time_below_hmin_s']:.1f} s, "
-            f"infeasible {summary['infeasible_steps']}, failed {summary['failed_steps']}, "
-            f"solve median {summary['solve_time_s']['median'] * 1e3:.1f} ms -> {out}")
+        loop.say(f"done in {loop.wall_time:.1f} s: avg thrust {summary['avg_thrust_kN']:.2f} kN,"
+                 f" min height {summary['min_height_m']:.2f} m, "
+                 f"below h_min {summary['time_below_hmin_s']:.1f} s, "
+                 f"infeasible {summary['infeasible_steps']}, failed {summary['failed_steps']}, "
+                 f"solve median {summary['solve_time_s']['median'] * 1e3:.1f} ms -> {loop.out}")
     return summary
+
+
+def run_closed_loop(cfg: RunConfig) -> dict:
+    """Run recorder, monitor, controller and plant; returns the summary (summary.json)."""
+    loop = ClosedLoop(cfg)
+    loop.run()
+    return run_summary(loop)
 
 
 def _triple(text: str) -> tuple[float, float, float]:

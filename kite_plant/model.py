@@ -41,6 +41,25 @@ def kite_equations(x, u, p, params: KiteParameters):
     return ca.vertcat(theta_dot, phi_dot, psi_dot), T_F, h
 
 
+def state_problem(x) -> str | None:
+    """Why ``x = [theta, phi, psi]`` [rad] is not a usable kite state, or None.
+
+    theta must lie in (0, pi/2) (between the water and the zenith), |phi| <= pi/2, and
+    every value must be finite.
+    """
+    try:
+        theta, phi, psi = (float(v) for v in x)
+    except (TypeError, ValueError):
+        return f'state must be three numbers [theta, phi, psi], got {x!r}'
+    if not all(np.isfinite([theta, phi, psi])):
+        return f'state not finite ({[theta, phi, psi]})'
+    if not 0.0 < theta < np.pi / 2:
+        return f'theta = {theta:g} rad outside (0, pi/2)'
+    if abs(phi) > np.pi / 2:
+        return f'phi = {phi:g} rad outside [-pi/2, pi/2]'
+    return None
+
+
 @dataclass(frozen=True)
 class KiteModel:
     """CasADi functions of the kite model for fixed geometry ``params``.
