@@ -224,7 +224,8 @@ def run_chaos(cfg: RunConfig, restart_after_s: float = 3.0) -> dict:
             covered = bool(window.any() and override[window].all())
             after = np.concatenate([c.t for c in cs]) if cs else np.zeros(0)
             resumed = bool(np.any(after > t0 + restart_after_s))
-            handed_back = bool(len(override) and not override[-1])
+            restarted = t0 + restart_after_s
+            handed_back = bool(np.any(~override[override_t > restarted]))
             out.update(monitor_covered_the_gap=covered, controller_resumed=resumed,
                        handed_back=handed_back, ok=f.done and covered and resumed and handed_back)
         elif f.name == 'recorder_kill':

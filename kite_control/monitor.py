@@ -253,7 +253,9 @@ class HeightMonitor:
             self.overrides += 1
             u = self.recovery_input(x)
             level = max(level, WARN, key=_RANK.get)
-            message = 'override: ' + self.override_reason
+            now = '; '.join(reasons) or (f'holding: {self._healthy_run} of '
+                                         f'{s.hold_samples + 1} safe samples')
+            message = f'override (since: {self.override_reason}): {now}'
         else:
             u = u_eval
             message = '; '.join(reasons) or 'ok'

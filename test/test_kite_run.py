@@ -1,0 +1,76 @@
+"""kite-run and kite-chaos as a user runs them: separate processes over DDS."""
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from kite_control.analysis import summarize
+from kite_control.bag import read_run
+
+RUN = [sys.executable, '-m', 'kite_control.run']
+
+
+def kite_run(tmp_path, name, *args, timeout=300):
+    out = tmp_path / name
+    proc = subprocess.run(RUN + ['--out', str(out), '--quiet', *args], capture_output=True,
+                          text=True, timeout=timeout)
+    return proc, out
+
+
+def test_lockstep_run_is_complete_recorded_and_deterministic(tmp_path):
+    args = ['--controller', 'standard_1', '--E0', '5', '--c-tilde', '0.028', '--wind', 'sinusoid',
+            '--duration', '3.6', '--no-plot']
+    results = []
+    for name in ('a', 'b'):
+        proc, out = kite_run(tmp_path, name, *args)
+        assert proc.returncode == 0, proc.stderr
+        summary = json.loads((out / 'summary.json').read_text())
+        assert summary['complete'] and summary['steps'] == 12
+        record = read_run(out / 'bag')
+        assert record.counts['/kite/state'] == 12 and record.counts['/kite/steering_cmd'] == 12
+        assert record.counts['/kite/nmpc/steering_cmd'] == 12   # the monitor gates by default
+        recomputed = summarize(record)
+        for key in ('avg_thrust_kN', 'min_height_m', 'time_below_hmin_s', 'infeasible_steps'):
+            assert summary[key] == recomputed[key]
+        results.append(summary['avg_thrust_kN'])
+    assert results[0] == pytest.approx(results[1], abs=1e-6)
+
+
+def test_realtime_run_measures_latency_and_deadline_misses(tmp_path):
+    proc, out = kite_run(tmp_path, 'rt', '--controller', 'standard_1', '--clock', 'realtime',
+                         '--duration', '6', '--no-plot', '--monitor', 'off')
+    assert proc.returncode == 0, proc.stderr
+    s = json.loads((out / 'summary.json').read_text())
+    assert s['clock'] == 'realtime' and s['steps'] == 20
+    assert 0.0 < s['latency_s']['median'] < 0.3
+    assert s['latency_s']['max'] >= s['latency_s']['p95'] >= s['latency_s']['median']
+    assert 0 <= s['deadline_misses'] <= 20
+
+
+@pytest.mark.parametrize('args,field', [
+    (['--E0', '50'], 'E0 = 50.0'),
+    (['--controller', 'nonexistent'], 'design'),
+    (['--duration', '-1'], 'duration'),
+    (['--x0', '95,0,0'], 'x0_deg.theta'),
+])
+def test_bad_input_is_refused_with_the_field_before_anything_starts(tmp_path, args, field):
+    proc, out = kite_run(tmp_path, 'bad', *args, timeout=60)
+    assert proc.returncode == 2
+    assert field in proc.stderr and 'Traceback' not in proc.stderr
+    assert not (out / 'bag').exists()
+
+
+def test_chaos_run_keeps_every_promise(tmp_path):
+    out = tmp_path / 'chaos'
+    proc = subprocess.run([sys.executable, '-m', 'kite_control.chaos', '--controller',
+                           'standard_1', '--duration', '30', '--out', str(out), '--json'],
+                          capture_output=True, text=True, timeout=600)
+    report = json.loads(proc.stdout)
+    assert proc.returncode == 0, (report['promises'], proc.stderr[-2000:])
+    assert report['min_height_m'] >= 99.0
+    assert set(report['faults']) == {'bad_states', 'bad_commands', 'stale_burst',
+                                     'controller_kill', 'recorder_kill'}
+    assert all(f['ok'] for f in report['faults'].values())
+    assert report['faults']['recorder_kill']['lost_before_kill_s'] <= 1.0 + 0.3
