@@ -91,13 +91,9 @@ class KiteParameters:
         for name, (low, high, low_open) in PARAMETER_RANGES.items():
             value = check_real(name, getattr(self, name), low, high, low_open=low_open)
             object.__setattr__(self, name, value)
-        # The glide ratio must stay positive over the whole input range.
-        e_min = self.E0 - self.c_tilde * self.u_max ** 2
-        if e_min <= 0.0:
-            raise SettingsError(
-                'c_tilde', self.c_tilde,
-                f"values with E0 - c_tilde * u_max^2 > 0 (here E0 = {self.E0:g}, "
-                f"u_max = {self.u_max:g}, so c_tilde < {self.E0 / self.u_max ** 2:g})")
+        # E0 - c_tilde * u^2 may turn negative at full deflection (E0 = 3, c_tilde = 0.04
+        # does, at |u| > 8.7): the published study's grid contains that case, so it is
+        # allowed; the optimiser avoids such inputs since they cost thrust.
 
     def replace(self, **changes: float) -> 'KiteParameters':
         """Return a copy with some fields changed (validated again)."""

@@ -6,8 +6,9 @@ once the sample's input is applied, /kite/thrust and /kite/plant/status; subscri
 
 Clock modes (parameter ``clock_mode``):
 - ``lockstep``: the plant is the clock; it publishes /clock and the state at t_k, waits
-  for the command stamped t_k (or ``command_timeout`` s of wall time: then the last
-  command is applied and counted), then integrates to t_k+1. Deterministic.
+  for the command stamped t_k (or ``command_timeout`` s of wall time, ``startup_timeout``
+  for the first sample: then the last command is applied and counted), then integrates
+  to t_k+1. Deterministic.
 - ``realtime``: samples follow the wall clock every Ts; the latest command is applied
   from its arrival; the delay from state to command is measured.
 """
@@ -148,7 +149,9 @@ class PlantNode(Node):
                 self.exit_code = 3
                 self.finish()
             return
-        if self.mode == 'lockstep' and now - self.sample_wall > self.command_timeout:
+        # The first answer may take a cold-start solve: it gets the start-up timeout.
+        limit = self.startup_timeout if self.session.current.k == 0 else self.command_timeout
+        if self.mode == 'lockstep' and now - self.sample_wall > limit:
             self.end_sample()
 
     # --- samples -----------------------------------------------------------------

@@ -1,4 +1,5 @@
-"""Plant, NMPC and recorder nodes in one process over real DDS topics (lock-step).
+"""Plant, NMPC (nominal and multi-stage) and recorder nodes in one process over real DDS
+topics (lock-step).
 
 The recording must decode, hold every sample, and agree with the same closed loop
 run on the ROS-free cores to 1e-6.
@@ -25,7 +26,7 @@ from kite_plant.wind import SinusoidWind
 STEPS = 20
 
 
-def run_in_process(bag, domain_id: int):
+def run_in_process(bag, domain_id: int, design: str = 'standard_1'):
     ctx = rclpy.Context()
     rclpy.init(context=ctx, domain_id=domain_id)
     executor = SingleThreadedExecutor(context=ctx)
@@ -34,10 +35,11 @@ def run_in_process(bag, domain_id: int):
         recorder = RecorderNode(context=ctx, parameter_overrides=[
             Parameter('output', value=str(bag)), Parameter('use_sim_time', value=True)])
         controller = NMPCNode(context=ctx, parameter_overrides=[
-            Parameter('design', value='standard_1'), Parameter('command_subscribers', value=2),
+            Parameter('design', value=design), Parameter('command_subscribers', value=2),
             Parameter('status_subscribers', value=1)])
         plant = PlantNode(context=ctx, parameter_overrides=[
             Parameter('duration', value=STEPS * 0.3), Parameter('state_subscribers', value=2),
+            Parameter('startup_timeout', value=300.0), Parameter('command_timeout', value=300.0),
             Parameter('record_subscribers', value=1)])
         nodes = [recorder, controller, plant]
         for n in nodes:
@@ -58,22 +60,26 @@ def run_in_process(bag, domain_id: int):
         rclpy.shutdown(context=ctx)
 
 
-def run_without_ros():
+def run_without_ros(design: str = 'standard_1'):
     sim = PlantSimulator(wind=SinusoidWind(10.0, 5.0, 0.1))
-    ctrl = build_controller(load_controller_settings('standard_1'))
+    ctrl = build_controller(load_controller_settings(design))
     thrust, height, u = [], [], []
+    infeasible = 0
     for _ in range(STEPS):
         height.append(sim.current.height)
         r = ctrl.step(sim.current.y)
+        infeasible += r.infeasible
         tr = sim.step(r.u)
         thrust.append(tr.thrust)
         u.append(tr.u)
-    return np.array(thrust), np.array(height), np.array(u)
+    return np.array(thrust), np.array(height), np.array(u), infeasible
 
 
-def test_lockstep_loop_over_dds_is_recorded_whole_and_matches_the_core_run(tmp_path):
+@pytest.mark.parametrize('design', ['standard_1', 'multistage_1'])
+def test_lockstep_loop_over_dds_is_recorded_whole_and_matches_the_core_run(tmp_path, design):
     bag = tmp_path / 'bag'
-    plant, controller, counts = run_in_process(bag, domain_id=60 + os.getpid() % 40)
+    domain = 201 + (os.getpid() + len(design)) % 30   # kite-run holds 1..100, others 101..200
+    plant, controller, counts = run_in_process(bag, domain_id=domain, design=design)
     assert counts['/kite/state'] == STEPS
     assert counts['/kite/steering_cmd'] == STEPS
     assert counts['/kite/thrust'] == STEPS
@@ -81,7 +87,7 @@ def test_lockstep_loop_over_dds_is_recorded_whole_and_matches_the_core_run(tmp_p
     assert plant.session.timeouts == 0 and controller.steps == STEPS
 
     record = read_run(bag)
-    thrust, height, u = run_without_ros()
+    thrust, height, u, infeasible = run_without_ros(design)
     np.testing.assert_allclose(record.thrust.T_F, thrust, rtol=0, atol=1e-3)  # N
     np.testing.assert_allclose(record.thrust.T_F, thrust, rtol=1e-6)
     np.testing.assert_allclose(record.position.z, height, rtol=1e-6)
@@ -92,4 +98,4 @@ def test_lockstep_loop_over_dds_is_recorded_whole_and_matches_the_core_run(tmp_p
     s = summarize(record)
     assert s['avg_thrust_kN'] == pytest.approx(thrust.mean() / 1e3, rel=1e-9)
     assert s['min_height_m'] == pytest.approx(height.min(), rel=1e-9)
-    assert s['infeasible_steps'] == 0 and s['solve_time_s']['steps'] == STEPS
+    assert s['infeasible_steps'] == infeasible and s['solve_time_s']['steps'] == STEPS

@@ -54,7 +54,8 @@ def test_parameters_refuse_values_outside_their_range_by_name():
     with pytest.raises(SettingsError, match='v0'):
         KiteParameters(v0=float('nan'))
     with pytest.raises(SettingsError, match='c_tilde'):
-        KiteParameters(E0=3.0, c_tilde=0.05)  # E would turn negative at |u| = 10
+        KiteParameters(c_tilde=-0.01)
+    KiteParameters(E0=3.0, c_tilde=0.04)  # the study's hardest case is a valid plant
     with pytest.raises(SettingsError, match='model.foo'):
         KiteParameters.from_mapping({'foo': 1.0}, where='model')
     assert KiteParameters().L == 400.0 and KiteParameters().h_min == 100.0
