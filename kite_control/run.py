@@ -267,7 +267,15 @@ def run_summary(loop: ClosedLoop, bag: Path | None = None) -> dict:
         ov = record.monitor_status.get('override')
         summary['monitor_overrides'] = int(np.count_nonzero(np.asarray(ov, dtype=bool))) \
             if ov is not None else 0
-    complete = len(record.state.t) == loop.steps and len(record.steering.t) >= loop.steps
+    sources = record.plant_status.get('command_source')
+    crashed = bool(sources is not None and len(sources) and sources[-1] == 'crashed')
+    summary['crashed'] = crashed
+    if crashed:
+        summary['crash_time_s'] = float(record.plant_status.t[-1])
+        loop.say(f"the kite hit the water at t = {summary['crash_time_s']:.1f} s")
+    states = len(record.state.t)
+    complete = (states == loop.steps and len(record.steering.t) >= loop.steps) or (
+        crashed and len(record.thrust.t) == states - 1)
     summary['complete'] = bool(complete and not loop.errors)
     if loop.errors:
         summary['errors'] = loop.errors

@@ -248,14 +248,15 @@ def tabulate(out: Path, name: str, runs: list[StudyRun], summaries: list[dict]) 
                      'failed_steps': s.get('failed_steps'),
                      'solve_time_s': {k: (s.get('solve_time_s') or {}).get(k)
                                       for k in ('median', 'p95', 'max')},
+                     'crashed': bool(s.get('crashed')), 'crash_time_s': s.get('crash_time_s'),
                      'complete': bool(s.get('complete'))})
     controllers = list(dict.fromkeys(r['controller'] for r in rows))
     case_key = lambda r: tuple((k, r[k]) for k in ('E0', 'c_tilde', 'L', 'A', 'h_min', 'rho') if k in r)
     cases = list(dict.fromkeys(case_key(r) for r in rows))
     cell = {(case_key(r), r['controller']): r for r in rows}
     clean = [c for c in cases if all(
-        (c, ctrl) in cell and cell[(c, ctrl)]['complete'] and not cell[(c, ctrl)]['infeasible_steps']
-        for ctrl in controllers)]
+        (c, ctrl) in cell and cell[(c, ctrl)]['complete'] and not cell[(c, ctrl)]['crashed']
+        and not cell[(c, ctrl)]['infeasible_steps'] for ctrl in controllers)]
     average = {}
     for ctrl in controllers:
         vals = [cell[(c, ctrl)]['avg_thrust_kN'] for c in clean]
@@ -279,13 +280,16 @@ def tabulate(out: Path, name: str, runs: list[StudyRun], summaries: list[dict]) 
         return '-' if v is None else format(v, spec)
     head = '| case (E0, c_tilde) | ' + ' | '.join(controllers) + ' |'
     sep = '|---' * (len(controllers) + 1) + '|'
-    md = ['## Average thrust over the run [kN] (`inf.`: a solve was infeasible)', '', head, sep]
+    md = ['## Average thrust over the run [kN] (`inf.`: a solve was infeasible; crashed: the '
+          'kite hit the water and the run ended)', '', head, sep]
     for c in cases:
         cells = []
         for ctrl in controllers:
             r = cell.get((c, ctrl))
             if r is None or not r['complete']:
                 cells.append('failed')
+            elif r['crashed']:
+                cells.append(f"crashed at {r['crash_time_s']:.0f} s")
             elif r['infeasible_steps']:
                 cells.append(f"inf. ({r['avg_thrust_kN']:.2f})")
             else:

@@ -11,6 +11,9 @@ Clock modes (parameter ``clock_mode``):
   to t_k+1. Deterministic.
 - ``realtime``: samples follow the wall clock every Ts; the latest command is applied
   from its arrival; the delay from state to command is measured.
+
+A kite at or under the water (h <= 0) ends the run: its state is published with a last
+plant status ``crashed`` (ERROR).
 """
 
 from __future__ import annotations
@@ -190,7 +193,20 @@ class PlantNode(Node):
         k, n = self.session.current.k, self.session.steps
         if n >= 10 and k % (n // 10) == 0:
             self.get_logger().info(f"progress: t = {k * self.Ts:.1f} s of {n * self.Ts:.1f} s")
-        if self.session.done:
+        if self.session.crashed:
+            s = self.session.current
+            self.get_logger().error(f"the kite hit the water at t = {s.t:.1f} s "
+                                    f"(height {s.height:.1f} m): the run ends")
+            self.publish_sample()
+            self.pub_status.publish(messages.status_array(
+                messages.time_msg(s.t), 'kite_plant', 'ERROR', 'crashed', {
+                    'step': s.k, 't_s': s.t, 'Ts_s': self.Ts, 'h_min_m': self.params.h_min,
+                    'E0': s.E0, 'c_tilde': s.c_tilde, 'v0': s.v0,
+                    'u_applied': self.session.last_u, 'command_source': 'crashed',
+                    'timeouts': self.session.timeouts,
+                    'deadline_misses': self.session.deadline_misses, 'clock_mode': self.mode}))
+            self.finish()
+        elif self.session.done:
             self.finish()
         else:
             self.publish_sample()

@@ -51,8 +51,13 @@ class PlantSession:
         return self.simulator.current
 
     @property
+    def crashed(self) -> bool:
+        """The kite is at or under the water (h <= 0): the run is over."""
+        return self.current.height <= 0.0 or not self.current.x[0] > 0.0
+
+    @property
     def done(self) -> bool:
-        return self.current.k >= self.steps
+        return self.current.k >= self.steps or self.crashed
 
     def answers_current(self, stamp_s: float) -> bool:
         return abs(stamp_s - self.current.t) < STAMP_TOLERANCE_S

@@ -12,8 +12,11 @@ if [ ! -x "$VENV/bin/python" ] || [ "$(cat "$STAMP" 2>/dev/null)" != "$want" ]; 
   "$PY" -c 'import sys; sys.exit(0 if sys.version_info[:2] >= (3, 11) else 1)' \
     || { echo "[setup] Python 3.11 or newer is needed (found $("$PY" --version))" >&2; exit 1; }
   [ -x "$VENV/bin/python" ] || "$PY" -m venv "$VENV"
-  "$VENV/bin/python" -m pip install -q --disable-pip-version-check -r "$ROOT/requirements-dev.txt"
-  "$VENV/bin/python" -m pip install -q --disable-pip-version-check --no-deps -e "$ROOT"
+  # (pip's warnings about unreadable local index folders of this machine are dropped)
+  quiet_pip() { "$VENV/bin/python" -m pip install -q --disable-pip-version-check "$@" \
+    2> >(grep -v 'is neither a file nor a directory' >&2); }
+  quiet_pip -r "$ROOT/requirements-dev.txt"
+  quiet_pip --no-deps -e "$ROOT"
   echo "$want" > "$STAMP"
 fi
 export PATH="$VENV/bin:$PATH"
