@@ -12,6 +12,9 @@ storage) and bounds what a crash can lose:
   ``max_chunk_seconds`` before the last one.
 - Schemas and channels are written outside chunks, straight to the file, when a topic
   gets its first message, so a killed recording still carries its message definitions.
+- Each channel's metadata holds ``offered_qos_profiles`` and ``topic_type_hash`` (the
+  RIHS01 type description hash), as rosbag2 Jazzy's MCAP storage writes them;
+  metadata.yaml holds the same hash as ``type_description_hash``.
 
 :func:`recover` turns such a killed recording (no footer, no metadata.yaml) back into a
 valid rosbag2 directory with every message of the complete chunks.
@@ -146,9 +149,12 @@ class _BoundedMcapWriter(McapWriter):
         self.bio.flush()
 
     def add_connection(self, connection: Connection, offered_qos_profiles: str) -> None:
+        # rosbag2 Jazzy's MCAP storage writes both keys (rosbags 0.11.9 only the first).
         metadata = BytesIO()
         write_string(metadata, 'offered_qos_profiles')
         write_string(metadata, offered_qos_profiles)
+        write_string(metadata, 'topic_type_hash')
+        write_string(metadata, connection.digest)
         ext = cast(ConnectionExtRosbag2, connection.ext)
         self.channels.append(Channel(connection.id, connection.msgtype, connection.topic,
                                      ext.serialization_format, metadata.getvalue()))
