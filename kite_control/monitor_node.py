@@ -7,8 +7,8 @@ recovery law's when the kite is predicted to cross h_min or the controller is st
 ``mode: observe``: listens to /kite/steering_cmd and reports what it would do.
 
 Each state is answered once: when the controller's command for it arrives, or when
-none came within the answer timeout (lock-step: ``answer_timeout_s`` of wall time once
-the controller has answered once, ``startup_timeout_s`` before; real-time:
+none came within the answer timeout (lock-step: ``answer_timeout_s`` of wall time, 20 s,
+once the controller has answered once, ``startup_timeout_s`` before; real-time:
 ``stale_command_s``, default 2 Ts). Publishes /diagnostics (DiagnosticArray, 1 Hz and
 on every level change) and /kite/monitor/status (one DiagnosticArray per decision).
 The checks and the recovery law live in :mod:`kite_control.monitor`.
@@ -71,8 +71,10 @@ class MonitorNode(Node):
             k_phi=declare_float(self, 'k_phi', 1.0, 0.0, 100.0, 'recovery phi gain [-]'),
             u_max=declare_float(self, 'u_max', 10.0, 0.001, 100.0, 'input bound [-]'),
             L=declare_float(self, 'L', 400.0, 1.0, 5000.0, 'tether length [m]'))
-        self.answer_timeout = declare_float(self, 'answer_timeout_s', 2.0, 0.001, 3600.0,
-                                            'lock-step: wall time to wait for the controller')
+        self.answer_timeout = declare_float(
+            self, 'answer_timeout_s', 20.0, 0.001, 3600.0,
+            'lock-step: wall time to wait for the controller (keep it under the plant\'s '
+            'command_timeout, and above the slowest solve, or lock-step is not deterministic)')
         self.startup_timeout = declare_float(self, 'startup_timeout_s', 120.0, 0.001, 3600.0,
                                              'wall time to wait for the first command')
         self.output_subscribers = declare_int(self, 'output_subscribers', 1, 0, 100,

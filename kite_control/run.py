@@ -51,7 +51,7 @@ class RunConfig:
     duration: float = 150.0
     Ts: float = 0.3
     clock: str = 'lockstep'
-    command_timeout: float = 10.0
+    command_timeout: float = 30.0
     monitor: str = 'gate'
     monitor_params: dict = field(default_factory=dict)
     domain_id: int | None = None
@@ -153,7 +153,8 @@ class ClosedLoop:
             out / 'params' / 'monitor.yaml', 'kite_monitor',
             {'mode': 'gate' if self.gate else 'observe', 'clock_mode': cfg.clock,
              'Ts': cfg.Ts, 'h_min': true.h_min, 'L': true.L, 'u_max': true.u_max,
-             'output_subscribers': 2, 'use_sim_time': self.lockstep, **cfg.monitor_params})
+             'output_subscribers': 2, 'use_sim_time': self.lockstep,
+             'answer_timeout_s': 2.0 * cfg.command_timeout / 3.0, **cfg.monitor_params})
         with open(out / 'run.json', 'w', encoding='utf-8') as f:
             json.dump({'controller': cfg.controller, 'true': cfg.true, 'wind': cfg.wind,
                        'x0_deg': list(cfg.x0_deg), 'duration_s': cfg.duration, 'Ts_s': cfg.Ts,
@@ -350,8 +351,9 @@ def parser() -> argparse.ArgumentParser:
     r.add_argument('--duration', type=float, default=150.0, help='run length [s] (default 150)')
     r.add_argument('--clock', choices=('lockstep', 'realtime'), default='lockstep',
                    help='lockstep (deterministic) or realtime (wall clock at Ts)')
-    r.add_argument('--command-timeout', type=float, default=10.0,
-                   help='lock-step: wall time the plant waits for a command [s]')
+    r.add_argument('--command-timeout', type=float, default=30.0,
+                   help='lock-step: wall time the plant waits for a command [s] (the monitor '
+                        'waits two thirds of it for the controller)')
     r.add_argument('--monitor', choices=MONITOR_MODES, default='gate',
                    help='height-safety monitor: gate (between controller and plant, '
                         'overrides when needed; default), observe (reports only), off')
