@@ -113,10 +113,12 @@ def summarize(record: RunRecord) -> dict[str, Any]:
 
 def bag_figures(record: RunRecord) -> dict[str, Any]:
     """The figures of kite-run's summary.json that the recording holds: :func:`summarize`,
-    ``messages`` ({state, command} counts) and, when the monitor status topic was
-    recorded, ``monitor_overrides`` (status messages with ``override`` true). The other
-    keys of summary.json describe the run's configuration and processes (controller,
-    true, clock, monitor, wall_time_s, complete, errors)."""
+    ``messages`` ({state, command} counts), when the monitor status topic was recorded
+    ``monitor_overrides`` (status messages with ``override`` true), ``crashed`` (the
+    plant's last command source is ``crashed``: the kite hit the water) and then
+    ``crash_time_s`` (the stamp of that last plant status [s]). The other keys of
+    summary.json describe the run's configuration and processes (controller, true,
+    clock, monitor, wall_time_s, complete, errors)."""
     figures = summarize(record)
     figures['messages'] = {'state': len(record.state.t), 'command': len(record.steering.t)}
     monitor = getattr(record, 'monitor_status', None)  # read_run of bags with the monitor
@@ -125,6 +127,11 @@ def bag_figures(record: RunRecord) -> dict[str, Any]:
         figures['monitor_overrides'] = (
             int(np.count_nonzero(np.asarray(override, dtype=bool))) if override is not None
             else 0)
+    sources = record.plant_status.get('command_source')
+    figures['crashed'] = bool(sources is not None and len(sources)
+                              and sources[-1] == 'crashed')
+    if figures['crashed']:
+        figures['crash_time_s'] = float(record.plant_status.t[-1])
     return figures
 
 

@@ -22,7 +22,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
-import numpy as np
 import yaml
 
 from kite_control.launch import DomainLock, NodeProcess, node_command, ros_environment
@@ -253,27 +252,18 @@ class ClosedLoop:
 
 def run_summary(loop: ClosedLoop, bag: Path | None = None) -> dict:
     """The run's figures from its bag, written to summary.json (and the plot)."""
-    from kite_control.analysis import plot_trajectory, summarize
+    from kite_control.analysis import bag_figures, plot_trajectory
     from kite_control.bag import read_run
     cfg, bag = loop.cfg, bag or loop.bag
     if loop.errors and not (bag / 'metadata.yaml').exists():
         raise RuntimeError('; '.join(loop.errors))
     record = read_run(bag)
-    summary = summarize(record)
+    summary = bag_figures(record)
     summary.update(controller=cfg.controller, true=cfg.true, clock=cfg.clock,
-                   wall_time_s=loop.wall_time,
-                   messages={'state': len(record.state.t), 'command': len(record.steering.t)},
-                   monitor=cfg.monitor)
-    if loop.monitor:
-        ov = record.monitor_status.get('override')
-        summary['monitor_overrides'] = int(np.count_nonzero(np.asarray(ov, dtype=bool))) \
-            if ov is not None else 0
-    sources = record.plant_status.get('command_source')
-    crashed = bool(sources is not None and len(sources) and sources[-1] == 'crashed')
-    summary['crashed'] = crashed
-    if crashed:
-        summary['crash_time_s'] = float(record.plant_status.t[-1])
+                   wall_time_s=loop.wall_time, monitor=cfg.monitor)
+    if summary['crashed']:
         loop.say(f"the kite hit the water at t = {summary['crash_time_s']:.1f} s")
+    crashed = summary['crashed']
     states = len(record.state.t)
     complete = (states == loop.steps and len(record.steering.t) >= loop.steps) or (
         crashed and len(record.thrust.t) == states - 1)
