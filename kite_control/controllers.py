@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 from kite_control.nmpc import EconomicNMPC, IpoptOptions
 from kite_control.settings import ControllerSettings
 from kite_control.transcription import OCPDescription
 from kite_control.tree import ScenarioTree
 from kite_plant.model import KiteModel
+from kite_plant.params import SettingsError
 
 
 def ocp_description(settings: ControllerSettings) -> OCPDescription:
@@ -28,7 +31,14 @@ def build_controller(settings: ControllerSettings):
                          first_max_iter=settings.solver.first_max_iter,
                          extra=dict(settings.solver.options.get('ipopt', {}) or {}))
     if settings.solver.backend == 'fast':
-        from kite_control.fast_nmpc import FastNMPC  # noqa: PLC0415 (optional path)
-        return FastNMPC.from_settings(desc, settings, ipopt)
+        from kite_control.fast_nmpc import FastEconomicNMPC, FastNMPCOptions
+        extra = {k: v for k, v in settings.solver.options.items() if k != 'ipopt'}
+        known = {f.name for f in dataclasses.fields(FastNMPCOptions)} - {'qp', 'ipopt'}
+        for key in extra:
+            if key not in known:
+                raise SettingsError(f'solver.{key}', extra[key],
+                                    f"one of the fast-path options {sorted(known)}")
+        options = FastNMPCOptions(**extra, ipopt=ipopt)
+        return FastEconomicNMPC(desc, options, fallback=settings.fallback)
     return EconomicNMPC(desc, ipopt, fallback=settings.fallback,
                         soft_weight=settings.soft_resolve_weight)

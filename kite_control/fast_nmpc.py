@@ -1,0 +1,628 @@
+"""Real-time economic and multi-stage NMPC: SQP / real-time iterations on the scenario tree.
+
+The same OCP as :class:`kite_control.nmpc.EconomicNMPC` (an :class:`OCPDescription`),
+solved fast:
+
+- **Multiple shooting over the tree.** One state per tree node and sample, one input per
+  inner node; the collocation states are replaced by an explicit RK4 integrator with
+  ``substeps`` steps per sample (its error, about 1e-8 rad per sample, is far below the
+  collocation's own). For ``R = 1`` and 8 branches: 321 nodes, 3 states and 1 input each.
+- **Exact Hessian, convexified per node.** The Lagrangian Hessian is block diagonal over
+  the nodes ([u; x], 4 x 4); each block's eigenvalues are clipped from below at
+  ``hessian_floor`` (the economic objective makes the exact Hessian indefinite).
+- **Tree QP by HPIPM** (:mod:`kite_control.fast_hpipm`): a Riccati recursion over the
+  tree, so the branches are decoupled inside the QP solver and the cost is linear in the
+  number of nodes.
+- **Derivatives from one compiled function** (:mod:`kite_control.fast_codegen`): dynamics,
+  Jacobians, cost gradient and Lagrangian Hessian of every edge in one call.
+- **Preparation / feedback split.** :meth:`FastEconomicNMPC.prepare` shifts the last
+  solution and linearises at the shifted guess; :meth:`FastEconomicNMPC.step` then only
+  sets the measured state and solves the QP (the real-time iteration), followed by up
+  to ``max_iter - 1`` further SQP iterations while the step is not converged.
+- **IPOPT as reference and fallback.** The first step (cold start) and every step whose
+  fast solve fails (QP failure, non-finite values, constraint violation above the
+  tolerances) are solved by IPOPT on the collocation NLP of
+  :mod:`kite_control.transcription` (the problem ``EconomicNMPC`` solves), warm-started
+  from the fast iterate; such steps are flagged ``fallback=True``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Literal
+
+import casadi as ca
+import numpy as np
+
+from kite_control.fast_codegen import CompiledFunction
+from kite_control.fast_hpipm import HPIPM_STATUS, HpipmOptions, ScenarioTreeQPStructure, TreeOcpQp
+from kite_control.nmpc import (INFEASIBLE_STATUSES, SUCCESS_STATUSES, EconomicNMPC, IpoptOptions,
+                               StepResult)
+from kite_control.transcription import (THRUST_SCALE, OCPDescription, collocation_coefficients,
+                                        trajectories)
+from kite_plant.params import SettingsError, check_int, check_real
+
+H_SCALE = 100.0  # height constraint scaling [m]
+_BIG = 1e4       # "infinite" upper bound of the scaled height constraint
+
+
+@dataclass(frozen=True)
+class FastNMPCOptions:
+    """Settings of the fast SQP path.
+
+    ``substeps``: RK4 steps per sample. ``prepare_iter``: SQP iterations in
+    :meth:`FastEconomicNMPC.prepare`, with the initial state at its prediction.
+    ``max_iter``: SQP iterations per step (1 = pure
+    real-time iteration). ``tol_step``: stop iterating when the largest change of the
+    inputs [-] falls below it. ``hessian_floor``: smallest eigenvalue kept in each
+    node's Hessian block (inputs scaled to [-1, 1]). ``convexify``: ``'clip'`` clips
+    each node's block, ``'abs'`` mirrors its negative eigenvalues, ``'riccati'`` clips
+    only where the backward Riccati recursion needs it. ``tol_dynamics`` [rad] and
+    ``tol_height`` [m]: largest defect of the shooting constraints and largest height
+    violation accepted on the prediction; above them the step goes to IPOPT.
+    ``polish_iter``: SQP iterations after an IPOPT solve, to make the iterate
+    consistent with the shooting discretisation. ``compile``: gcc-compile the
+    derivative functions (cached). ``qp``: HPIPM settings. ``ipopt``: settings of
+    the IPOPT reference/fallback solver.
+    """
+
+    substeps: int = 2
+    prepare_iter: int = 3
+    max_iter: int = 2
+    tol_step: float = 1e-4
+    hessian_floor: float = 1e-6
+    convexify: Literal['riccati', 'clip', 'abs'] = 'clip'
+    tol_dynamics: float = 0.05
+    tol_height: float = 0.5
+    polish_iter: int = 5
+    compile: bool = True
+    qp: HpipmOptions = field(default_factory=lambda: HpipmOptions(mode='speed', iter_max=60))
+    ipopt: IpoptOptions = field(default_factory=IpoptOptions)
+
+    def __post_init__(self) -> None:
+        check_int('fast.substeps', self.substeps, 1, 50)
+        check_int('fast.max_iter', self.max_iter, 1, 100)
+        check_int('fast.prepare_iter', self.prepare_iter, 0, 100)
+        check_int('fast.polish_iter', self.polish_iter, 0, 100)
+        check_real('fast.tol_step', self.tol_step, 0.0, 1.0, low_open=True)
+        check_real('fast.hessian_floor', self.hessian_floor, 0.0, 1e3, low_open=True)
+        check_real('fast.tol_dynamics', self.tol_dynamics, 0.0, 1.0, low_open=True)
+        check_real('fast.tol_height', self.tol_height, 0.0, 100.0)
+
+
+@dataclass
+class _Iterate:
+    """Primal-dual point on the tree: states X (Nn, 3) [rad], scaled inputs U (Nn,),
+    dynamics multipliers PI (Nn - 1, 3), height multipliers LAM (Nn,)."""
+
+    X: np.ndarray
+    U: np.ndarray
+    PI: np.ndarray
+    LAM: np.ndarray
+
+    def copy(self) -> '_Iterate':
+        return _Iterate(self.X.copy(), self.U.copy(), self.PI.copy(), self.LAM.copy())
+
+
+def _rk4(ode, x, u, p, h: float, steps: int):
+    dt = h / steps
+    for _ in range(steps):
+        k1 = ode(x, u, p)
+        k2 = ode(x + dt / 2 * k1, u, p)
+        k3 = ode(x + dt / 2 * k2, u, p)
+        k4 = ode(x + dt * k3, u, p)
+        x = x + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    return x
+
+
+class FastEconomicNMPC:
+    """Economic NMPC (nominal or multi-stage) by SQP / real-time iterations with HPIPM.
+
+    Same interface as :class:`kite_control.nmpc.EconomicNMPC`: ``step(x0) -> StepResult``,
+    ``reset()``; plus ``prepare()``, the work between samples that needs no measurement
+    (call it after applying a command; ``step`` calls it itself when it was not).
+    ``fallback``: what to apply when also IPOPT fails, as in ``EconomicNMPC``.
+    ``last_prepare_time_s``: wall time [s] of the last preparation.
+    """
+
+    def __init__(self, desc: OCPDescription, options: FastNMPCOptions | None = None,
+                 fallback: Literal['shifted_plan', 'last_iterate'] = 'shifted_plan') -> None:
+        if desc.periodic:
+            raise SettingsError('periodic', True, "False: the fast path solves the NMPC problem")
+        if desc.cost_sample != 'start':
+            raise SettingsError('cost_sample', desc.cost_sample,
+                                "'start' in the fast path (a stage cost on x_k and u_k)")
+        self.desc = desc
+        self.options = options or FastNMPCOptions()
+        self.fallback = fallback
+        self.u_max = desc.u_max
+        self._build_tree()
+        self._build_functions()
+        self.qp = TreeOcpQp(self._structure, 3, 1, (0, 1), 1, self.options.qp)
+        self._init_qp_constants()
+        # IPOPT: the reference controller (cold start) and a warm-startable solver on
+        # the same NLP (fallback).
+        self.reference = EconomicNMPC(desc, self.options.ipopt, fallback)
+        self._ipopt = None
+        self._rows_h = None
+        self._it: _Iterate | None = None      # last accepted solution
+        self._guess: _Iterate | None = None   # prepared (shifted) guess
+        self._prepared = False
+        self.last_prepare_time_s = 0.0
+        self.timing: dict[str, float] = {}
+
+    # ------------------------------------------------------------------ set-up
+    def _build_tree(self) -> None:
+        tree = self.desc.tree
+        md = len(tree.branch_values)
+        R = tree.robust_horizon if md > 1 else 0
+        self._structure = ScenarioTreeQPStructure(md, R, tree.N)
+        topo = self._structure.topology
+        Nn = topo.Nn
+        N = tree.N
+        # Branch history of every node (realisation taken at robust stages 0..R-1).
+        hist: list[tuple[int, ...]] = [()] * Nn
+        for n in range(1, Nn):
+            d = int(topo.dad[n])
+            hist[n] = hist[d] + ((int(topo.idxkid[n]),) if topo.stage[n] <= R else ())
+        node_of = {(int(topo.stage[n]), hist[n]): n for n in range(Nn)}
+        S = tree.n_scenarios
+        paths = np.zeros((S, N + 1), dtype=int)
+        for s in range(S):
+            h = tuple(int(b) for b in tree.histories[s]) if R else ()
+            for k in range(N + 1):
+                paths[s, k] = node_of[(k, h[:min(k, R)])]
+        w_node = np.zeros(Nn)
+        for s in range(S):
+            np.add.at(w_node, paths[s], tree.weights[s])
+        # Edge e leads into node e + 1; its parameters are the branch of the sample.
+        E = Nn - 1
+        kid = np.arange(1, Nn)
+        self.edge_dad = topo.dad[kid].astype(int)
+        self.edge_p = np.zeros((E, 3))
+        for e, n in enumerate(kid):
+            k = int(topo.stage[n])
+            b = hist[n][min(k - 1, R - 1)] if R else 0
+            self.edge_p[e] = tree.branch_values[b]
+        self.edge_w = w_node[kid]
+        self.topo, self.Nn, self.E, self.N = topo, Nn, E, N
+        # Nodes per stage; for each kid at stage k + 1 the position of its parent among
+        # the stage-k nodes (for the backward Riccati sweep of the convexification).
+        self._stage_nodes = [np.flatnonzero(topo.stage == k) for k in range(N + 1)]
+        self._dad_local = [None] + [
+            np.searchsorted(self._stage_nodes[k - 1], topo.dad[self._stage_nodes[k]])
+            for k in range(1, N + 1)]
+        # Where every stage-k node has one kid: the kid of each node, in node order.
+        self._kid_order = [None] + [np.argsort(dl) for dl in self._dad_local[1:]]
+        self.paths = paths
+        self.leaf = topo.nkids == 0
+        self.inner = ~self.leaf
+        # Shift maps: the new value at node n is the weighted mean over the scenarios
+        # through n of the old value one sample later along the same scenario.
+        dst, src, wt = [], [], []
+        for s in range(S):
+            for k in range(N + 1):
+                dst.append(paths[s, k])
+                src.append(paths[s, min(k + 1, N)])
+                wt.append(tree.weights[s])
+        dst, src, wt = np.array(dst), np.array(src), np.array(wt)
+        tot = np.zeros(Nn)
+        np.add.at(tot, dst, wt)
+        self._shift = (dst, src, wt / tot[dst])
+        # Inputs: node at stage k takes the input of stage k + 1 (the last stage repeats).
+        src_u = np.array([paths[s, min(k + 1, N - 1)] for s in range(S) for k in range(N + 1)])
+        self._shift_u_src = src_u
+
+    def _build_functions(self) -> None:
+        desc, o = self.desc, self.options
+        model = desc.model
+        x = ca.SX.sym('x', 3)
+        us = ca.SX.sym('us')
+        p = ca.SX.sym('p', 3)
+        w = ca.SX.sym('w')
+        pi = ca.SX.sym('pi', 3)
+        u = desc.u_max * us
+        F = _rk4(model.ode, x, u, p, desc.Ts, o.substeps)
+        c = -w * model.thrust(x, u, p) / (self.N * THRUST_SCALE)
+        z = ca.vertcat(us, x)
+        A = ca.jacobian(F, x)
+        B = ca.jacobian(F, us)
+        gc = ca.gradient(c, z)
+        H = ca.hessian(c + ca.dot(pi, F), z)[0]
+        inp = ca.vertcat(x, us, p, w, pi)
+        full = ca.vertcat(F, ca.vec(A), B, c, gc, ca.vec(H))
+        edge = ca.Function('kite_edge', [inp], [ca.densify(full)])
+        check = ca.Function('kite_edge_value', [inp], [ca.densify(ca.vertcat(F, c))])
+        self._n_full = full.numel()
+        E = self.E
+        self._f_edge = CompiledFunction(edge.map(E), compile=o.compile)
+        self._f_check = CompiledFunction(check.map(E), compile=o.compile)
+        self._edge_in = np.zeros((E, 11))
+        self._edge_in[:, 4:7] = self.edge_p
+        self._edge_in[:, 7] = self.edge_w
+        self._edge_out = np.zeros((E, self._n_full))
+        self._check_out = np.zeros((E, 4))
+        self.compiled = self._f_edge.compiled
+
+    def _init_qp_constants(self) -> None:
+        qp = self.qp
+        qp.lb[:, 0] = -1.0
+        qp.ub[:, 0] = 1.0
+        qp.ug[1:, 0] = _BIG
+
+    # ------------------------------------------------------------------ evaluation
+    def _evaluate(self, it: _Iterate, full: bool = True) -> np.ndarray:
+        ein = self._edge_in
+        d = self.edge_dad
+        ein[:, 0:3] = it.X[d]
+        ein[:, 3] = it.U[d]
+        if full:
+            ein[:, 8:11] = it.PI
+            self._f_edge([ein], [self._edge_out])
+            return self._edge_out
+        self._f_check([ein], [self._check_out])
+        return self._check_out
+
+    def _heights(self, X: np.ndarray):
+        L = self.desc.model.params.L
+        st, sp = np.sin(X[:, 0]), np.sin(X[:, 1])
+        ct_, cp = np.cos(X[:, 0]), np.cos(X[:, 1])
+        h = L * st * cp
+        dh = np.stack([L * ct_ * cp, -L * st * sp, np.zeros_like(h)], axis=1)
+        return h, dh, (st, sp, ct_, cp)
+
+    def _assemble(self, it: _Iterate, out: np.ndarray) -> None:
+        """Fill the QP (all but the root state bound) from an evaluation at ``it``."""
+        qp, Nn, E = self.qp, self.Nn, self.E
+        d = self.edge_dad
+        F = out[:, 0:3]
+        qp.A_T[:] = out[:, 3:12].reshape(E, 3, 3)
+        qp.B_T[:, 0, :] = out[:, 12:15]
+        qp.b[:] = F - it.X[1:]
+        g = np.zeros((Nn, 4))
+        np.add.at(g, d, out[:, 16:20])
+        Hn = np.zeros((Nn, 4, 4))
+        np.add.at(Hn, d, out[:, 20:36].reshape(E, 4, 4))
+        # Height constraint h(x) >= h_min on every node after the root (scaled).
+        h, dh, (st, sp, ct_, cp) = self._heights(it.X)
+        L = self.desc.model.params.L
+        lam = it.LAM[1:] / H_SCALE
+        # Hessian of -lam * h over (theta, phi).
+        Hn[1:, 1, 1] += lam * h[1:]
+        Hn[1:, 2, 2] += lam * h[1:]
+        Hn[1:, 1, 2] += lam * L * ct_[1:] * sp[1:]
+        Hn[1:, 2, 1] += lam * L * ct_[1:] * sp[1:]
+        # Leaves have no input: keep the u row out of the eigen-decomposition.
+        Hn[self.leaf, 0, 0] = 1.0
+        if self.options.convexify == 'riccati':
+            Hc = self._convexify_riccati(Hn, out)
+        else:
+            ev, V = np.linalg.eigh(Hn)
+            if self.options.convexify == 'abs':
+                np.abs(ev, out=ev)
+            np.maximum(ev, self.options.hessian_floor, out=ev)
+            Hc = np.einsum('nij,nj,nkj->nik', V, ev, V)
+        qp.R[:, 0, 0] = Hc[:, 0, 0]
+        qp.S[:, :, 0] = Hc[:, 1:, 0]
+        qp.Q[:] = Hc[:, 1:, 1:]
+        qp.r[:, 0] = g[:, 0]
+        qp.q[:] = g[:, 1:]
+        # Bounds: inputs in [-1, 1] (scaled), theta in [0, pi/2], phi in [-pi/2, pi/2].
+        qp.lb[:, 0] = -1.0 - it.U
+        qp.ub[:, 0] = 1.0 - it.U
+        inner = np.arange(1, Nn)
+        off = self.qp.nu_n[inner]
+        qp.lb[inner, off] = -it.X[1:, 0]
+        qp.ub[inner, off] = math.pi / 2 - it.X[1:, 0]
+        qp.lb[inner, off + 1] = -math.pi / 2 - it.X[1:, 1]
+        qp.ub[inner, off + 1] = math.pi / 2 - it.X[1:, 1]
+        qp.C_T[1:, :, 0] = dh[1:] / H_SCALE
+        qp.lg[1:, 0] = (self.desc.h_min - h[1:]) / H_SCALE
+
+    def _convexify_riccati(self, Hn: np.ndarray, out: np.ndarray) -> np.ndarray:
+        """Modify the Hessian only as far as the backward Riccati recursion needs.
+
+        Backwards over the stages: ``M_n = H_n + sum_kids G' P_kid G`` with
+        ``G = [B A]``; the eigenvalues of ``M_n`` are clipped at ``hessian_floor``, the
+        change is added to ``H_n``, and ``P_n`` is the Schur complement of the clipped
+        ``M_n`` with respect to the input. Where the recursion is already positive
+        definite (the reduced Hessian is), the Hessian is kept exact.
+        """
+        E = self.E
+        G = np.empty((E, 3, 4))
+        G[:, :, 0] = out[:, 12:15]
+        G[:, :, 1:] = out[:, 3:12].reshape(E, 3, 3).transpose(0, 2, 1)
+        P = np.zeros((self.Nn, 3, 3))
+        Hc = Hn.copy()
+        floor = self.options.hessian_floor
+        for k in range(self.N, -1, -1):
+            nodes = self._stage_nodes[k]
+            M = Hn[nodes]
+            if k < self.N:
+                kids = self._stage_nodes[k + 1]
+                Gk = G[kids - 1]
+                C = np.einsum('nji,njk,nkl->nil', Gk, P[kids], Gk)
+                if len(kids) == len(nodes):
+                    M = M + C[self._kid_order[k + 1]]
+                else:
+                    M = M.copy()
+                    np.add.at(M, self._dad_local[k + 1], C)
+            ev, V = np.linalg.eigh(M)
+            np.maximum(ev, floor, out=ev)
+            Mt = np.einsum('nij,nj,nkj->nik', V, ev, V)
+            Hc[nodes] += Mt - M
+            if k == self.N:
+                P[nodes] = Mt[:, 1:, 1:]
+            else:
+                P[nodes] = Mt[:, 1:, 1:] - (Mt[:, 1:, 0:1] * Mt[:, 0:1, 1:]) / Mt[:, 0:1, 0:1]
+        return Hc
+
+    def _solve_qp(self, it: _Iterate, x0: np.ndarray) -> tuple[int, int]:
+        qp = self.qp
+        qp.lb[0, 1:4] = x0 - it.X[0]
+        qp.ub[0, 1:4] = x0 - it.X[0]
+        return qp.solve()
+
+    def _apply_step(self, it: _Iterate, alpha: float = 1.0) -> float:
+        qp = self.qp
+        du = qp.u_sol[:, 0] * self.inner
+        it.X += alpha * qp.x_sol
+        it.U += alpha * du
+        it.PI += alpha * (qp.pi_sol - it.PI)
+        lam = np.r_[0.0, qp.lam_lg[1:, 0] - qp.lam_ug[1:, 0]]
+        it.LAM += alpha * (lam - it.LAM)
+        return float(np.max(np.abs(du)))
+
+    # ------------------------------------------------------------------ public API
+    def reset(self) -> None:
+        self.reference.reset()
+        self._it = None
+        self._guess = None
+        self._prepared = False
+
+    def prepare(self) -> None:
+        """Shift the last solution one sample, iterate towards the solution for the
+        predicted initial state and linearise there (no measurement needed)."""
+        t0 = time.perf_counter()
+        if self._it is None:
+            self._prepared = False
+            return
+        it = self._shifted(self._it)
+        out = self._evaluate(it)
+        # The new last sample: simulate the last input from the shifted last state.
+        it.X[self.leaf] = out[self.leaf[1:], 0:3]
+        self._assemble(it, out)
+        # SQP iterations with the root held at its prediction (the weighted mean of the
+        # scenarios' next states).
+        x_pred = it.X[0].copy()
+        for _ in range(self.options.prepare_iter):
+            status, _ = self._solve_qp(it, x_pred)
+            if status not in (0, 1):
+                break
+            cand = it.copy()
+            self._apply_step(cand)
+            if not (np.isfinite(cand.X).all() and np.isfinite(cand.U).all()):
+                break
+            it = cand
+            self._assemble(it, self._evaluate(it))
+        self._guess = it
+        self._prepared = True
+        self.last_prepare_time_s = time.perf_counter() - t0
+
+    def _shifted(self, old: _Iterate) -> _Iterate:
+        dst, src, wt = self._shift
+        X = np.zeros_like(old.X)
+        np.add.at(X, dst, wt[:, None] * old.X[src])
+        U = np.zeros_like(old.U)
+        np.add.at(U, dst, wt * old.U[self._shift_u_src])
+        LAM = np.zeros_like(old.LAM)
+        np.add.at(LAM, dst, wt * old.LAM[src])
+        # Edge multipliers live on the kid nodes.
+        pin = np.zeros((self.Nn, 3))
+        pin[1:] = old.PI
+        PIn = np.zeros_like(pin)
+        np.add.at(PIn, dst, wt[:, None] * pin[src])
+        LAM[0] = 0.0
+        return _Iterate(X, U, PIn[1:], LAM)
+
+    def step(self, x0) -> StepResult:
+        x0 = np.asarray(x0, dtype=float).ravel()
+        if x0.shape != (3,) or not np.isfinite(x0).all():
+            raise ValueError(f"state must be 3 finite numbers [theta, phi, psi], got {x0}")
+        t_start = time.perf_counter()
+        if self._it is None:
+            return self._cold_step(x0, t_start)
+        if not self._prepared:
+            self.prepare()
+        self._prepared = False
+        it = self._guess.copy()
+        o = self.options
+        t_eval = t_qp = 0.0
+        status_qp, qp_iters, n_iter, converged = 0, 0, 0, False
+        for n_iter in range(1, o.max_iter + 1):
+            if n_iter > 1:
+                t1 = time.perf_counter()
+                self._assemble(it, self._evaluate(it))
+                t_eval += time.perf_counter() - t1
+            t1 = time.perf_counter()
+            status_qp, k = self._solve_qp(it, x0)
+            t_qp += time.perf_counter() - t1
+            qp_iters += k
+            if status_qp not in (0, 1):
+                break
+            step = self._apply_step(it)
+            if not np.isfinite(step):
+                break
+            if step < o.tol_step:
+                converged = True
+                break
+        t1 = time.perf_counter()
+        ok = status_qp in (0, 1) and bool(np.isfinite(it.X).all() and np.isfinite(it.U).all())
+        defect = viol = math.inf
+        if ok:
+            chk = self._evaluate(it, full=False)
+            defect = float(np.max(np.abs(chk[:, 0:3] - it.X[1:])))
+            h = self._heights(it.X)[0][1:]
+            viol = float(self.desc.h_min - h.min())
+            ok = defect <= o.tol_dynamics and viol <= o.tol_height
+        t_eval += time.perf_counter() - t1
+        self.timing = {'eval_s': t_eval, 'qp_s': t_qp, 'qp_iterations': qp_iters,
+                       'sqp_iterations': n_iter, 'defect': defect, 'height_violation_m': viol}
+        if not ok:
+            reason = (f"qp:{HPIPM_STATUS.get(status_qp, status_qp)}" if status_qp not in (0, 1)
+                      else f"defect={defect:.1e},violation={viol:.2f}m")
+            return self._ipopt_step(x0, t_start, reason)
+        self._it = it
+        u = float(np.clip(it.U[0] * self.u_max, -self.u_max, self.u_max))
+        elapsed = time.perf_counter() - t_start
+        return StepResult(u=u, status='fast_converged' if converged else 'fast_max_iter',
+                          success=True, infeasible=False, fallback=False, iterations=n_iter,
+                          solve_time_s=elapsed, predicted_min_height_m=float(h.min()),
+                          predicted_avg_thrust_kN=-float(chk[:, 3].sum()) * THRUST_SCALE / 1e3)
+
+    # ------------------------------------------------------------------ IPOPT path
+    def _build_maps(self) -> None:
+        """Index maps between the tree iterate and the collocation NLP."""
+        lay = self.reference.nlp.layout
+        d, n_el = self.desc.degree, self.desc.elements
+        rows_h = lay.g_height.reshape(len(lay.x), self.N)
+        self._rows_h = rows_h
+        self._rows_cont = rows_h[:, :, None] - 3 + np.arange(3)   # x_end - x_{k+1} rows
+        _, _, tau = collocation_coefficients(d, self.desc.scheme)
+        # Collocation-point guess: RK4 from the sample state over the point's time.
+        x = ca.SX.sym('x', 3)
+        us = ca.SX.sym('us')
+        p = ca.SX.sym('p', 3)
+        h_el = self.desc.Ts / n_el
+        pts, ends = [], []
+        xs = x
+        for e in range(n_el):
+            for j in range(d):
+                pts.append(_rk4(self.desc.model.ode, xs, self.u_max * us, p,
+                                h_el * tau[j + 1], self.options.substeps))
+            xs = _rk4(self.desc.model.ode, xs, self.u_max * us, p, h_el, self.options.substeps)
+            if e < n_el - 1:
+                ends.append(xs)
+        self._f_colloc = ca.Function('colloc_guess', [x, us, p], [ca.horzcat(*pts, *ends)]).map(
+            self.N * len(lay.x))
+
+    def _to_w(self, it: _Iterate) -> np.ndarray:
+        nlp = self.reference.nlp
+        lay = nlp.layout
+        w = np.zeros(lay.n_w)
+        S, N = len(lay.x), self.N
+        P = self.paths
+        for s in range(S):
+            w[lay.x[s]] = it.X[P[s]]
+        uval = np.zeros(lay.n_w)
+        for s in range(S):
+            uval[lay.u[s]] = it.U[P[s, :N]] * self.u_max
+        w[lay.u_index] = uval[lay.u_index]
+        xk = np.concatenate([it.X[P[s, :N]] for s in range(S)])
+        uk = np.concatenate([it.U[P[s, :N]] for s in range(S)])
+        pk = np.concatenate([np.array([self.desc.tree.parameters(s, k) for k in range(N)])
+                             for s in range(S)])
+        d, n_el = self.desc.degree, self.desc.elements
+        m = n_el * d + n_el - 1
+        pts = np.asarray(self._f_colloc(xk.T, uk[None, :], pk.T))   # 3 x (S N m)
+        pts = pts.reshape(3, S * N, m).transpose(1, 2, 0)
+        for s in range(S):
+            blk = pts[s * N:(s + 1) * N]
+            w[lay.xc[s].reshape(N, n_el * d, 3)] = blk[:, :n_el * d]
+            if lay.xe[s].size:
+                w[lay.xe[s]] = blk[:, n_el * d:].reshape(lay.xe[s].shape)
+        return np.clip(w, nlp.lbw, nlp.ubw)
+
+    def _from_w(self, w: np.ndarray, lam_g: np.ndarray | None) -> _Iterate:
+        xs, us = trajectories(self.reference.nlp, w)
+        S, N = xs.shape[0], self.N
+        X = np.zeros((self.Nn, 3))
+        U = np.zeros(self.Nn)
+        PIn = np.zeros((self.Nn, 3))
+        LAM = np.zeros(self.Nn)
+        P = self.paths
+        for s in range(S):
+            X[P[s]] = xs[s]
+            U[P[s, :N]] = us[s] / self.u_max
+        # Multipliers of shared nodes add up over the scenarios through them.
+        for s in range(S if lam_g is not None else 0):
+            np.add.at(PIn, P[s, 1:], lam_g[self._rows_cont[s]])
+            np.add.at(LAM, P[s, 1:], -lam_g[self._rows_h[s]] * H_SCALE)
+        return _Iterate(X, U, PIn[1:], LAM)
+
+    def _polish(self, it: _Iterate, x0: np.ndarray) -> _Iterate | None:
+        """SQP iterations at fixed x0 from an IPOPT solution (shooting-consistent point)."""
+        cand = it.copy()
+        for _ in range(self.options.polish_iter):
+            self._assemble(cand, self._evaluate(cand))
+            status, _ = self._solve_qp(cand, x0)
+            if status not in (0, 1):
+                return None
+            if self._apply_step(cand) < self.options.tol_step:
+                break
+        if not (np.isfinite(cand.X).all() and np.isfinite(cand.U).all()):
+            return None
+        return cand
+
+    def _cold_step(self, x0: np.ndarray, t_start: float) -> StepResult:
+        """The first step: the reference EconomicNMPC's own cold start, then polishing."""
+        r = self.reference.step(x0)
+        w = self.reference._w
+        self._guess = None
+        if w is not None and np.isfinite(w).all():
+            self._ensure_maps()
+            it = self._from_w(w, None)
+            polished = self._polish(it, x0)
+            self._it = polished if polished is not None else it
+        return dataclasses.replace(r, status=f'cold_start:{r.status}',
+                                   solve_time_s=time.perf_counter() - t_start)
+
+    def _ensure_maps(self) -> None:
+        if self._rows_h is None:
+            self._build_maps()
+
+    def _ipopt_solver(self):
+        if self._ipopt is None:
+            self._ensure_maps()
+            ip = self.options.ipopt
+            self._ipopt = ca.nlpsol('kite_fast_fallback', 'ipopt', self.reference.nlp.nlp,
+                                    ip.casadi_options(ip.max_iter))
+        return self._ipopt
+
+    def _ipopt_step(self, x0: np.ndarray, t_start: float, reason: str) -> StepResult:
+        """IPOPT on the collocation NLP, warm-started from the prepared (shifted) guess."""
+        solver = self._ipopt_solver()
+        nlp = self.reference.nlp
+        w0 = self._to_w(self._guess)
+        for xi in nlp.layout.x:
+            w0[xi[0]] = x0
+        sol = solver(x0=w0, p=x0, lbx=nlp.lbw, ubx=nlp.ubw, lbg=nlp.lbg, ubg=nlp.ubg)
+        stats = solver.stats()
+        status = str(stats.get('return_status', 'unknown'))
+        w = np.asarray(sol['x']).ravel()
+        lam_g = np.asarray(sol['lam_g']).ravel()
+        finite = bool(np.isfinite(w).all() and np.isfinite(lam_g).all())
+        success = finite and (bool(stats.get('success', False)) or status in SUCCESS_STATUSES)
+        infeasible = status in INFEASIBLE_STATUSES
+        pred_h = pred_t = math.nan
+        if finite:
+            pred_h = float(np.min(np.asarray(nlp.heights(w))[:, 1:]))
+            pred_t = float(nlp.avg_thrust(w)) / 1e3
+        if success or (finite and self.fallback == 'last_iterate'):
+            it = self._from_w(w, lam_g)
+            u = float(it.U[0] * self.u_max)
+            polished = self._polish(it, x0) if self.options.polish_iter else it
+            self._it = polished if polished is not None else it
+        else:
+            # Shifted plan: the prepared guess holds the previous plan moved one sample.
+            u = float(self._guess.U[0] * self.u_max)
+            self._it = self._guess
+        u = float(np.clip(u if math.isfinite(u) else 0.0, -self.u_max, self.u_max))
+        return StepResult(u=u, status=f'ipopt_fallback({reason}):{status}', success=success,
+                          infeasible=infeasible, fallback=True,
+                          iterations=int(stats.get('iter_count', -1)),
+                          solve_time_s=time.perf_counter() - t_start,
+                          predicted_min_height_m=pred_h, predicted_avg_thrust_kN=pred_t)

@@ -1,0 +1,189 @@
+"""The fast SQP / real-time-iteration NMPC against the IPOPT reference.
+
+Short horizons keep the IPOPT reference cheap; the fast path is the same code for
+N = 40 and the 8-scenario tree of multistage_1.
+"""
+
+import math
+
+import casadi as ca
+import numpy as np
+import pytest
+
+from kite_control.fast_codegen import CompiledFunction
+from kite_control.fast_hpipm import HpipmOptions, ScenarioTreeQPStructure, TreeOcpQp
+from kite_control.fast_nmpc import FastEconomicNMPC, FastNMPCOptions
+from kite_control.nmpc import EconomicNMPC
+from kite_control.transcription import OCPDescription
+from kite_control.tree import ScenarioTree
+from kite_plant.model import KiteModel
+from kite_plant.params import KiteParameters
+from kite_plant.simulator import PlantSimulator
+from kite_plant.wind import SinusoidWind
+
+H_MIN = 100.0
+#: Converged fast path: enough SQP iterations per step to meet tol_step.
+CONVERGED = FastNMPCOptions(prepare_iter=5, max_iter=30, tol_step=1e-7)
+
+
+def nominal_desc(N=20):
+    return OCPDescription(model=KiteModel.create(),
+                          tree=ScenarioTree.nominal(N, [5.0, 0.028, 10.0]))
+
+
+def tree_desc(N=12):
+    values = {'E0': [3.0, 7.0], 'c_tilde': [0.005, 0.04], 'v0': [5.0, 15.0]}
+    return OCPDescription(model=KiteModel.create(),
+                          tree=ScenarioTree.build(N, values, robust_horizon=1))
+
+
+def sinusoid_plant():
+    return PlantSimulator(params=KiteParameters(E0=5.0, c_tilde=0.028),
+                          wind=SinusoidWind(10.0, 5.0, 0.1))
+
+
+def closed_loop(ctrl, steps):
+    sim = sinusoid_plant()
+    s = sim.reset()
+    thrust, height, results, states = [], [], [], []
+    for _ in range(steps):
+        states.append(s.y.copy())
+        r = ctrl.step(s.y)
+        tr = sim.step(r.u)
+        if hasattr(ctrl, 'prepare'):
+            ctrl.prepare()
+        thrust.append(tr.thrust)
+        height.append(tr.next.height)
+        results.append(r)
+        s = tr.next
+    return np.array(thrust), np.array(height), results, states
+
+
+def test_hpipm_tree_qp_matches_a_dense_qp_solve_to_1e8():
+    st = ScenarioTreeQPStructure(3, 1, 4)
+    assert st.topology.Nn == 13
+    qp = TreeOcpQp(st, 3, 1, (0, 1), 1, HpipmOptions(mode='robust'))
+    rng = np.random.default_rng(0)
+    t, nx = st.topology, 3
+    offs = np.cumsum([0] + [qp.nu_n[n] + nx for n in range(t.Nn)])
+    nv = offs[-1]
+    H, g = np.zeros((nv, nv)), np.zeros(nv)
+    lbx, ubx = np.full(nv, -np.inf), np.full(nv, np.inf)
+    rows, lba, uba = [], [], []
+    x0 = 0.3 * rng.standard_normal(nx)
+    for n in range(t.Nn):
+        nu = qp.nu_n[n]
+        M = rng.standard_normal((nu + nx, nu + nx))
+        M = M @ M.T + np.eye(nu + nx)
+        q = rng.standard_normal(nu + nx)
+        sl = slice(offs[n], offs[n + 1])
+        H[sl, sl], g[sl] = M, q
+        qp.R[n, :nu, :nu], qp.S[n, :, :nu], qp.Q[n] = M[:nu, :nu], M[nu:, :nu], M[nu:, nu:]
+        qp.r[n, :nu], qp.q[n] = q[:nu], q[nu:]
+        if nu:
+            lbx[offs[n]], ubx[offs[n]] = -0.3, 0.3
+            qp.lb[n, 0], qp.ub[n, 0] = -0.3, 0.3
+        if n == 0:
+            lbx[1:4] = ubx[1:4] = x0
+            qp.lb[0, 1:4] = qp.ub[0, 1:4] = x0
+        else:
+            lbx[offs[n] + nu:offs[n] + nu + 2] = -1.0
+            ubx[offs[n] + nu:offs[n] + nu + 2] = 1.0
+            qp.lb[n, nu:nu + 2], qp.ub[n, nu:nu + 2] = -1.0, 1.0
+            c = rng.standard_normal(nx)
+            qp.C_T[n, :, 0], qp.lg[n], qp.ug[n] = c, -0.5, 1e4
+            row = np.zeros(nv)
+            row[offs[n] + nu:offs[n + 1]] = c
+            rows.append(row)
+            lba.append(-0.5)
+            uba.append(1e4)
+    for e in range(t.Nn - 1):
+        kid, dad = e + 1, t.dad[e + 1]
+        A, B, b = (0.4 * rng.standard_normal((nx, nx)), rng.standard_normal((nx, 1)),
+                   0.1 * rng.standard_normal(nx))
+        qp.A_T[e], qp.B_T[e], qp.b[e] = A.T, B.T, b
+        blk = np.zeros((nx, nv))
+        blk[:, offs[kid] + qp.nu_n[kid]:offs[kid + 1]] = -np.eye(nx)
+        blk[:, offs[dad] + 1:offs[dad + 1]] += A
+        blk[:, offs[dad]:offs[dad] + 1] += B
+        rows.extend(blk)
+        lba.extend(-b)
+        uba.extend(-b)
+    status, _ = qp.solve()
+    assert status == 0
+    Aall = np.array(rows)
+    ref = ca.conic('ref', 'qpoases', {'h': ca.DM(H).sparsity(), 'a': ca.DM(Aall).sparsity()},
+                   {'printLevel': 'none'})(h=H, g=g, a=Aall, lba=lba, uba=uba, lbx=lbx, ubx=ubx)
+    z = np.concatenate([np.r_[qp.u_sol[n, :qp.nu_n[n]], qp.x_sol[n]] for n in range(t.Nn)])
+    assert np.abs(z - np.asarray(ref['x']).ravel()).max() < 1e-8
+
+
+def test_compiled_derivatives_equal_casadi_evaluation_to_1e12():
+    x = ca.SX.sym('x', 3)
+    f = ca.Function('probe', [x], [ca.vertcat(ca.sin(x[0]) * x[1], ca.exp(x[2]))]).map(5)
+    compiled = CompiledFunction(f)
+    vm = CompiledFunction(f, compile=False)
+    inp = [np.random.default_rng(1).standard_normal((5, 3))]
+    a, b = np.zeros((5, 2)), np.zeros((5, 2))
+    compiled(inp, [a])
+    vm(inp, [b])
+    assert np.abs(a - b).max() < 1e-12
+
+
+@pytest.mark.parametrize('desc_fn', [nominal_desc, tree_desc], ids=['nominal', 'tree'])
+def test_converged_fast_first_input_equals_ipopt_to_0_02(desc_fn):
+    """States from a short fast closed loop; at each, IPOPT started at the fast solution
+    converges to the same first input (the SQP solves the same OCP, RK4 vs Radau)."""
+    desc = desc_fn()
+    fast = FastEconomicNMPC(desc, CONVERGED)
+    solver, nlp = fast._ipopt_solver(), fast.reference.nlp
+    sim = sinusoid_plant()
+    s = sim.reset()
+    compared = 0
+    for _ in range(6):
+        r = fast.step(s.y)
+        assert r.success
+        if r.status.startswith('fast'):
+            w0 = fast._to_w(fast._it)
+            sol = solver(x0=w0, p=s.y, lbx=nlp.lbw, ubx=nlp.ubw, lbg=nlp.lbg, ubg=nlp.ubg)
+            assert solver.stats()['success']
+            u_ipopt = float(np.asarray(sol['x']).ravel()[nlp.layout.u[0][0]])
+            assert r.u == pytest.approx(u_ipopt, abs=0.02)
+            compared += 1
+        s = sim.step(r.u).next
+        fast.prepare()
+    assert compared >= 4
+
+
+def test_fast_prediction_holds_the_height_constraint_within_its_tolerance():
+    fast = FastEconomicNMPC(tree_desc())
+    _, _, results, _ = closed_loop(fast, 12)
+    fast_steps = [r for r in results if r.status.startswith('fast')]
+    assert len(fast_steps) >= 8
+    for r in fast_steps:
+        assert r.predicted_min_height_m >= H_MIN - fast.options.tol_height
+
+
+def test_converged_fast_closed_loop_follows_ipopt_closed_loop_inputs_to_0_02_and_thrust_to_0_1_percent():
+    """Nominal N = 20 from x_init in the sinusoid wind: both closed loops apply the same
+    inputs for the first 18 samples (at sample 19 the two solvers pick different local
+    optima of the multi-modal economic problem, so the comparison stops there)."""
+    steps = 18
+    T_ip, H_ip, r_ip, _ = closed_loop(EconomicNMPC(nominal_desc()), steps)
+    T_f, H_f, r_f, _ = closed_loop(FastEconomicNMPC(nominal_desc(), CONVERGED), steps)
+    assert all(r.success for r in r_f)
+    assert all(math.isfinite(r.u) and abs(r.u) <= 10.0 for r in r_f)
+    assert np.abs(np.array([r.u for r in r_f]) - [r.u for r in r_ip]).max() < 0.02
+    assert T_f.mean() == pytest.approx(T_ip.mean(), rel=1e-3)
+    assert H_f.min() >= min(H_ip.min(), H_MIN) - 0.5
+
+
+def test_failed_fast_step_falls_back_to_ipopt_and_is_flagged():
+    # An impossible defect tolerance makes every fast step fail its acceptance test.
+    fast = FastEconomicNMPC(nominal_desc(), FastNMPCOptions(max_iter=1, prepare_iter=0,
+                                                           tol_dynamics=1e-14))
+    _, _, results, _ = closed_loop(fast, 3)
+    assert results[0].status.startswith('cold_start') and not results[0].fallback
+    for r in results[1:]:
+        assert r.fallback and r.status.startswith('ipopt_fallback')
+        assert r.success and math.isfinite(r.u) and abs(r.u) <= 10.0
