@@ -155,8 +155,8 @@ class EconomicNMPC:
     input of the previous successful plan (then its last input); ``'last_iterate'``
     applies the solver's returned first input, clipped to the bounds (the behaviour
     of the published study). ``soft_weight`` > 0: a failed solve is first re-solved
-    with the height constraint softened (L1 penalty of that weight per metre of mean
-    violation); its plan is flown, flagged as a fallback, when it succeeds.
+    with the height constraint softened (L1 penalty of that weight per metre and
+    sample of violation); its plan is flown, flagged as a fallback, when it succeeds.
     """
 
     def __init__(self, desc: OCPDescription, ipopt: IpoptOptions | None = None,

@@ -35,7 +35,8 @@ class OCPDescription:
     ``periodic``: x(N) = x(0) with x(0) free (periodic OCP) instead of x(0) fixed;
     ``nominal_p``: the design's nominal ``[E0, c_tilde, v0]`` (seeds a tree's cold start);
     ``soft_height_weight`` > 0 makes the height constraint soft (L1 penalty per metre of
-    mean violation, in units of the scaled objective).
+    violation and predicted sample, in units of the scaled objective: 1 = 100 kN of
+    average thrust).
     """
 
     model: KiteModel
@@ -251,7 +252,7 @@ def build_collocation_nlp(desc: OCPDescription) -> CollocationNLP:
         g_all = ca.vertcat(*g)
         h_rows = ca.vertcat(*height_exprs)
         g_all[layout.g_height.tolist()] = h_rows + slack
-        f = f + desc.soft_height_weight * ca.sum1(slack) / len(height_rows)
+        f = f + desc.soft_height_weight * ca.sum1(slack)
         g = [g_all]
     w = ca.vertcat(*w_syms)
     nlp = {'x': w, 'p': p_x0, 'f': f, 'g': ca.vertcat(*g)}
