@@ -17,7 +17,7 @@ setup(
         (f'share/{PACKAGE}/config', glob('config/*.yaml')),
     ],
     install_requires=['setuptools'],
-    extras_require={'bench': ['do-mpc==5.1.2']},
+    extras_require={'bench': ['do-mpc==5.1.2', 'pandas==3.1.2', 'scipy==1.17.1']},
     zip_safe=True,
     maintainer='kite_towing maintainers',
     maintainer_email='dev@kite-towing.local',

@@ -13,3 +13,6 @@ robust_horizon: 1
 weights: null
 solver: {backend: ipopt, tol: 1.0e-8, max_iter: 1000, first_max_iter: 3000}
 fallback: shifted_plan
+# An infeasible robust problem (the true plant leaves the tree's reach) is re-solved with
+# the height constraint softened (1 m of violation costs like 100 kN of average thrust).
+soft_resolve_weight: 1.0

@@ -1,0 +1,186 @@
+"""kite-bench: short runs of our side, the JSON's shape, bad input, do-mpc optional.
+
+The do-mpc tests run only where do-mpc is installed (``pip install .[bench]``); the
+rest of the suite never imports it.
+"""
+
+import contextlib
+import io
+import json
+import sys
+
+import numpy as np
+import pytest
+
+from kite_control import bench
+from kite_control.bench import benchmark, format_report, main
+from kite_control.controllers import build_controller
+from kite_control.settings import load_controller_settings
+
+STEPS = 3
+SUMMARY_KEYS = {'median_s', 'p95_s', 'max_s', 'avg_thrust_kN', 'min_height_m',
+                'time_below_h_min_s', 'failed_steps', 'infeasible_steps', 'fallback_steps',
+                'steps', 'path', 'warmup', 'solver_median_s', 'iterations_median'}
+X_INIT = np.radians([20.0, 30.0, 0.0])
+
+
+@pytest.fixture(scope='module')
+def report():
+    """``kite-bench --json --steps 3`` on our IPOPT path, both designs, do-mpc made
+    unimportable (so the report must say why it is missing, installed or not)."""
+    out = io.StringIO()
+    with pytest.MonkeyPatch.context() as mp, contextlib.redirect_stdout(out):
+        mp.setitem(sys.modules, 'do_mpc', None)          # import do_mpc -> ImportError
+        mp.delitem(sys.modules, 'kite_control.dompc_peer', raising=False)
+        main(['--json', '--steps', str(STEPS), '--no-fast', '--quiet'])
+    return json.loads(out.getvalue())
+
+
+def test_json_has_ours_for_both_designs_with_every_figure(report):
+    assert set(report) >= {'ours', 'do_mpc', 'ratio_do_mpc_over_ours', 'ours_paths', 'notes',
+                           'config'}
+    assert set(report['ours']) == {'standard_1', 'multistage_1'}
+    for name, s in report['ours'].items():
+        assert SUMMARY_KEYS <= set(s), name
+        assert s['steps'] == STEPS and s['path'] == 'ipopt'
+        assert 0.0 < s['median_s'] <= s['p95_s'] <= s['max_s']
+        # Five samples from x_init climbing for thrust: well above zero, below the
+        # 1000 kN no kite of 300 m^2 reaches at these winds.
+        assert 50.0 < s['avg_thrust_kN'] < 1000.0
+        assert s['min_height_m'] == pytest.approx(400 * np.sin(X_INIT[0]) * np.cos(X_INIT[1]),
+                                                  abs=1e-9)   # the start is the lowest point
+        assert s['failed_steps'] == 0 and s['infeasible_steps'] == 0
+        assert s['warmup']['success'] is True
+    assert report['ours_paths']['ipopt'] == report['ours']
+    assert report['config']['steps'] == STEPS
+    assert report['config']['true'] == {'E0': 5.0, 'c_tilde': 0.028}
+
+
+def test_without_dompc_the_ratio_is_null_and_the_note_gives_the_install_command(report):
+    assert report['do_mpc'] is None
+    assert report['ratio_do_mpc_over_ours'] == {'standard_1': None, 'multistage_1': None}
+    note = report['notes']['do_mpc']
+    assert 'not installed' in note
+    assert 'pip install .[bench]' in note and 'requirements-bench.txt' in note
+    assert report['notes']['fast'] == 'skipped (--no-fast)'
+
+
+def test_text_report_lists_each_design_and_the_missing_peer(report):
+    text = format_report(report)
+    assert 'standard_1    ours (IPOPT)' in text and 'multistage_1  ours (IPOPT)' in text
+    assert 'no do-mpc ratio' in text and 'pip install .[bench]' in text
+    assert 'warm-up solve at t = 0' in text
+
+
+def test_fast_path_is_timed_or_its_absence_explained():
+    r = benchmark(['standard_1'], 1, use_fast=True, use_dompc=False)
+    fast = r['ours_paths']['fast']
+    if fast is None:
+        assert any(k.startswith('fast') for k in r['notes']), r['notes']
+    else:
+        assert fast['standard_1']['steps'] == 1
+        assert r['ours']['standard_1']['path'] in ('ipopt', 'fast')
+
+
+@pytest.mark.parametrize('steps', ['0', '-3', 'ten', '100001'])
+def test_bad_step_count_is_refused_with_the_allowed_range(steps, capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(['--steps', steps])
+    assert exc.value.code == 2
+    assert 'an integer in [1, 100000]' in capsys.readouterr().err
+
+
+def test_unknown_design_is_refused_before_any_work(capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(['--designs', 'standard_9', '--quiet'])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert 'standard_9' in err and 'multistage_1' in err
+
+
+def test_help_names_the_install_command(capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(['--help'])
+    assert exc.value.code == 0
+    out = capsys.readouterr().out
+    assert '--steps' in out and 'requirements-bench.txt' in out
+
+
+def test_json_ready_replaces_nan_so_the_report_is_strict_json():
+    cleaned = bench.json_ready({'a': float('nan'), 'b': [np.float64(1.5), np.inf],
+                                'c': np.int64(2)})
+    assert json.dumps(cleaned, allow_nan=False) == '{"a": null, "b": [1.5, null], "c": 2}'
+
+
+# ---------------------------------------------------------------------------- do-mpc
+@pytest.fixture(scope='module')
+def standard_pair():
+    pytest.importorskip('do_mpc')
+    from kite_control.dompc_peer import DompcNMPC
+    settings = load_controller_settings('standard_1')
+    return build_controller(settings), DompcNMPC.from_settings(settings)
+
+
+def test_dompc_nlp_has_our_objective_and_is_feasible_at_our_solution(standard_pair):
+    ours, peer = standard_pair
+    ours.reset()
+    r = ours.step(X_INIT)
+    assert r.success
+    opt_x = peer.opt_x_from(ours.nlp, ours._w)
+    # The same objective to round-off (our objective is -avg thrust / 1e5).
+    assert -peer.objective_at(opt_x, X_INIT) * 100.0 == pytest.approx(
+        r.predicted_avg_thrust_kN, abs=1e-9)
+    assert peer.max_violation_at(opt_x, X_INIT) < 1e-8
+
+
+def test_dompc_height_rows_cover_samples_1_to_N_not_the_measured_state(standard_pair):
+    _, peer = standard_pair
+    mpc = peer.mpc
+    tvp = np.asarray(mpc.tvp_fun(0.0)['_tvp', :, 'h_min'], dtype=float).ravel()
+    assert tvp[0] == -1e4 and np.all(tvp[1:] == 100.0)     # set_nl_cons on samples 0..N-1
+    lbg = np.asarray(mpc.nlp_cons_lb).ravel()
+    assert np.count_nonzero(lbg == 100.0) == 1               # sample N, one scenario
+    # Collocation of the design's degree (do-mpc's default is 2).
+    assert mpc.settings.collocation_deg == 3 and mpc.settings.collocation_ni == 1
+
+
+def test_dompc_after_warm_up_reaches_our_optimum_at_x_init(standard_pair):
+    ours, peer = standard_pair
+    ours.reset()
+    ours.step(X_INIT)
+    r_ours = ours.step(X_INIT)
+    peer.reset()
+    peer.step(X_INIT)                      # do-mpc's cold start (constant guess)
+    r_peer = peer.step(X_INIT)
+    assert r_ours.success and r_peer.success
+    assert r_peer.u == pytest.approx(r_ours.u, abs=1e-4)
+    assert r_peer.predicted_avg_thrust_kN == pytest.approx(r_ours.predicted_avg_thrust_kN,
+                                                           abs=1e-3)
+    assert r_peer.predicted_min_height_m >= 100.0 - 1e-5
+
+
+def test_dompc_multistage_tree_maps_onto_ours():
+    pytest.importorskip('do_mpc')
+    from kite_control.dompc_peer import DompcNMPC
+    settings = load_controller_settings('multistage_1')
+    ours, peer = build_controller(settings), DompcNMPC.from_settings(settings)
+    r = ours.step(X_INIT)
+    assert r.success
+    opt_x = peer.opt_x_from(ours.nlp, ours._w)
+    assert -peer.objective_at(opt_x, X_INIT) * 100.0 == pytest.approx(
+        r.predicted_avg_thrust_kN, abs=1e-9)
+    assert peer.max_violation_at(opt_x, X_INIT) < 1e-8
+    lbg = np.asarray(peer.mpc.nlp_cons_lb).ravel()
+    assert np.count_nonzero(lbg == 100.0) == 8               # sample N of each scenario
+
+
+def test_bench_with_dompc_reports_its_figures_and_the_ratio():
+    pytest.importorskip('do_mpc')
+    r = benchmark(['standard_1'], 2, use_fast=False, use_dompc=True)
+    d = r['do_mpc']['standard_1']
+    assert SUMMARY_KEYS <= set(d) and d['steps'] == 2 and d['path'] == 'do-mpc'
+    ratio = r['ratio_do_mpc_over_ours']['standard_1']
+    assert ratio == pytest.approx(d['median_s'] / r['ours']['standard_1']['median_s'])
+    # Same formulation, same plant, two steps from x_init: the same inputs to 1e-3,
+    # so the same thrust to well under 0.1 kN.
+    assert d['avg_thrust_kN'] == pytest.approx(r['ours']['standard_1']['avg_thrust_kN'], abs=0.1)
