@@ -10,6 +10,10 @@ after it; its minimum is the predicted worst-case height. A command whose predic
 stays above h_min leaves the kite recoverable whatever the parameters in the box. Checks per command: finite, within ``[-u_max, u_max]``, fresh (a command is
 stale when none arrived for ``stale_command_s``, default 2 Ts).
 
+A robust controller's own plan can stand in for the prediction: a successful solve of a
+scenario tree that covers the monitor's box, with every scenario above h_min, certifies
+its command (the controller publishes its status before its command).
+
 Recovery law: steer the heading toward ``psi_ref = atan(k_phi * phi) / 2`` (toward psi = 0,
 i.e. upward, tilted back toward phi = 0) with ``u = sat(k_psi * wrap(psi_ref - psi))``;
 with psi near 0, ``theta_dot = va/L (cos psi - tan theta / E) > 0`` so theta climbs
@@ -204,11 +208,33 @@ class HeightMonitor:
         return float(self._law(np.asarray(x, dtype=float)))
 
     # --- decision -------------------------------------------------------------------
-    def decide(self, u_ctrl: float | None, controller_healthy: bool) -> Decision:
+    def certifies(self, status: dict) -> bool:
+        """Whether a controller status certifies its command: a successful robust solve
+        (no fallback) whose plan keeps h_min in every scenario, over a box of scenarios
+        that contains the monitor's box. Such a plan is itself a recovery for every
+        corner, and a better one than the recovery law."""
+        s = self.settings
+        try:
+            if not (status['success'] and not status['fallback']
+                    and status['scenarios'] > 1
+                    and status['predicted_min_height_m'] >= s.h_min - 0.01):
+                return False
+            for name, (lo, hi) in (('E0', s.E0_range), ('c_tilde', s.c_tilde_range),
+                                   ('v0', s.v0_range)):
+                if status[f'{name}_low'] > lo or status[f'{name}_high'] < hi:
+                    return False
+        except (KeyError, TypeError):
+            return False
+        return True
+
+    def decide(self, u_ctrl: float | None, controller_healthy: bool,
+               certified: bool = False) -> Decision:
         """Decide the command for the latest valid state, once per sample.
 
         ``u_ctrl``: the controller's answer to this state (None if it did not answer);
-        ``controller_healthy``: it answered in time and its status is usable.
+        ``controller_healthy``: it answered in time and its status is usable;
+        ``certified``: its status certifies the command (:meth:`certifies`): then the
+        monitor's own worst-case prediction does not trigger an override.
         """
         s = self.settings
         if self.x is None:
@@ -223,7 +249,7 @@ class HeightMonitor:
             self.last_cmd_u = float(u_ctrl)
         u_eval = float(u_ctrl) if u_ctrl is not None else (self.last_cmd_u or 0.0)
         h_pred = self.predicted_min_height(x, u_eval)
-        predicted_crossing = h_pred < s.h_min
+        predicted_crossing = h_pred < s.h_min and not (certified and healthy)
         if predicted_crossing:
             reasons.append(f'worst-case height {h_pred:.1f} m < h_min (command, then recovery)')
         level = OK
@@ -260,7 +286,8 @@ class HeightMonitor:
             u = u_eval
             message = '; '.join(reasons) or 'ok'
         values = {'height_m': height, 'predicted_min_height_m': h_pred,
-                  'controller_u': u_eval, 'controller_healthy': healthy, 'u': u,
+                  'controller_u': u_eval, 'controller_healthy': healthy,
+                  'certified': bool(certified and healthy), 'u': u,
                   'override': self.overriding, 'overrides': self.overrides,
                   'rejected_states': self.rejected_states,
                   'rejected_commands': self.rejected_commands}

@@ -90,6 +90,7 @@ class MonitorNode(Node):
         self.decided_t: float | None = None    # stamp of the last state decided
         self.published_t: float | None = None  # stamp of the last state answered
         self.seen_command = False
+        self.certificates: dict[float, bool] = {}   # state stamp -> controller's plan certifies
         self.last_state_wall: float | None = None
         self.level = STALE
         self.last = None
@@ -101,6 +102,8 @@ class MonitorNode(Node):
 
     def _listen(self) -> None:
         self.create_subscription(JointState, topics.STATE, self.on_state, QOS)
+        self.create_subscription(DiagnosticArray, topics.CONTROLLER_STATUS, self.on_status,
+                                 QOS)
         self.create_subscription(JointState, self.input_topic, self.on_command, QOS)
         self.listening = True
         self.get_logger().info('output matched; listening')
@@ -124,6 +127,14 @@ class MonitorNode(Node):
             # While the recovery law flies, do not wait for the controller.
             self.publish_command(self.monitor.recovery_input(self.monitor.x))
 
+    def on_status(self, msg: DiagnosticArray) -> None:
+        if msg.status:
+            t = messages.stamp_seconds(msg.header.stamp)
+            self.certificates[round(t, 6)] = self.monitor.certifies(
+                messages.status_values(msg.status[0]))
+            for old in [k for k in self.certificates if k < t - 10.0]:
+                del self.certificates[old]
+
     def on_command(self, msg: JointState) -> None:
         now = time.monotonic()
         try:
@@ -141,7 +152,8 @@ class MonitorNode(Node):
             return  # the answer to an older state: stale
         late = (self.clock_mode == 'realtime'
                 and now - self.pending[2] > self.settings.stale_command_s)
-        self.answer(u, healthy=not late)
+        self.answer(u, healthy=not late,
+                    certified=self.certificates.get(round(t, 6), False))
 
     def _decided(self) -> bool:
         return self.decided_t is not None and abs(self.decided_t - self.pending[1]) < 1e-6
@@ -175,10 +187,10 @@ class MonitorNode(Node):
             self.pub_cmd.publish(messages.steering_msg(stamp, u))
         self.published_t = t
 
-    def answer(self, u: float | None, healthy: bool) -> None:
+    def answer(self, u: float | None, healthy: bool, certified: bool = False) -> None:
         stamp, t, _ = self.pending
         n_switches = len(self.monitor.switches)
-        decision = self.monitor.decide(u, healthy)
+        decision = self.monitor.decide(u, healthy, certified)
         self.publish_command(decision.u)
         self.decided_t = t
         for _, text in self.monitor.switches[n_switches:]:

@@ -44,6 +44,12 @@ class NMPCNode(Node):
             'subscribers to wait for on /kite/controller/status before listening')
         self.settings = load_controller_settings(design)
         self.controller = build_controller(self.settings)
+        tree = self.controller.desc.tree
+        lo, hi = tree.branch_values.min(axis=0), tree.branch_values.max(axis=0)
+        #: The parameter box the plan is robust over (every corner is a scenario).
+        self.box = {'scenarios': tree.n_scenarios,
+                    **{f'{n}_low': float(a) for n, a in zip(('E0', 'c_tilde', 'v0'), lo)},
+                    **{f'{n}_high': float(b) for n, b in zip(('E0', 'c_tilde', 'v0'), hi)}}
         self.pub_cmd = self.create_publisher(JointState, topics.STEERING_CMD, QOS)
         self.pub_status = self.create_publisher(DiagnosticArray, topics.CONTROLLER_STATUS, QOS)
         self.sub_state = None
@@ -81,8 +87,9 @@ class NMPCNode(Node):
             return
         self.last_t = t
         result = self.controller.step(x)
-        self.pub_cmd.publish(messages.steering_msg(msg.header.stamp, result.u))
         level = 'OK' if result.success else ('ERROR' if result.infeasible else 'WARN')
+        # The status goes out before the command, so a monitor that acts on the command
+        # usually has the plan's certificate (success, predicted height, box) already.
         self.pub_status.publish(messages.status_array(
             msg.header.stamp, 'kite_nmpc', level, result.status, {
                 'step': self.steps, 'u': result.u, 'success': result.success,
@@ -90,8 +97,9 @@ class NMPCNode(Node):
                 'iterations': result.iterations, 'solve_time_s': result.solve_time_s,
                 'predicted_min_height_m': result.predicted_min_height_m,
                 'predicted_avg_thrust_kN': result.predicted_avg_thrust_kN,
-                'rejected_states': self.rejected_states,
+                'rejected_states': self.rejected_states, **self.box,
             }, hardware_id=self.settings.name))
+        self.pub_cmd.publish(messages.steering_msg(msg.header.stamp, result.u))
         self.steps += 1
         prepare = getattr(self.controller, 'prepare', None)
         if prepare is not None:

@@ -104,3 +104,34 @@ def test_settings_refuse_inverted_ranges_by_name():
     with pytest.raises(SettingsError, match='prediction_s'):
         MonitorSettings(prediction_s=-1.0)
     assert MonitorSettings(Ts=0.3).stale_command_s == pytest.approx(0.6)
+
+
+ROBUST = {'success': True, 'fallback': False, 'scenarios': 8, 'predicted_min_height_m': 100.0,
+          'E0_low': 3.0, 'E0_high': 7.0, 'c_tilde_low': 0.005, 'c_tilde_high': 0.04,
+          'v0_low': 5.0, 'v0_high': 15.0}
+
+
+@pytest.mark.parametrize('change,certifies', [
+    ({}, True),
+    ({'success': False}, False),
+    ({'fallback': True}, False),
+    ({'scenarios': 1}, False),                      # a nominal plan proves nothing robust
+    ({'predicted_min_height_m': 99.0}, False),
+    ({'E0_low': 4.0}, False),                       # the tree misses part of the box
+    ({'v0_high': 12.0}, False),
+])
+def test_only_a_robust_plan_over_the_whole_box_certifies_its_command(monitor, change, certifies):
+    assert monitor.certifies({**ROBUST, **change}) is certifies
+    assert monitor.certifies({'success': True}) is False   # keys missing: not certified
+
+
+def test_a_certified_command_is_not_overridden_by_the_worst_case_prediction():
+    m = HeightMonitor(MonitorSettings())
+    m.state(0.0, DIVING)
+    d = m.decide(0.0, controller_healthy=True, certified=True)
+    assert d.values['predicted_min_height_m'] < 100.0      # still computed and reported
+    assert not d.override and d.u == 0.0 and d.values['certified']
+    # Below h_min it overrides whatever the controller claims.
+    m2 = HeightMonitor(MonitorSettings())
+    m2.state(0.0, [math.asin(95.0 / 400.0), 0.0, 0.0])
+    assert m2.decide(0.0, True, certified=True).override
