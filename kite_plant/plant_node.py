@@ -198,33 +198,32 @@ class PlantNode(Node):
             self.get_logger().error(f"the kite hit the water at t = {s.t:.1f} s "
                                     f"(height {s.height:.1f} m): the run ends")
             self.publish_sample()
-            self.pub_status.publish(messages.status_array(
-                messages.time_msg(s.t), 'kite_plant', 'ERROR', 'crashed', {
-                    'step': s.k, 't_s': s.t, 'Ts_s': self.Ts, 'h_min_m': self.params.h_min,
-                    'E0': s.E0, 'c_tilde': s.c_tilde, 'v0': s.v0,
-                    'u_applied': self.session.last_u, 'command_source': 'crashed',
-                    'timeouts': self.session.timeouts,
-                    'deadline_misses': self.session.deadline_misses, 'clock_mode': self.mode}))
+            self.publish_status(s, 'ERROR', 'crashed', self.session.last_u)
             self.finish()
         elif self.session.done:
             self.finish()
         else:
             self.publish_sample()
 
-    def publish_applied(self, a: AppliedSample) -> None:
-        s = a.sample
-        stamp = messages.time_msg(s.t)
-        self.pub_thrust.publish(messages.thrust_msg(s.t, a.transition.thrust))
-        level = 'OK' if a.source == 'controller' else 'WARN'
+    def publish_status(self, s, level: str, source: str, u: float,
+                       latency_s: float = math.nan) -> None:
+        """The plant status of sample ``s``: what was applied and where it came from."""
         self.pub_status.publish(messages.status_array(
-            stamp, 'kite_plant', level, a.source, {
+            messages.time_msg(s.t), 'kite_plant', level, source, {
                 'step': s.k, 't_s': s.t, 'Ts_s': self.Ts, 'h_min_m': self.params.h_min,
-                'E0': s.E0, 'c_tilde': s.c_tilde, 'v0': s.v0, 'u_applied': a.transition.u,
-                'command_source': a.source, 'command_latency_s': a.latency_s,
-                'timeouts': a.timeouts, 'deadline_misses': a.deadline_misses,
+                'E0': s.E0, 'c_tilde': s.c_tilde, 'v0': s.v0, 'u_applied': u,
+                'command_source': source, 'command_latency_s': latency_s,
+                'timeouts': self.session.timeouts,
+                'deadline_misses': self.session.deadline_misses,
                 'stale_commands': self.session.stale_commands,
                 'rejected_commands': self.session.rejected_commands,
                 'clock_mode': self.mode}))
+
+    def publish_applied(self, a: AppliedSample) -> None:
+        s = a.sample
+        self.pub_thrust.publish(messages.thrust_msg(s.t, a.transition.thrust))
+        self.publish_status(s, 'OK' if a.source == 'controller' else 'WARN', a.source,
+                            a.transition.u, a.latency_s)
 
     def finish(self) -> None:
         """Let the last messages reach every subscriber, then end the process."""

@@ -74,3 +74,13 @@ def test_chaos_run_keeps_every_promise(tmp_path):
                                      'controller_kill', 'recorder_kill'}
     assert all(f['ok'] for f in report['faults'].values())
     assert report['faults']['recorder_kill']['lost_before_kill_s'] <= 1.0 + 0.3
+
+
+def test_a_kite_flown_into_the_water_ends_the_run_as_crashed(tmp_path):
+    proc, out = kite_run(tmp_path, 'crash', '--controller', 'standard_1', '--x0', '3,0,180',
+                         '--duration', '6', '--monitor', 'off', '--no-plot')
+    assert proc.returncode == 0, proc.stderr
+    s = json.loads((out / 'summary.json').read_text())
+    assert s['crashed'] and s['complete'] and s['min_height_m'] <= 0.0
+    assert s['crash_time_s'] < 6.0 and s['steps'] < 20
+    assert read_run(out / 'bag').plant_status.message[-1] == 'crashed'
