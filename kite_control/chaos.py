@@ -30,6 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
+from kite_control.analysis import HEIGHT_TOLERANCE_M
 from kite_control.run import ClosedLoop, RunConfig, parser as run_parser, config_from_args
 from kite_plant import messages, topics
 from kite_plant.params import SettingsError
@@ -189,15 +190,14 @@ def run_chaos(cfg: RunConfig, restart_after_s: float = 3.0) -> dict:
     recorded_states = int(sum(len(p.state.t) for p in parts))
     report.update({
         'min_height_m': float(heights.min()) if len(heights) else None,
-        'time_below_hmin_s': float(np.count_nonzero(heights < h_min - 0.01) * cfg.Ts),
+        'time_below_hmin_s': float(np.count_nonzero(heights < h_min - HEIGHT_TOLERANCE_M) * cfg.Ts),
         'monitor_overrides': int(np.count_nonzero(override)),
         'messages': {'published_states': steps, 'recorded_states': recorded_states,
                      'recorded_per_bag': [p.counts for p in parts]},
     })
     promises['min_height'] = report['min_height_m'] is not None and \
         report['min_height_m'] >= h_min - HEIGHT_MARGIN_M
-    unexpected = [e for e in loop.errors]
-    promises['no_unexpected_exit'] = not unexpected
+    promises['no_unexpected_exit'] = not loop.errors
     promises['applied_inputs_finite_and_bounded'] = bool(
         len(u_applied) and np.isfinite(u_applied).all() and np.abs(u_applied).max() <= 10.0)
     # Per fault.

@@ -19,7 +19,8 @@ import casadi as ca
 import numpy as np
 
 from kite_control.transcription import (CollocationNLP, OCPDescription, build_collocation_nlp,
-                                        shift_solution, trajectories)
+                                        collocation_coefficients, shift_solution,
+                                        trajectories)
 from kite_control.tree import ScenarioTree
 
 #: IPOPT return statuses that mean the NLP has no feasible point.
@@ -107,7 +108,7 @@ def simulated_guess(nlp: CollocationNLP, x0: np.ndarray, u: float = 0.0) -> np.n
     lay = nlp.layout
     w = np.zeros(lay.n_w)
     d, n_el = desc.degree, desc.elements
-    _, _, tau = _coefficients(desc)
+    _, _, tau = collocation_coefficients(desc.degree, desc.scheme)
     h_el = desc.Ts / n_el
     ode = desc.model.ode
     for s in range(desc.tree.n_scenarios):
@@ -127,11 +128,6 @@ def simulated_guess(nlp: CollocationNLP, x0: np.ndarray, u: float = 0.0) -> np.n
                 w[lay.x[s][k + 1]] = x
     w[lay.u_index] = u
     return np.clip(w, nlp.lbw, nlp.ubw)
-
-
-def _coefficients(desc: OCPDescription):
-    from kite_control.transcription import collocation_coefficients
-    return collocation_coefficients(desc.degree, desc.scheme)
 
 
 def _rk4(ode: ca.Function, x: np.ndarray, u: float, p: np.ndarray, h: float, steps: int = 4):
