@@ -13,6 +13,9 @@ robust_horizon: 1
 weights: null
 solver: {backend: ipopt, tol: 1.0e-8, max_iter: 1000, first_max_iter: 3000}
 fallback: shifted_plan
-# An infeasible robust problem (the true plant leaves the tree's reach) is re-solved with
-# the height constraint softened (1 m of violation costs like 100 kN of average thrust).
-soft_resolve_weight: 1.0
+# The height constraint is an exact L1 penalty (1 m of violation below h_min costs like
+# 100 kN of average thrust): a feasible robust problem has the hard solution; when the true
+# plant leaves the tree's reach, the least-violating plan is flown and the step is counted
+# infeasible.
+height_constraint: soft
+soft_height_weight: 1.0

@@ -41,4 +41,5 @@ def build_controller(settings: ControllerSettings):
         options = FastNMPCOptions(**extra, ipopt=ipopt)
         return FastEconomicNMPC(desc, options, fallback=settings.fallback)
     return EconomicNMPC(desc, ipopt, fallback=settings.fallback,
-                        soft_weight=settings.soft_resolve_weight)
+                        soft_weight=settings.soft_height_weight,
+                        height=settings.height_constraint)

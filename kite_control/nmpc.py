@@ -28,6 +28,10 @@ INFEASIBLE_STATUSES = {'Infeasible_Problem_Detected', 'Restoration_Failed',
                        'Not_Enough_Degrees_Of_Freedom'}
 #: IPOPT return statuses accepted as a solution.
 SUCCESS_STATUSES = {'Solve_Succeeded', 'Solved_To_Acceptable_Level'}
+#: How the height constraint is imposed (see :class:`EconomicNMPC`).
+HEIGHT_MODES = ('hard', 'soften_on_failure', 'soft')
+#: A softened plan below h_min by more than this [m] means the hard problem was infeasible.
+SOFT_VIOLATION_TOL_M = 1e-3
 
 
 @dataclass(frozen=True)
@@ -81,7 +85,7 @@ class StepResult:
 def constant_guess(nlp: CollocationNLP, x0: np.ndarray, u: float = 0.0) -> np.ndarray:
     """Every state of every scenario at ``x0``, every input at ``u``."""
     lay = nlp.layout
-    w = np.zeros(lay.n_w)
+    w = np.zeros(nlp.lbw.size)
     for s in range(len(lay.x)):
         for idx in (lay.x[s], lay.xc[s].reshape(-1, 3), lay.xe[s].reshape(-1, 3)):
             w[idx] = x0
@@ -92,7 +96,7 @@ def constant_guess(nlp: CollocationNLP, x0: np.ndarray, u: float = 0.0) -> np.nd
 def tree_guess_from(nlp: CollocationNLP, nominal: CollocationNLP, w_nom: np.ndarray) -> np.ndarray:
     """Every scenario of ``nlp`` starts from the one-scenario solution ``w_nom``."""
     lay, src = nlp.layout, nominal.layout
-    w = np.zeros(lay.n_w)
+    w = np.zeros(nlp.lbw.size)
     for s in range(len(lay.x)):
         w[lay.x[s]] = w_nom[src.x[0]]
         w[lay.xc[s]] = w_nom[src.xc[0]]
@@ -106,7 +110,7 @@ def simulated_guess(nlp: CollocationNLP, x0: np.ndarray, u: float = 0.0) -> np.n
     """A guess from simulating each scenario with constant input ``u`` (RK4 per point)."""
     desc = nlp.description
     lay = nlp.layout
-    w = np.zeros(lay.n_w)
+    w = np.zeros(nlp.lbw.size)
     d, n_el = desc.degree, desc.elements
     _, _, tau = collocation_coefficients(desc.degree, desc.scheme)
     h_el = desc.Ts / n_el
@@ -119,15 +123,27 @@ def simulated_guess(nlp: CollocationNLP, x0: np.ndarray, u: float = 0.0) -> np.n
             for e in range(n_el):
                 xs = x.copy()
                 for j in range(d):
-                    w[lay.xc[s][k, e, j]] = _rk4(ode, xs, u, p, h_el * tau[j + 1])
-                x = _rk4(ode, xs, u, p, h_el)
+                    w[lay.xc[s][k, e, j]] = _inside(_rk4(ode, xs, u, p, h_el * tau[j + 1]))
+                x = _inside(_rk4(ode, xs, u, p, h_el))
                 if e < n_el - 1:
                     w[lay.xe[s][k, e]] = x
-            x = np.clip(x, [1e-3, -np.pi / 2, -np.inf], [np.pi / 2 - 1e-3, np.pi / 2, np.inf])
+            x = _inside(x)
             if not desc.periodic or k < desc.N - 1:
                 w[lay.x[s][k + 1]] = x
     w[lay.u_index] = u
     return np.clip(w, nlp.lbw, nlp.ubw)
+
+
+_EDGE = 0.02  # rad kept from the model's edges (theta = 0 or 90 deg, phi = +-90 deg)
+_LOW = np.array([_EDGE, -np.pi / 2 + _EDGE, -1e3])
+_HIGH = np.array([np.pi / 2 - _EDGE, np.pi / 2 - _EDGE, 1e3])
+
+
+def _inside(x: np.ndarray) -> np.ndarray:
+    """``x`` kept inside the model's domain, where tan and 1/sin stay finite (a guess
+    simulated with a bad constant input can leave it)."""
+    x = np.where(np.isfinite(x), x, 0.5 * (_LOW + _HIGH))
+    return np.clip(x, _LOW, _HIGH)
 
 
 def _rk4(ode: ca.Function, x: np.ndarray, u: float, p: np.ndarray, h: float, steps: int = 4):
@@ -150,20 +166,39 @@ class EconomicNMPC:
     ``fallback``: what to apply when a solve fails. ``'shifted_plan'`` applies the next
     input of the previous successful plan (then its last input); ``'last_iterate'``
     applies the solver's returned first input, clipped to the bounds (the behaviour
-    of the published study). ``soft_weight`` > 0: a failed solve is first re-solved
-    with the height constraint softened (L1 penalty of that weight per metre and
-    sample of violation); its plan is flown, flagged as a fallback, when it succeeds.
+    of the published study).
+
+    ``height``: how the height constraint is imposed. ``'hard'``: as a constraint;
+    ``'soften_on_failure'``: a failed solve is re-solved with the constraint softened;
+    ``'soft'``: every step solves the softened problem (one solve, no wasted hard
+    attempt). Softened means an exact L1 penalty of ``soft_weight`` per metre and
+    predicted sample of violation (1 = 100 kN of average thrust, far above the
+    constraint's multipliers, so a feasible problem has the hard solution). A softened
+    plan that violates h_min by more than :data:`SOFT_VIOLATION_TOL_M` in some scenario
+    means the hard problem had no solution: the step is reported infeasible and its
+    plan, the least-violating one, is flown as a fallback.
     """
 
     def __init__(self, desc: OCPDescription, ipopt: IpoptOptions | None = None,
                  fallback: Literal['shifted_plan', 'last_iterate'] = 'shifted_plan',
-                 soft_weight: float = 0.0) -> None:
+                 soft_weight: float = 0.0,
+                 height: Literal['hard', 'soften_on_failure', 'soft'] = 'hard',
+                 retries: int = 8) -> None:
+        if height not in HEIGHT_MODES:
+            raise ValueError(f"height must be one of {HEIGHT_MODES}, got {height!r}")
+        if height != 'hard' and not soft_weight > 0:
+            raise ValueError(f"height {height!r} needs soft_weight > 0, got {soft_weight}")
         self.desc = desc
+        self.height = height
+        self.retries = retries
         self.soft_weight = soft_weight
         self._soft = None
         self.ipopt = ipopt or IpoptOptions()
         self.fallback = fallback
-        self.nlp = build_collocation_nlp(desc)
+        self.nlp = build_collocation_nlp(
+            dataclasses.replace(desc, soft_height_weight=soft_weight) if height == 'soft'
+            else desc)
+        self._n_hard = self.nlp.layout.n_w  # the slacks (if soft) come after
         self._solver = ca.nlpsol('kite_nmpc', 'ipopt', self.nlp.nlp,
                                  self.ipopt.casadi_options(self.ipopt.max_iter))
         self._first_solver = None
@@ -187,11 +222,70 @@ class EconomicNMPC:
                     'kite_nmpc_first', 'ipopt', self.nlp.nlp,
                     self.ipopt.casadi_options(self.ipopt.first_max_iter))
             solver = self._first_solver
+        if self.height == 'soft':
+            w0 = self._seed_slacks(w0)
         t0 = time.perf_counter()
         sol = solver(x0=w0, p=x0, lbx=self.nlp.lbw, ubx=self.nlp.ubw,
                      lbg=self.nlp.lbg, ubg=self.nlp.ubg)
         elapsed = time.perf_counter() - t0
         return sol, solver.stats(), elapsed
+
+    def _seed_slacks(self, w: np.ndarray) -> np.ndarray:
+        """The guess ``w`` with each height slack set to the violation it implies."""
+        w = np.array(w, dtype=float)
+        h = np.asarray(self.nlp.heights(w))[:, 1:].ravel()
+        w[self._n_hard:] = np.maximum(self.desc.h_min - h, 0.0)
+        return w
+
+    def _violation(self, w: np.ndarray) -> float:
+        """Largest height slack of a softened solution [m] (0 in the hard problem)."""
+        if self.height != 'soft':
+            return 0.0
+        return float(np.max(w[self._n_hard:], initial=0.0))
+
+    def _softened(self, sol: dict, stats: dict) -> bool:
+        w = np.asarray(sol['x']).ravel()
+        return (bool(stats.get('success', False)) and bool(np.isfinite(w).all())
+                and self._violation(w) > SOFT_VIOLATION_TOL_M)
+
+    def _retry(self, x0: np.ndarray, sol: dict, stats: dict) -> tuple[dict, dict, float]:
+        """A softened solution is often a local minimum of the penalised problem while
+        the robust problem is still feasible: the economic optimum is multi-modal and
+        the shifted guess can sit in the wrong basin (turning the wrong way). Re-solve
+        from other guesses, in turn, until one meets h_min in every scenario; keep the
+        solution with the lowest penalised objective. The guesses: each scenario
+        simulated from the measured state with a constant input at either bound, the
+        shifted plan with the most urgent scenario's next input shared, then constant
+        inputs in between and the shifted plan with the first input at either bound."""
+        lay = self.nlp.layout
+        prev = self._w
+
+        def shifted_with(u: float) -> np.ndarray:
+            g = shift_solution(self.nlp, prev)
+            g[lay.u_index[0]] = u
+            return g
+
+        m = self.u_max
+        guesses = [lambda: simulated_guess(self.nlp, x0, -m),
+                   lambda: simulated_guess(self.nlp, x0, m),
+                   lambda: shift_solution(self.nlp, prev, shared='urgent'),
+                   lambda: simulated_guess(self.nlp, x0, -m / 2),
+                   lambda: simulated_guess(self.nlp, x0, m / 2),
+                   lambda: simulated_guess(self.nlp, x0, 0.0),
+                   lambda: shifted_with(m),
+                   lambda: shifted_with(-m)][:self.retries]
+        best, best_stats, elapsed = sol, stats, 0.0
+        for guess in guesses:
+            cand, cand_stats, t = self._solve(x0, guess(), first=False)
+            elapsed += t
+            w = np.asarray(cand['x']).ravel()
+            if not (cand_stats.get('success', False) and np.isfinite(w).all()):
+                continue
+            if float(cand['f']) < float(best['f']) - 1e-9:
+                best, best_stats = cand, cand_stats
+            if self._violation(np.asarray(best['x']).ravel()) <= SOFT_VIOLATION_TOL_M:
+                break
+        return best, best_stats, elapsed
 
     def _soft_solve(self, x0: np.ndarray, w0: np.ndarray) -> tuple[np.ndarray | None, float]:
         """Re-solve with the height constraint softened; the solution or None."""
@@ -242,6 +336,10 @@ class EconomicNMPC:
             # A cold start can fail from the constant guess: try a simulated one.
             sol, stats, more = self._solve(x0, simulated_guess(self.nlp, x0), first)
             elapsed += more
+        if (not first and self.height == 'soft' and self.retries > 0
+                and self._softened(sol, stats)):
+            sol, stats, more = self._retry(x0, sol, stats)
+            elapsed += more
         status = str(stats.get('return_status', 'unknown'))
         iterations = int(stats.get('iter_count', -1))
         w = np.asarray(sol['x']).ravel()
@@ -249,13 +347,19 @@ class EconomicNMPC:
         finite = bool(np.isfinite(w).all())
         success = success and finite
         infeasible = status in INFEASIBLE_STATUSES
+        violation = self._violation(w) if finite else 0.0
+        softened = success and violation > SOFT_VIOLATION_TOL_M
+        if softened:
+            # The least-violating plan: the hard problem has no solution at this state.
+            success, infeasible = False, True
+            status = f'{status}; height softened by up to {violation:.3g} m'
         heights = np.asarray(self.nlp.heights(w)) if finite else np.full((1, 2), np.nan)
         pred_min_h = float(np.min(heights[:, 1:])) if finite else math.nan
         pred_thrust = float(self.nlp.avg_thrust(w)) / 1e3 if finite else math.nan
         _, us = trajectories(self.nlp, w) if finite else (None, None)
         fallback = False
         soft = None
-        if not success and self.soft_weight > 0:
+        if not success and self.height == 'soften_on_failure':
             soft, t_soft = self._soft_solve(x0, w0)
             elapsed += t_soft
         if success:
@@ -274,6 +378,12 @@ class EconomicNMPC:
             heights = np.asarray(self.nlp.heights(w_soft))
             pred_min_h = float(np.min(heights[:, 1:]))
             pred_thrust = float(self.nlp.avg_thrust(w_soft)) / 1e3
+        elif softened:
+            # The softened problem was solved; its plan is the least-violating one.
+            fallback = True
+            u = float(us[0, 0])
+            self._w = w
+            self._plan = us[0, 1:].copy()
         else:
             fallback = True
             if self.fallback == 'last_iterate' and finite:

@@ -16,7 +16,9 @@ A controller design file (``config/<design>.yaml``)::
     weights: null               # scenario weights (equal when null)
     solver: {backend: ipopt, tol: 1.0e-8, max_iter: 1000, first_max_iter: 3000}
     fallback: shifted_plan      # shifted_plan | last_iterate
-    soft_resolve_weight: 0.0    # > 0: re-solve a failed step with a soft height constraint
+    height_constraint: hard     # hard | soften_on_failure | soft (see below)
+    soft_height_weight: 1.0     # L1 penalty per metre and sample when softened
+                                # (1 = 100 kN of average thrust)
 
 Every field is checked; a bad one raises :class:`SettingsError` naming the field,
 the value and the allowed range.
@@ -32,6 +34,7 @@ from typing import Any, Mapping
 
 import yaml
 
+from kite_control.nmpc import HEIGHT_MODES
 from kite_plant.model import KiteModel, UNCERTAIN_NAMES
 from kite_plant.params import KiteParameters, SettingsError, check_int, check_real
 
@@ -112,7 +115,8 @@ class ControllerSettings:
     weights: list[float] | None
     solver: SolverSettings
     fallback: str
-    soft_resolve_weight: float = 0.0
+    height_constraint: str = 'hard'
+    soft_height_weight: float = 1.0
 
     @property
     def multistage(self) -> bool:
@@ -137,14 +141,16 @@ class ControllerSettings:
             'solver': {'backend': self.solver.backend, 'tol': self.solver.tol,
                        'max_iter': self.solver.max_iter,
                        'first_max_iter': self.solver.first_max_iter, **self.solver.options},
-            'fallback': self.fallback, 'soft_resolve_weight': self.soft_resolve_weight,
+            'fallback': self.fallback, 'height_constraint': self.height_constraint,
+            'soft_height_weight': self.soft_height_weight,
         }
 
     @classmethod
     def from_mapping(cls, data: Mapping[str, Any]) -> 'ControllerSettings':
         data = dict(data)
         known = {'name', 'horizon', 'Ts', 'collocation', 'cost_sample', 'model', 'uncertainty',
-                 'robust_horizon', 'weights', 'solver', 'fallback', 'soft_resolve_weight',
+                 'robust_horizon', 'weights', 'solver', 'fallback', 'height_constraint',
+                 'soft_height_weight',
                  'description'}
         for key in data:
             if key not in known:
@@ -200,11 +206,16 @@ class ControllerSettings:
         fallback = data.get('fallback', 'shifted_plan')
         if fallback not in FALLBACKS:
             raise SettingsError('fallback', fallback, f"one of {list(FALLBACKS)}")
-        soft = check_real('soft_resolve_weight', data.get('soft_resolve_weight', 0.0), 0.0, 1e6)
+        height = data.get('height_constraint', 'hard')
+        if height not in HEIGHT_MODES:
+            raise SettingsError('height_constraint', height, f"one of {list(HEIGHT_MODES)}")
+        soft = check_real('soft_height_weight', data.get('soft_height_weight', 1.0), 0.0, 1e6,
+                          low_open=True)
         return cls(name=name, horizon=horizon, Ts=Ts, scheme=scheme, degree=degree,
                    elements=elements, cost_sample=cost_sample, model=model,
                    uncertainty=uncertainty, robust_horizon=robust_horizon, weights=weights,
-                   solver=solver, fallback=fallback, soft_resolve_weight=soft)
+                   solver=solver, fallback=fallback, height_constraint=height,
+                   soft_height_weight=soft)
 
 
 def _solver_settings(data: Mapping[str, Any]) -> SolverSettings:

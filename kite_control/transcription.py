@@ -272,16 +272,25 @@ def trajectories(nlp: CollocationNLP, w: np.ndarray) -> tuple[np.ndarray, np.nda
     return xs, us
 
 
-def shift_solution(nlp: CollocationNLP, w: np.ndarray) -> np.ndarray:
+def shift_solution(nlp: CollocationNLP, w: np.ndarray, shared: str = 'mean',
+                   margin_m: float = 0.5) -> np.ndarray:
     """Shift a solution one sample ahead (the warm start of the next NMPC step).
 
-    Every trajectory moves one sample earlier and its last sample is repeated; a
-    shared input takes the weighted mean of the shifted inputs of its scenarios.
+    Every trajectory moves one sample earlier and its last sample is repeated. An input
+    that becomes shared by several scenarios (in a tree with robust horizon 1, the new
+    first input) takes, with ``shared='urgent'``, the shifted input of the scenario whose
+    height constraint is predicted to become active first (within ``margin_m`` of h_min;
+    its next input is the one the safety of the whole tree hangs on), and the weighted
+    mean of the shifted inputs when no constraint is near; ``shared='mean'`` always
+    takes the weighted mean.
     """
+    if shared not in ('urgent', 'mean'):
+        raise ValueError(f"shared must be 'urgent' or 'mean', got {shared!r}")
     w = np.asarray(w, dtype=float).ravel()
     out = w.copy()
     lay = nlp.layout
-    N = nlp.description.N
+    desc = nlp.description
+    N = desc.N
     shift = np.r_[np.arange(1, N), N - 1]
     shift_x = np.r_[np.arange(1, N + 1), N]
     for s in range(len(lay.x)):
@@ -290,13 +299,22 @@ def shift_solution(nlp: CollocationNLP, w: np.ndarray) -> np.ndarray:
         if lay.xe[s].size:
             out[lay.xe[s]] = w[lay.xe[s][shift]]
     # Inputs: per scenario shifted values, averaged onto shared nodes.
-    weights = nlp.description.tree.weights
-    acc = np.zeros(lay.n_w)
-    wsum = np.zeros(lay.n_w)
+    weights = desc.tree.weights
+    acc = np.zeros(w.size)
+    wsum = np.zeros(w.size)
     for s in range(len(lay.u)):
         shifted = w[lay.u[s][shift]]
         np.add.at(acc, lay.u[s], weights[s] * shifted)
         np.add.at(wsum, lay.u[s], weights[s])
     mask = wsum > 0
     out[mask] = acc[mask] / wsum[mask]
+    if shared == 'urgent' and len(lay.u) > 1:
+        heights = np.asarray(nlp.heights(w))[:, 2:]   # samples 2..N: 1..N-1 after the shift
+        near = heights <= desc.h_min + margin_m
+        first = np.where(near.any(axis=1), near.argmax(axis=1), N)
+        s = int(np.argmin(first))
+        if first[s] < N:
+            # Every node the urgent scenario shares takes its own shifted input.
+            nodes = lay.u[s]
+            out[nodes] = w[nodes[shift]]
     return out

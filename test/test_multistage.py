@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from kite_control.controllers import build_controller
+from kite_control.controllers import build_controller, ocp_description
 from kite_control.nmpc import EconomicNMPC, IpoptOptions
 from kite_control.settings import ControllerSettings, load_controller_settings
 from kite_control.transcription import OCPDescription, trajectories
@@ -56,3 +56,20 @@ def test_multistage_1_keeps_h_min_in_every_scenario_and_shares_the_first_input()
     # Every scenario's parameters are the corners of the box.
     corners = {tuple(ctrl.desc.tree.parameters(s, 3)) for s in range(8)}
     assert len(corners) == 8
+
+
+def test_softened_step_is_retried_from_other_guesses_until_the_robust_plan_is_feasible():
+    # A warm start from the mirror-image state turns the wrong way: from it alone IPOPT
+    # ends in a local minimum of the penalised problem, 50 m under h_min, although a
+    # plan keeping h_min in all 8 scenarios exists; the retries find it.
+    desc = ocp_description(load_controller_settings('multistage_1'))
+    here, mirrored = np.radians([23.84, -10.04, 151.52]), np.radians([23.84, 10.04, -151.52])
+    results = {}
+    for retries in (0, 8):
+        ctrl = EconomicNMPC(desc, soft_weight=1.0, height='soft', retries=retries)
+        assert ctrl.step(here).success
+        results[retries] = ctrl.step(mirrored)
+    assert results[0].infeasible and results[0].predicted_min_height_m < 90.0
+    r = results[8]
+    assert r.success and not r.infeasible and not r.fallback
+    assert r.predicted_min_height_m >= 100.0 - 1e-6

@@ -89,9 +89,35 @@ def test_infeasible_step_falls_back_to_the_shifted_plan_never_garbage():
 
 def test_soft_resolve_flies_a_soft_plan_when_the_hard_problem_is_infeasible():
     ctrl = EconomicNMPC(ocp_description(load_controller_settings('standard_1')),
-                        soft_weight=1.0)
+                        soft_weight=1.0, height='soften_on_failure')
     assert ctrl.step(X_INIT).success
     r = ctrl.step(_infeasible_start())
     assert not r.success and r.fallback and 'soft re-solve succeeded' in r.status
     assert np.isfinite(r.u) and abs(r.u) <= 10.0
     assert r.predicted_min_height_m < 100.0  # the soft plan admits the violation it must
+
+
+def test_soft_height_is_an_exact_penalty_same_input_when_feasible(standard_1):
+    standard_1.reset()
+    hard = standard_1.step(X_INIT)
+    soft = EconomicNMPC(ocp_description(load_controller_settings('standard_1')),
+                        soft_weight=1.0, height='soft')
+    r = soft.step(X_INIT)
+    assert r.success and not r.infeasible and not r.fallback
+    assert r.u == pytest.approx(hard.u, abs=1e-5)
+    assert r.predicted_avg_thrust_kN == pytest.approx(hard.predicted_avg_thrust_kN, rel=1e-6)
+
+
+def test_soft_height_reports_an_unavoidable_violation_as_infeasible():
+    ctrl = EconomicNMPC(ocp_description(load_controller_settings('standard_1')),
+                        soft_weight=1.0, height='soft', retries=2)
+    assert ctrl.step(X_INIT).success
+    r = ctrl.step(_infeasible_start())
+    assert r.infeasible and not r.success and r.fallback and 'softened by' in r.status
+    assert np.isfinite(r.u) and abs(r.u) <= 10.0
+    assert r.predicted_min_height_m < 100.0 - 1e-3
+
+
+def test_soft_height_needs_a_positive_weight():
+    with pytest.raises(ValueError, match='soft_weight'):
+        EconomicNMPC(ocp_description(load_controller_settings('standard_1')), height='soft')

@@ -24,6 +24,9 @@ def test_shipped_designs_match_spec_section_3(name):
     if ms:
         assert s.uncertainty == {'E0': [3.0, 7.0], 'c_tilde': [0.005, 0.04], 'v0': [5.0, 15.0]}
         assert s.robust_horizon == 1
+        assert s.height_constraint == 'soft' and s.soft_height_weight == 1.0
+    else:
+        assert s.height_constraint == 'hard'
 
 
 @pytest.mark.parametrize('change,field,allowed', [
@@ -39,6 +42,8 @@ def test_shipped_designs_match_spec_section_3(name):
     ({'solver': {'backend': 'snopt'}}, 'solver.backend', 'ipopt'),
     ({'solver': {'tol': 0.0}}, 'solver.tol', '(0, 1]'),
     ({'fallback': 'pray'}, 'fallback', 'shifted_plan'),
+    ({'height_constraint': 'elastic'}, 'height_constraint', 'soften_on_failure'),
+    ({'soft_height_weight': 0.0}, 'soft_height_weight', '(0, 1e+06]'),
     ({'horizn': 40}, 'horizn', 'one of the keys'),
 ])
 def test_bad_design_values_are_refused_naming_field_and_range(change, field, allowed):
