@@ -42,4 +42,4 @@ def build_controller(settings: ControllerSettings):
         return FastEconomicNMPC(desc, options, fallback=settings.fallback)
     return EconomicNMPC(desc, ipopt, fallback=settings.fallback,
                         soft_weight=settings.soft_height_weight,
-                        height=settings.height_constraint)
+                        height=settings.height_constraint, retries=settings.soft_retries)

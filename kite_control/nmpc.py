@@ -32,6 +32,8 @@ SUCCESS_STATUSES = {'Solve_Succeeded', 'Solved_To_Acceptable_Level'}
 HEIGHT_MODES = ('hard', 'soften_on_failure', 'soft')
 #: A softened plan below h_min by more than this [m] means the hard problem was infeasible.
 SOFT_VIOLATION_TOL_M = 1e-3
+#: How many other guesses a softened step can be retried from (see ``EconomicNMPC._retry``).
+MAX_SOFT_RETRIES = 8
 
 
 @dataclass(frozen=True)
@@ -176,16 +178,20 @@ class EconomicNMPC:
     constraint's multipliers, so a feasible problem has the hard solution). A softened
     plan that violates h_min by more than :data:`SOFT_VIOLATION_TOL_M` in some scenario
     means the hard problem had no solution: the step is reported infeasible and its
-    plan, the least-violating one, is flown as a fallback.
+    plan, the least-violating one, is flown as a fallback. ``retries`` (``'soft'``):
+    how many other guesses (at most :data:`MAX_SOFT_RETRIES`) a softened step is
+    re-solved from before it is accepted as infeasible.
     """
 
     def __init__(self, desc: OCPDescription, ipopt: IpoptOptions | None = None,
                  fallback: Literal['shifted_plan', 'last_iterate'] = 'shifted_plan',
                  soft_weight: float = 0.0,
                  height: Literal['hard', 'soften_on_failure', 'soft'] = 'hard',
-                 retries: int = 8) -> None:
+                 retries: int = MAX_SOFT_RETRIES) -> None:
         if height not in HEIGHT_MODES:
             raise ValueError(f"height must be one of {HEIGHT_MODES}, got {height!r}")
+        if not 0 <= retries <= MAX_SOFT_RETRIES:
+            raise ValueError(f"retries must be in [0, {MAX_SOFT_RETRIES}], got {retries}")
         if height != 'hard' and not soft_weight > 0:
             raise ValueError(f"height {height!r} needs soft_weight > 0, got {soft_weight}")
         self.desc = desc

@@ -19,6 +19,7 @@ A controller design file (``config/<design>.yaml``)::
     height_constraint: hard     # hard | soften_on_failure | soft (see below)
     soft_height_weight: 1.0     # L1 penalty per metre and sample when softened
                                 # (1 = 100 kN of average thrust)
+    soft_retries: 8             # 'soft': other guesses tried when a step ends softened
 
 Every field is checked; a bad one raises :class:`SettingsError` naming the field,
 the value and the allowed range.
@@ -34,7 +35,7 @@ from typing import Any, Mapping
 
 import yaml
 
-from kite_control.nmpc import HEIGHT_MODES
+from kite_control.nmpc import HEIGHT_MODES, MAX_SOFT_RETRIES
 from kite_plant.model import KiteModel, UNCERTAIN_NAMES
 from kite_plant.params import KiteParameters, SettingsError, check_int, check_real
 
@@ -117,6 +118,7 @@ class ControllerSettings:
     fallback: str
     height_constraint: str = 'hard'
     soft_height_weight: float = 1.0
+    soft_retries: int = 8
 
     @property
     def multistage(self) -> bool:
@@ -142,7 +144,7 @@ class ControllerSettings:
                        'max_iter': self.solver.max_iter,
                        'first_max_iter': self.solver.first_max_iter, **self.solver.options},
             'fallback': self.fallback, 'height_constraint': self.height_constraint,
-            'soft_height_weight': self.soft_height_weight,
+            'soft_height_weight': self.soft_height_weight, 'soft_retries': self.soft_retries,
         }
 
     @classmethod
@@ -150,7 +152,7 @@ class ControllerSettings:
         data = dict(data)
         known = {'name', 'horizon', 'Ts', 'collocation', 'cost_sample', 'model', 'uncertainty',
                  'robust_horizon', 'weights', 'solver', 'fallback', 'height_constraint',
-                 'soft_height_weight',
+                 'soft_height_weight', 'soft_retries',
                  'description'}
         for key in data:
             if key not in known:
@@ -211,11 +213,13 @@ class ControllerSettings:
             raise SettingsError('height_constraint', height, f"one of {list(HEIGHT_MODES)}")
         soft = check_real('soft_height_weight', data.get('soft_height_weight', 1.0), 0.0, 1e6,
                           low_open=True)
+        retries = check_int('soft_retries', data.get('soft_retries', MAX_SOFT_RETRIES), 0,
+                            MAX_SOFT_RETRIES)
         return cls(name=name, horizon=horizon, Ts=Ts, scheme=scheme, degree=degree,
                    elements=elements, cost_sample=cost_sample, model=model,
                    uncertainty=uncertainty, robust_horizon=robust_horizon, weights=weights,
                    solver=solver, fallback=fallback, height_constraint=height,
-                   soft_height_weight=soft)
+                   soft_height_weight=soft, soft_retries=retries)
 
 
 def _solver_settings(data: Mapping[str, Any]) -> SolverSettings:
