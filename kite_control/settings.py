@@ -118,7 +118,7 @@ class ControllerSettings:
     fallback: str
     height_constraint: str = 'hard'
     soft_height_weight: float = 1.0
-    soft_retries: int = 8
+    soft_retries: int = MAX_SOFT_RETRIES
 
     @property
     def multistage(self) -> bool:

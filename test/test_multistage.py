@@ -6,7 +6,7 @@ import pytest
 from kite_control.controllers import build_controller, ocp_description
 from kite_control.nmpc import EconomicNMPC, IpoptOptions
 from kite_control.settings import ControllerSettings, load_controller_settings
-from kite_control.transcription import OCPDescription, trajectories
+from kite_control.transcription import OCPDescription, shift_solution, trajectories
 from kite_control.tree import ScenarioTree
 from kite_plant.model import KiteModel
 
@@ -56,6 +56,17 @@ def test_multistage_1_keeps_h_min_in_every_scenario_and_shares_the_first_input()
     # Every scenario's parameters are the corners of the box.
     corners = {tuple(ctrl.desc.tree.parameters(s, 3)) for s in range(8)}
     assert len(corners) == 8
+    # The shifted warm start: the new shared first input is the weighted mean of the
+    # scenarios' second inputs, or ('urgent') the second input of the scenario whose
+    # height constraint comes within 0.5 m first.
+    _, us_mean = trajectories(ctrl.nlp, shift_solution(ctrl.nlp, ctrl._w))
+    assert us_mean[0, 0] == pytest.approx(np.mean(us[:, 1]), abs=1e-12)
+    _, us_urgent = trajectories(ctrl.nlp, shift_solution(ctrl.nlp, ctrl._w, shared='urgent'))
+    near = h[:, 1:] <= 100.0 + 0.5
+    first = np.where(near.any(axis=1), near.argmax(axis=1), 99)
+    assert first.min() < 39
+    assert us_urgent[0, 0] == pytest.approx(us[int(np.argmin(first)), 1], abs=1e-12)
+    np.testing.assert_array_equal(us_urgent[:, 1:-1], us[:, 2:])
 
 
 def test_softened_step_is_retried_from_other_guesses_until_the_robust_plan_is_feasible():
