@@ -30,6 +30,8 @@ def build_controller(settings: ControllerSettings):
     ipopt = IpoptOptions(tol=settings.solver.tol, max_iter=settings.solver.max_iter,
                          first_max_iter=settings.solver.first_max_iter,
                          extra=dict(settings.solver.options.get('ipopt', {}) or {}))
+    height = dict(soft_weight=settings.soft_height_weight, height=settings.height_constraint,
+                  retries=settings.soft_retries)
     if settings.solver.backend == 'fast':
         from kite_control.fast_nmpc import FastEconomicNMPC, FastNMPCOptions
         extra = {k: v for k, v in settings.solver.options.items() if k != 'ipopt'}
@@ -39,7 +41,5 @@ def build_controller(settings: ControllerSettings):
                 raise SettingsError(f'solver.{key}', extra[key],
                                     f"one of the fast-path options {sorted(known)}")
         options = FastNMPCOptions(**extra, ipopt=ipopt)
-        return FastEconomicNMPC(desc, options, fallback=settings.fallback)
-    return EconomicNMPC(desc, ipopt, fallback=settings.fallback,
-                        soft_weight=settings.soft_height_weight,
-                        height=settings.height_constraint, retries=settings.soft_retries)
+        return FastEconomicNMPC(desc, options, fallback=settings.fallback, **height)
+    return EconomicNMPC(desc, ipopt, fallback=settings.fallback, **height)

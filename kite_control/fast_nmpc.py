@@ -18,7 +18,10 @@ solved fast:
 - **Preparation / feedback split.** :meth:`FastEconomicNMPC.prepare` shifts the last
   solution and linearises at the shifted guess; :meth:`FastEconomicNMPC.step` then only
   sets the measured state and solves the QP (the real-time iteration), followed by up
-  to ``max_iter - 1`` further SQP iterations while the step is not converged.
+  to ``max_iter - 1`` further SQP iterations while the step is not converged. With
+  ``prepare_solver='ipopt'`` (advanced step) the preparation solves the full NLP by
+  IPOPT at the predicted state, and the step only corrects that solution for the
+  measured state.
 - **IPOPT as reference and fallback.** The first step (cold start) and every step whose
   fast solve fails (QP failure, non-finite values, constraint violation above the
   tolerances) are solved by IPOPT on the collocation NLP of
@@ -64,7 +67,12 @@ class FastNMPCOptions:
     ``tol_height`` [m]: largest defect of the shooting constraints and largest height
     violation accepted on the prediction; above them the step goes to IPOPT.
     ``polish_iter``: SQP iterations after an IPOPT solve, to make the iterate
-    consistent with the shooting discretisation. ``compile``: gcc-compile the
+    consistent with the shooting discretisation. ``prepare_solver``: ``'sqp'`` prepares
+    with ``prepare_iter`` SQP iterations only; ``'ipopt'`` (advanced step) also solves
+    the full NLP by IPOPT at the predicted state and linearises at that solution, so the
+    step's few SQP iterations start in the basin a converged solve would pick (SQP
+    iterations alone stay in the shifted plan's basin, and the economic optimum jumps
+    between basins as the horizon moves). ``compile``: gcc-compile the
     derivative functions (cached). ``qp``: HPIPM settings. ``ipopt``: settings of
     the IPOPT reference/fallback solver.
     """
@@ -78,6 +86,7 @@ class FastNMPCOptions:
     tol_dynamics: float = 0.05
     tol_height: float = 0.5
     polish_iter: int = 5
+    prepare_solver: Literal['sqp', 'ipopt'] = 'sqp'
     compile: bool = True
     qp: HpipmOptions = field(default_factory=lambda: HpipmOptions(mode='speed', iter_max=60))
     ipopt: IpoptOptions = field(default_factory=IpoptOptions)
@@ -91,6 +100,8 @@ class FastNMPCOptions:
         check_real('fast.hessian_floor', self.hessian_floor, 0.0, 1e3, low_open=True)
         check_real('fast.tol_dynamics', self.tol_dynamics, 0.0, 1.0, low_open=True)
         check_real('fast.tol_height', self.tol_height, 0.0, 100.0)
+        if self.prepare_solver not in ('sqp', 'ipopt'):
+            raise SettingsError('fast.prepare_solver', self.prepare_solver, "'sqp' or 'ipopt'")
 
 
 @dataclass
@@ -129,7 +140,8 @@ class FastEconomicNMPC:
     """
 
     def __init__(self, desc: OCPDescription, options: FastNMPCOptions | None = None,
-                 fallback: Literal['shifted_plan', 'last_iterate'] = 'shifted_plan') -> None:
+                 fallback: Literal['shifted_plan', 'last_iterate'] = 'shifted_plan',
+                 **reference) -> None:
         if desc.periodic:
             raise SettingsError('periodic', True, "False: the fast path solves the NMPC problem")
         if desc.cost_sample != 'start':
@@ -145,13 +157,16 @@ class FastEconomicNMPC:
         self._init_qp_constants()
         # IPOPT: the reference controller (cold start) and a warm-startable solver on
         # the same NLP (fallback).
-        self.reference = EconomicNMPC(desc, self.options.ipopt, fallback)
+        # (``reference``: the height-constraint keywords of EconomicNMPC, e.g. the
+        # soft constraint and retries of the multi-stage designs)
+        self.reference = EconomicNMPC(desc, self.options.ipopt, fallback, **reference)
         self._ipopt = None
         self._rows_h = None
         self._it: _Iterate | None = None      # last accepted solution
         self._guess: _Iterate | None = None   # prepared (shifted) guess
         self._prepared = False
         self.last_prepare_time_s = 0.0
+        self.advanced_step_status = ''
         self.timing: dict[str, float] = {}
 
     # ------------------------------------------------------------------ set-up
@@ -408,9 +423,26 @@ class FastEconomicNMPC:
                 break
             it = cand
             self._assemble(it, self._evaluate(it))
+        if self.options.prepare_solver == 'ipopt':
+            it = self._advanced_step(it, x_pred)
         self._guess = it
         self._prepared = True
         self.last_prepare_time_s = time.perf_counter() - t0
+
+    def _advanced_step(self, it: _Iterate, x_pred: np.ndarray) -> _Iterate:
+        """The reference IPOPT controller's step at the predicted initial state (its own
+        warm start, height handling and retries); its plan (made shooting-consistent by
+        ``polish_iter`` SQP iterations) replaces ``it`` when the solve succeeded."""
+        r = self.reference.step(x_pred)
+        self.advanced_step_status = r.status
+        w = self.reference._w
+        if not (r.success or r.infeasible) or w is None or not np.isfinite(w).all():
+            return it
+        new = self._from_w(w, None)
+        polished = self._polish(new, x_pred) if self.options.polish_iter else new
+        new = polished if polished is not None else new
+        self._assemble(new, self._evaluate(new))
+        return new
 
     def _shifted(self, old: _Iterate) -> _Iterate:
         dst, src, wt = self._shift
@@ -512,12 +544,12 @@ class FastEconomicNMPC:
     def _to_w(self, it: _Iterate) -> np.ndarray:
         nlp = self.reference.nlp
         lay = nlp.layout
-        w = np.zeros(lay.n_w)
+        w = np.zeros(nlp.lbw.size)
         S, N = len(lay.x), self.N
         P = self.paths
         for s in range(S):
             w[lay.x[s]] = it.X[P[s]]
-        uval = np.zeros(lay.n_w)
+        uval = np.zeros(nlp.lbw.size)
         for s in range(S):
             uval[lay.u[s]] = it.U[P[s, :N]] * self.u_max
         w[lay.u_index] = uval[lay.u_index]

@@ -187,3 +187,39 @@ def test_failed_fast_step_falls_back_to_ipopt_and_is_flagged():
     for r in results[1:]:
         assert r.fallback and r.status.startswith('ipopt_fallback')
         assert r.success and math.isfinite(r.u) and abs(r.u) <= 10.0
+
+
+def test_advanced_step_prepares_at_the_ipopt_solution_for_the_predicted_state():
+    """prepare_solver='ipopt': the preparation solves the NLP by IPOPT at the predicted
+    state; a step from exactly that state applies IPOPT's first input (RK4 shooting
+    against Radau collocation: within 0.02), after at most 2 QP solves."""
+    fast = FastEconomicNMPC(nominal_desc(), FastNMPCOptions(prepare_iter=0, max_iter=2,
+                                                           prepare_solver='ipopt'))
+    sim = sinusoid_plant()
+    s = sim.reset()
+    compared = 0
+    for _ in range(5):
+        r = fast.step(s.y)
+        s = sim.step(r.u).next
+        fast.prepare()
+        assert fast.advanced_step_status == 'Solve_Succeeded'
+        x_pred = fast._guess.X[0].copy()
+        u_ipopt = float(fast.reference._w[fast.reference.nlp.layout.u[0][0]])
+        probe = fast._guess.copy()
+        fast._solve_qp(probe, x_pred)
+        fast._apply_step(probe)
+        assert float(probe.U[0]) * 10.0 == pytest.approx(u_ipopt, abs=0.02)
+        compared += 1
+    assert compared == 5
+
+
+def test_advanced_step_closed_loop_follows_the_ipopt_closed_loop():
+    steps = 18
+    T_ip, H_ip, r_ip, _ = closed_loop(EconomicNMPC(nominal_desc()), steps)
+    fast = FastEconomicNMPC(nominal_desc(), FastNMPCOptions(prepare_iter=0, max_iter=2,
+                                                           prepare_solver='ipopt'))
+    T_f, H_f, r_f, _ = closed_loop(fast, steps)
+    assert all(r.success and not r.fallback for r in r_f)
+    assert np.abs(np.array([r.u for r in r_f]) - [r.u for r in r_ip]).max() < 0.05
+    assert T_f.mean() == pytest.approx(T_ip.mean(), rel=1e-3)
+    assert H_f.min() >= min(H_ip.min(), H_MIN) - 0.5
