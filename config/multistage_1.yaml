@@ -19,3 +19,7 @@ fallback: shifted_plan
 # infeasible.
 height_constraint: soft
 soft_height_weight: 1.0
+# A step ending more than 5 m under h_min is re-solved from up to 8 other guesses: the
+# robust problem is multi-modal and the shifted plan can sit in the wrong basin.
+soft_retries: 8
+soft_retry_above_m: 5.0

@@ -31,7 +31,7 @@ def build_controller(settings: ControllerSettings):
                          first_max_iter=settings.solver.first_max_iter,
                          extra=dict(settings.solver.options.get('ipopt', {}) or {}))
     height = dict(soft_weight=settings.soft_height_weight, height=settings.height_constraint,
-                  retries=settings.soft_retries)
+                  retries=settings.soft_retries, retry_above_m=settings.soft_retry_above_m)
     if settings.solver.backend == 'fast':
         from kite_control.fast_nmpc import FastEconomicNMPC, FastNMPCOptions
         extra = {k: v for k, v in settings.solver.options.items() if k != 'ipopt'}

@@ -180,16 +180,21 @@ class EconomicNMPC:
     means the hard problem had no solution: the step is reported infeasible and its
     plan, the least-violating one, is flown as a fallback. ``retries`` (``'soft'``):
     how many other guesses (at most :data:`MAX_SOFT_RETRIES`) a softened step is
-    re-solved from before it is accepted as infeasible.
+    re-solved from before it is accepted as infeasible, when its violation exceeds
+    ``retry_above_m`` [m]. (A wrong basin shows as tens of metres of predicted
+    violation; a true plant that left the tree's reach as a few metres growing from
+    step to step, where every retry fails and costs a full solve.)
     """
 
     def __init__(self, desc: OCPDescription, ipopt: IpoptOptions | None = None,
                  fallback: Literal['shifted_plan', 'last_iterate'] = 'shifted_plan',
                  soft_weight: float = 0.0,
                  height: Literal['hard', 'soften_on_failure', 'soft'] = 'hard',
-                 retries: int = MAX_SOFT_RETRIES) -> None:
+                 retries: int = MAX_SOFT_RETRIES, retry_above_m: float = 5.0) -> None:
         if height not in HEIGHT_MODES:
             raise ValueError(f"height must be one of {HEIGHT_MODES}, got {height!r}")
+        if not retry_above_m >= 0:
+            raise ValueError(f"retry_above_m must be >= 0, got {retry_above_m}")
         if not 0 <= retries <= MAX_SOFT_RETRIES:
             raise ValueError(f"retries must be in [0, {MAX_SOFT_RETRIES}], got {retries}")
         if height != 'hard' and not soft_weight > 0:
@@ -197,6 +202,7 @@ class EconomicNMPC:
         self.desc = desc
         self.height = height
         self.retries = retries
+        self.retry_above_m = retry_above_m
         self.soft_weight = soft_weight
         self._soft = None
         self.ipopt = ipopt or IpoptOptions()
@@ -249,10 +255,10 @@ class EconomicNMPC:
             return 0.0
         return float(np.max(w[self._n_hard:], initial=0.0))
 
-    def _softened(self, sol: dict, stats: dict) -> bool:
+    def _softened(self, sol: dict, stats: dict, above: float = SOFT_VIOLATION_TOL_M) -> bool:
         w = np.asarray(sol['x']).ravel()
         return (bool(stats.get('success', False)) and bool(np.isfinite(w).all())
-                and self._violation(w) > SOFT_VIOLATION_TOL_M)
+                and self._violation(w) > above)
 
     def _retry(self, x0: np.ndarray, sol: dict, stats: dict) -> tuple[dict, dict, float]:
         """A softened solution is often a local minimum of the penalised problem while
@@ -343,7 +349,7 @@ class EconomicNMPC:
             sol, stats, more = self._solve(x0, simulated_guess(self.nlp, x0), first)
             elapsed += more
         if (not first and self.height == 'soft' and self.retries > 0
-                and self._softened(sol, stats)):
+                and self._softened(sol, stats, max(self.retry_above_m, SOFT_VIOLATION_TOL_M))):
             sol, stats, more = self._retry(x0, sol, stats)
             elapsed += more
         status = str(stats.get('return_status', 'unknown'))

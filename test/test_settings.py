@@ -45,6 +45,7 @@ def test_shipped_designs_match_spec_section_3(name):
     ({'height_constraint': 'elastic'}, 'height_constraint', 'soften_on_failure'),
     ({'soft_height_weight': 0.0}, 'soft_height_weight', '(0, 1e+06]'),
     ({'soft_retries': 9}, 'soft_retries', '[0, 8]'),
+    ({'soft_retry_above_m': -1.0}, 'soft_retry_above_m', '[0, 1000]'),
     ({'horizn': 40}, 'horizn', 'one of the keys'),
 ])
 def test_bad_design_values_are_refused_naming_field_and_range(change, field, allowed):
