@@ -20,6 +20,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Callable
 
+def sigterm_as_interrupt() -> None:
+    """Make SIGTERM raise KeyboardInterrupt in the main thread, so a command stopped by
+    ``kill`` cleans up (stops its child processes) exactly as on Ctrl-C."""
+    def handler(signum, frame):
+        raise KeyboardInterrupt(f'signal {signum}')
+    signal.signal(signal.SIGTERM, handler)
+
+
 NODE_MODULES = {
     'plant_node': 'kite_plant.plant_node',
     'nmpc_node': 'kite_control.nmpc_node',

@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import signal
 import subprocess
 import sys
 import threading
@@ -27,6 +28,7 @@ from pathlib import Path
 import numpy as np
 import yaml
 
+from kite_control.launch import sigterm_as_interrupt
 from kite_control.settings import load_controller_settings, load_yaml, resolve_design
 from kite_plant.params import KiteParameters, SettingsError, check_int, check_real
 from kite_plant.simulator import DEFAULT_X_INIT_DEG
@@ -94,6 +96,8 @@ class Study:
         self.jobs = jobs
         self._lock = threading.Lock()
         self._done = 0
+        self._procs: set[subprocess.Popen] = set()
+        self._stopping = False
 
     def run_dir(self, run: StudyRun) -> Path:
         return self.out / 'runs' / run.run_id
@@ -115,13 +119,23 @@ class Study:
             d = self.run_dir(run)
             d.mkdir(parents=True, exist_ok=True)
             (d / 'study_run.json').write_text(json.dumps(run.config(), indent=2))
-            proc = subprocess.run(kite_run_command() + run.argv(d), capture_output=True,
-                                  text=True, stdin=subprocess.DEVNULL)
-            (d / 'kite-run.log').write_text(proc.stdout + proc.stderr)
+            with self._lock:
+                if self._stopping:
+                    return {'complete': False, 'errors': ['the study was stopped']}
+                proc = subprocess.Popen(kite_run_command() + run.argv(d), text=True,
+                                        stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                        stdin=subprocess.DEVNULL)
+                self._procs.add(proc)
+            try:
+                stdout, stderr = proc.communicate()
+            finally:
+                with self._lock:
+                    self._procs.discard(proc)
+            (d / 'kite-run.log').write_text(stdout + stderr)
             try:
                 summary = json.loads((d / 'summary.json').read_text())
             except (OSError, ValueError):
-                summary = {'complete': False, 'errors': [proc.stderr.strip()[-500:]]}
+                summary = {'complete': False, 'errors': [stderr.strip()[-500:]]}
         with self._lock:
             self._done += 1
             how = 'resumed' if resumed else f'{time.monotonic() - t0:.0f} s'
@@ -137,8 +151,22 @@ class Study:
 
     def run_all(self, runs: list[StudyRun]) -> list[dict]:
         self.out.mkdir(parents=True, exist_ok=True)
-        with ThreadPoolExecutor(max_workers=self.jobs) as pool:
+        pool = ThreadPoolExecutor(max_workers=self.jobs)
+        try:
             return list(pool.map(lambda r: self._execute(r, len(runs)), runs))
+        except KeyboardInterrupt:
+            # Ctrl-C or SIGTERM: stop the running kite-run processes the way Ctrl-C
+            # would (each stops its nodes); unfinished runs are run again on resume.
+            with self._lock:
+                self._stopping = True
+                running = list(self._procs)
+            for proc in running:
+                proc.send_signal(signal.SIGINT)
+            print(f"[kite-study] stopped; {len(running)} running run(s) interrupted, "
+                  "the finished ones are kept (run the same command to resume)", flush=True)
+            raise
+        finally:
+            pool.shutdown(wait=True, cancel_futures=True)
 
 
 # --------------------------------------------------------------------------- table 2
@@ -443,6 +471,7 @@ def main(argv: list[str] | None = None) -> None:
         p.add_argument('--monitor', choices=('observe', 'gate', 'off'), default='observe',
                        help='height-safety monitor mode in each run (default observe)')
     args = ap.parse_args(argv)
+    sigterm_as_interrupt()
     try:
         check_int('jobs', args.jobs, 1, 64)
         if getattr(args, 'monitor', 'observe') != 'observe' and not monitor_supported():
@@ -464,6 +493,8 @@ def main(argv: list[str] | None = None) -> None:
     except SettingsError as err:
         print(f'kite-study: {err}', file=sys.stderr)
         sys.exit(2)
+    except KeyboardInterrupt:
+        sys.exit(130)
 
 
 if __name__ == '__main__':

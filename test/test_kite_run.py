@@ -84,3 +84,49 @@ def test_a_kite_flown_into_the_water_ends_the_run_as_crashed(tmp_path):
     assert s['crashed'] and s['complete'] and s['min_height_m'] <= 0.0
     assert s['crash_time_s'] < 6.0 and s['steps'] < 20
     assert read_run(out / 'bag').plant_status.message[-1] == 'crashed'
+
+
+def _processes_mentioning(text):
+    """PIDs of live processes whose command line contains ``text``."""
+    import os
+    pids = []
+    for pid in os.listdir('/proc'):
+        if not pid.isdigit():
+            continue
+        try:
+            with open(f'/proc/{pid}/cmdline', 'rb') as f:
+                if text.encode() in f.read():
+                    pids.append(int(pid))
+        except OSError:
+            pass
+    return pids
+
+
+def test_a_study_stopped_by_sigterm_stops_every_run_and_node(tmp_path):
+    import signal
+    import time
+    grid = tmp_path / 'grid.yaml'
+    grid.write_text('controllers: [standard_1]\nduration: 60\ncases:\n'
+                    '  - {E0: 5.0, c_tilde: 0.028}\n')
+    out = tmp_path / 'study'
+    proc = subprocess.Popen([sys.executable, '-m', 'kite_control.study', 'grid', str(grid),
+                             '--out', str(out)], stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True)
+    try:
+        deadline = time.monotonic() + 120
+        # Wait until the run's nodes are up (the plant node's parameter file is in use).
+        while len(_processes_mentioning(str(out))) < 5 and time.monotonic() < deadline:
+            time.sleep(0.5)
+        assert len(_processes_mentioning(str(out))) >= 5, 'the nodes did not start'
+        proc.send_signal(signal.SIGTERM)
+        output, _ = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 130, output
+    assert 'stopped' in output
+    time.sleep(1.0)
+    assert _processes_mentioning(str(out)) == []
+    assert not (out / 'runs' / 'standard_1__E0-5_c_tilde-0.028' / 'summary.json').exists() or \
+        not json.loads((out / 'runs' / 'standard_1__E0-5_c_tilde-0.028' /
+                        'summary.json').read_text())['complete']
