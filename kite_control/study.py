@@ -149,6 +149,11 @@ class Study:
             print(f"[kite-study] {self._done}/{total} {run.run_id}: {text} ({how})", flush=True)
         return summary
 
+    def collect(self, runs: list[StudyRun]) -> list[dict]:
+        """The summaries of the finished runs, without running anything; a run not
+        (or not yet) finished is ``{'complete': False, 'pending': True}``."""
+        return [self._finished(r) or {'complete': False, 'pending': True} for r in runs]
+
     def run_all(self, runs: list[StudyRun]) -> list[dict]:
         self.out.mkdir(parents=True, exist_ok=True)
         pool = ThreadPoolExecutor(max_workers=self.jobs)
@@ -277,7 +282,8 @@ def tabulate(out: Path, name: str, runs: list[StudyRun], summaries: list[dict]) 
                      'solve_time_s': {k: (s.get('solve_time_s') or {}).get(k)
                                       for k in ('median', 'p95', 'max')},
                      'crashed': bool(s.get('crashed')), 'crash_time_s': s.get('crash_time_s'),
-                     'complete': bool(s.get('complete'))})
+                     'complete': bool(s.get('complete')), 'pending': bool(s.get('pending')),
+                     'wall_time_s': s.get('wall_time_s')})
     controllers = list(dict.fromkeys(r['controller'] for r in rows))
     case_key = lambda r: tuple((k, r[k]) for k in ('E0', 'c_tilde', 'L', 'A', 'h_min', 'rho') if k in r)
     cases = list(dict.fromkeys(case_key(r) for r in rows))
@@ -291,7 +297,9 @@ def tabulate(out: Path, name: str, runs: list[StudyRun], summaries: list[dict]) 
         average[ctrl] = float(np.mean(vals)) if vals else None
     excluded = [dict(c) for c in cases if c not in clean]
     result = {'runs': rows, 'average_row': average, 'average_over_cases': [dict(c) for c in clean],
-              'excluded_cases': excluded}
+              'excluded_cases': excluded,
+              'pending_runs': sum(1 for r in rows if r['pending']),
+              'run_wall_time_sum_s': float(sum(r['wall_time_s'] or 0.0 for r in rows))}
     (out / f'{name}.json').write_text(json.dumps(result, indent=2))
     with open(out / f'{name}.csv', 'w', newline='', encoding='utf-8') as f:
         w = csv.writer(f)
@@ -315,7 +323,7 @@ def tabulate(out: Path, name: str, runs: list[StudyRun], summaries: list[dict]) 
         for ctrl in controllers:
             r = cell.get((c, ctrl))
             if r is None or not r['complete']:
-                cells.append('failed')
+                cells.append('pending' if r is not None and r['pending'] else 'failed')
             elif r['crashed']:
                 cells.append(f"crashed at {r['crash_time_s']:.0f} s")
             elif r['infeasible_steps']:
@@ -325,14 +333,18 @@ def tabulate(out: Path, name: str, runs: list[StudyRun], summaries: list[dict]) 
         md.append(f"| {', '.join(f'{v:g}' for _, v in c)} | " + ' | '.join(cells) + ' |')
     md.append('| **average performance** | ' + ' | '.join(
         '-' if average[c] is None else f'**{average[c]:.2f}**' for c in controllers) + ' |')
+    pending = sum(1 for r in rows if r['pending'])
     md += ['', f"Average over the {len(clean)} cases where no controller went infeasible; "
-           f"excluded: {', '.join(str(tuple(d.values())) for d in excluded) or 'none'}.", '',
+           f"excluded: {', '.join(str(tuple(d.values())) for d in excluded) or 'none'}."
+           + (f" {pending} runs are still pending: the table is partial." if pending else ''),
+           '',
            '## Minimum height [m] / time below h_min [s] / infeasible steps', '', head, sep]
     for c in cases:
         cells = []
         for ctrl in controllers:
             r = cell.get((c, ctrl))
-            cells.append('failed' if r is None or not r['complete'] else
+            cells.append(('pending' if r is not None and r['pending'] else 'failed')
+                         if r is None or not r['complete'] else
                          f"{fmt(r, 'min_height_m', '.2f')} / {fmt(r, 'time_below_hmin_s', '.1f')} / "
                          f"{r['infeasible_steps']}")
         md.append(f"| {', '.join(f'{v:g}' for _, v in c)} | " + ' | '.join(cells) + ' |')
@@ -351,17 +363,31 @@ def tabulate(out: Path, name: str, runs: list[StudyRun], summaries: list[dict]) 
     return result
 
 
-def table4(out: Path, jobs: int, controllers, duration: float, monitor: str) -> dict:
+def table4(out: Path, jobs: int, controllers, duration: float, monitor: str,
+           report_only: bool = False) -> dict:
     cases = [{'E0': E0, 'c_tilde': c} for E0, c in TABLE4_CASES]
     runs = grid_runs(controllers, cases, duration, dict(SINUSOID), monitor)
+    study = Study(out, jobs)
+    if report_only:
+        out.mkdir(parents=True, exist_ok=True)
+        summaries = study.collect(runs)
+        pending = sum(1 for s in summaries if s.get('pending'))
+        print(f"[kite-study] table4 report: {len(runs) - pending} of {len(runs)} runs "
+              f"finished, {pending} pending (nothing is run)", flush=True)
+        result = tabulate(out, 'table4', runs, summaries)
+        _plot_table4(out, runs)
+        return result
     print(f"[kite-study] table4: {len(runs)} runs ({len(cases)} cases x {len(controllers)} "
           f"controllers) of {duration:g} s, {jobs} at a time", flush=True)
     t0 = time.monotonic()
-    summaries = Study(out, jobs).run_all(runs)
+    summaries = study.run_all(runs)
     result = tabulate(out, 'table4', runs, summaries)
     result['wall_time_s'] = time.monotonic() - t0
+    (out / 'table4.json').write_text(json.dumps(result, indent=2))
     _plot_table4(out, runs)
-    print(f"[kite-study] table4 done in {result['wall_time_s']:.0f} s -> {out}", flush=True)
+    print(f"[kite-study] table4 done in {result['wall_time_s']:.0f} s (this invocation; "
+          f"the runs' own wall times add up to {result['run_wall_time_sum_s']:.0f} s) -> {out}",
+          flush=True)
     return result
 
 
@@ -377,6 +403,8 @@ def _plot_table4(out: Path, runs: list[StudyRun]) -> None:
         if rid not in by_id:
             return None
         try:
+            if not json.loads((out / 'runs' / rid / 'summary.json').read_text())['complete']:
+                return None
             return read_run(out / 'runs' / rid / 'bag')
         except Exception:  # noqa: BLE001 (a failed run has no figure)
             return None
@@ -389,7 +417,8 @@ def _plot_table4(out: Path, runs: list[StudyRun]) -> None:
         r = record(ctrl, 3.0, 0.04)
         if r is not None:
             plot_phi_theta(ax, r, label=ctrl)
-    ax.legend(fontsize='small')
+    if ax.get_lines():
+        ax.legend(fontsize='small')
     ax.set_title('true plant E0 = 3, c_tilde = 0.04')
     fig.savefig(out / 'table4_trajectories_E0_3_c_0.04.png', dpi=120)
 
@@ -409,7 +438,8 @@ def _plot_table4(out: Path, runs: list[StudyRun]) -> None:
     for ax, lab in zip(axes, ('psi [deg]', 'thrust [kN]', 'u [-]', 'v0 [m/s]')):
         ax.set_ylabel(lab)
         ax.grid(True, alpha=0.3)
-    axes[0].legend(fontsize='small')
+    if axes[0].get_lines():
+        axes[0].legend(fontsize='small')
     axes[-1].set_xlabel('t [s]')
     fig.suptitle('true plant E0 = 7, c_tilde = 0.028')
     fig.savefig(out / 'table4_timeseries_E0_7_c_0.028.png', dpi=120)
@@ -465,6 +495,8 @@ def main(argv: list[str] | None = None) -> None:
     t4.add_argument('--controllers', default=','.join(TABLE4_CONTROLLERS),
                     help='comma-separated designs')
     t4.add_argument('--duration', type=float, default=150.0, help='run length [s] (default 150)')
+    t4.add_argument('--report-only', action='store_true',
+                    help='write the tables and figures from the runs finished so far; run nothing')
     g = sub.add_parser('grid', parents=[common], help='a custom grid file (YAML)')
     g.add_argument('file', type=Path, help='YAML with controllers, cases, duration, wind')
     for p in (t4, g):
@@ -483,7 +515,8 @@ def main(argv: list[str] | None = None) -> None:
             controllers = [c for c in args.controllers.split(',') if c]
             for c in controllers:
                 load_controller_settings(c)
-            table4(args.out, args.jobs, controllers, args.duration, args.monitor)
+            table4(args.out, args.jobs, controllers, args.duration, args.monitor,
+                   report_only=args.report_only)
         else:
             controllers, cases, duration, wind = load_grid(args.file)
             runs = grid_runs(controllers, cases, duration, wind, args.monitor)

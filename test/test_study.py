@@ -1,0 +1,44 @@
+"""kite-study as a user runs it: one kite-run per case, resumable, tables from the runs."""
+
+import json
+import subprocess
+import sys
+
+STUDY = [sys.executable, '-m', 'kite_control.study']
+
+
+def test_grid_study_runs_each_case_once_writes_the_tables_and_resumes(tmp_path):
+    grid = tmp_path / 'grid.yaml'
+    grid.write_text('controllers: [standard_1]\nduration: 1.5\n'
+                    'wind: {kind: sinusoid, mean: 10, amplitude: 5, frequency: 0.1}\n'
+                    'cases:\n  - {E0: 5.0, c_tilde: 0.028}\n  - {E0: 7.0, c_tilde: 0.04}\n')
+    out = tmp_path / 'study'
+    first = subprocess.run(STUDY + ['grid', str(grid), '--out', str(out), '--jobs', '2'],
+                           capture_output=True, text=True, timeout=300)
+    assert first.returncode == 0, first.stderr
+    table = json.loads((out / 'grid.json').read_text())
+    assert len(table['runs']) == 2
+    for row in table['runs']:
+        assert row['complete'] and not row['pending'] and row['avg_thrust_kN'] > 0
+        summary = json.loads((out / 'runs' / row['run_id'] / 'summary.json').read_text())
+        assert summary['steps'] == 5 and summary['avg_thrust_kN'] == row['avg_thrust_kN']
+    assert table['run_wall_time_sum_s'] > 0
+    assert first.stdout.count('[kite-study]') >= 2
+    # Run again: nothing is run, every run is reported as resumed with the same figures.
+    again = subprocess.run(STUDY + ['grid', str(grid), '--out', str(out)],
+                           capture_output=True, text=True, timeout=120)
+    assert again.returncode == 0, again.stderr
+    assert again.stdout.count('(resumed)') == 2
+    assert json.loads((out / 'grid.json').read_text())['runs'] == table['runs']
+
+
+def test_table4_report_only_tabulates_what_exists_and_runs_nothing(tmp_path):
+    out = tmp_path / 'empty'
+    proc = subprocess.run(STUDY + ['table4', '--out', str(out), '--report-only'],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert '0 of 45 runs finished, 45 pending' in proc.stdout
+    result = json.loads((out / 'table4.json').read_text())
+    assert result['pending_runs'] == 45 and all(v is None for v in result['average_row'].values())
+    assert not (out / 'runs').exists()
+    assert (out / 'table4.md').read_text().count('pending') >= 45
