@@ -106,7 +106,7 @@ def test_a_study_stopped_by_sigterm_stops_every_run_and_node(tmp_path):
     import signal
     import time
     grid = tmp_path / 'grid.yaml'
-    grid.write_text('controllers: [standard_1]\nduration: 60\ncases:\n'
+    grid.write_text('controllers: [standard_1]\nduration: 600\ncases:\n'
                     '  - {E0: 5.0, c_tilde: 0.028}\n')
     out = tmp_path / 'study'
     proc = subprocess.Popen([sys.executable, '-m', 'kite_control.study', 'grid', str(grid),
