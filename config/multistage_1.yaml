@@ -19,7 +19,9 @@ fallback: shifted_plan
 # infeasible.
 height_constraint: soft
 soft_height_weight: 1.0
-# A step ending more than 5 m under h_min is re-solved from up to 8 other guesses: the
-# robust problem is multi-modal and the shifted plan can sit in the wrong basin.
+# A step ending under h_min is re-solved from up to 8 other guesses: the robust problem
+# is multi-modal and the shifted plan can sit in the wrong basin. (Retrying only above
+# 5 m of violation was cheaper but let multistage_1 on E0=3, c=0.005 go from 3 to 71
+# infeasible steps and from 100.02 m to 98.36 m minimum height.)
 soft_retries: 8
-soft_retry_above_m: 5.0
+soft_retry_above_m: 0.0

@@ -181,16 +181,16 @@ class EconomicNMPC:
     plan, the least-violating one, is flown as a fallback. ``retries`` (``'soft'``):
     how many other guesses (at most :data:`MAX_SOFT_RETRIES`) a softened step is
     re-solved from before it is accepted as infeasible, when its violation exceeds
-    ``retry_above_m`` [m]. (A wrong basin shows as tens of metres of predicted
-    violation; a true plant that left the tree's reach as a few metres growing from
-    step to step, where every retry fails and costs a full solve.)
+    ``retry_above_m`` [m]. Each retry costs a full solve, and all of them fail where
+    the true plant has left the tree's reach; but wrong-basin minima come with small
+    violations as well as large ones, so a threshold above 0 also keeps some of them.
     """
 
     def __init__(self, desc: OCPDescription, ipopt: IpoptOptions | None = None,
                  fallback: Literal['shifted_plan', 'last_iterate'] = 'shifted_plan',
                  soft_weight: float = 0.0,
                  height: Literal['hard', 'soften_on_failure', 'soft'] = 'hard',
-                 retries: int = MAX_SOFT_RETRIES, retry_above_m: float = 5.0) -> None:
+                 retries: int = MAX_SOFT_RETRIES, retry_above_m: float = 0.0) -> None:
         if height not in HEIGHT_MODES:
             raise ValueError(f"height must be one of {HEIGHT_MODES}, got {height!r}")
         if not retry_above_m >= 0:

@@ -20,7 +20,7 @@ A controller design file (``config/<design>.yaml``)::
     soft_height_weight: 1.0     # L1 penalty per metre and sample when softened
                                 # (1 = 100 kN of average thrust)
     soft_retries: 8             # 'soft': other guesses tried when a step ends softened
-    soft_retry_above_m: 5.0     # ... by more than this many metres [m]
+    soft_retry_above_m: 0.0     # ... by more than this many metres [m]
 
 Every field is checked; a bad one raises :class:`SettingsError` naming the field,
 the value and the allowed range.
@@ -120,7 +120,7 @@ class ControllerSettings:
     height_constraint: str = 'hard'
     soft_height_weight: float = 1.0
     soft_retries: int = MAX_SOFT_RETRIES
-    soft_retry_above_m: float = 5.0
+    soft_retry_above_m: float = 0.0
 
     @property
     def multistage(self) -> bool:
@@ -218,7 +218,7 @@ class ControllerSettings:
                           low_open=True)
         retries = check_int('soft_retries', data.get('soft_retries', MAX_SOFT_RETRIES), 0,
                             MAX_SOFT_RETRIES)
-        above = check_real('soft_retry_above_m', data.get('soft_retry_above_m', 5.0), 0.0, 1e3)
+        above = check_real('soft_retry_above_m', data.get('soft_retry_above_m', 0.0), 0.0, 1e3)
         return cls(name=name, horizon=horizon, Ts=Ts, scheme=scheme, degree=degree,
                    elements=elements, cost_sample=cost_sample, model=model,
                    uncertainty=uncertainty, robust_horizon=robust_horizon, weights=weights,

@@ -75,7 +75,11 @@ class StudyRun:
         return a
 
     def config(self) -> dict:
-        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(self).items()}
+        """What defines the run, including the design's validated settings: a finished
+        run whose design file has changed since is run again, not reused."""
+        cfg = {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(self).items()}
+        cfg['design'] = json.loads(json.dumps(load_controller_settings(self.controller).as_dict()))
+        return cfg
 
 
 def kite_run_command() -> list[str]:

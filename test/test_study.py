@@ -3,13 +3,16 @@
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 STUDY = [sys.executable, '-m', 'kite_control.study']
 
 
 def test_grid_study_runs_each_case_once_writes_the_tables_and_resumes(tmp_path):
+    design = tmp_path / 'my_design.yaml'
+    design.write_text((Path(__file__).parents[1] / 'config' / 'standard_1.yaml').read_text())
     grid = tmp_path / 'grid.yaml'
-    grid.write_text('controllers: [standard_1]\nduration: 1.5\n'
+    grid.write_text(f'controllers: [{design}]\nduration: 1.5\n'
                     'wind: {kind: sinusoid, mean: 10, amplitude: 5, frequency: 0.1}\n'
                     'cases:\n  - {E0: 5.0, c_tilde: 0.028}\n  - {E0: 7.0, c_tilde: 0.04}\n')
     out = tmp_path / 'study'
@@ -30,6 +33,12 @@ def test_grid_study_runs_each_case_once_writes_the_tables_and_resumes(tmp_path):
     assert again.returncode == 0, again.stderr
     assert again.stdout.count('(resumed)') == 2
     assert json.loads((out / 'grid.json').read_text())['runs'] == table['runs']
+    # A changed design file makes its finished runs stale: they are run again.
+    design.write_text(design.read_text().replace('horizon: 40', 'horizon: 30'))
+    changed = subprocess.run(STUDY + ['grid', str(grid), '--out', str(out), '--jobs', '2'],
+                             capture_output=True, text=True, timeout=300)
+    assert changed.returncode == 0, changed.stderr
+    assert changed.stdout.count('(resumed)') == 0 and changed.stdout.count(' s)') == 2
 
 
 def test_table4_report_only_tabulates_what_exists_and_runs_nothing(tmp_path):
