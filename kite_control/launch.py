@@ -21,11 +21,14 @@ from pathlib import Path
 from typing import IO, Callable
 
 def sigterm_as_interrupt() -> None:
-    """Make SIGTERM raise KeyboardInterrupt in the main thread, so a command stopped by
-    ``kill`` cleans up (stops its child processes) exactly as on Ctrl-C."""
+    """Make SIGTERM (and SIGINT) raise KeyboardInterrupt in the main thread, so a command
+    stopped by ``kill`` cleans up (stops its child processes) exactly as on Ctrl-C.
+    SIGINT is set explicitly too: a command started in the background by a
+    non-interactive shell inherits SIGINT ignored, and Python then keeps it ignored."""
     def handler(signum, frame):
         raise KeyboardInterrupt(f'signal {signum}')
     signal.signal(signal.SIGTERM, handler)
+    signal.signal(signal.SIGINT, handler)
 
 
 NODE_MODULES = {

@@ -164,13 +164,13 @@ class Study:
         try:
             return list(pool.map(lambda r: self._execute(r, len(runs)), runs))
         except KeyboardInterrupt:
-            # Ctrl-C or SIGTERM: stop the running kite-run processes the way Ctrl-C
-            # would (each stops its nodes); unfinished runs are run again on resume.
+            # Ctrl-C or SIGTERM: stop the running kite-run processes (each stops its
+            # nodes); unfinished runs are run again on resume.
             with self._lock:
                 self._stopping = True
                 running = list(self._procs)
             for proc in running:
-                proc.send_signal(signal.SIGINT)
+                proc.send_signal(signal.SIGTERM)
             print(f"[kite-study] stopped; {len(running)} running run(s) interrupted, "
                   "the finished ones are kept (run the same command to resume)", flush=True)
             raise

@@ -109,9 +109,12 @@ def test_a_study_stopped_by_sigterm_stops_every_run_and_node(tmp_path):
     grid.write_text('controllers: [standard_1]\nduration: 600\ncases:\n'
                     '  - {E0: 5.0, c_tilde: 0.028}\n')
     out = tmp_path / 'study'
+    # Started as a non-interactive shell starts a background job: SIGINT ignored, which
+    # its children inherit.
     proc = subprocess.Popen([sys.executable, '-m', 'kite_control.study', 'grid', str(grid),
                              '--out', str(out)], stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, text=True)
+                            stderr=subprocess.STDOUT, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
     try:
         deadline = time.monotonic() + 120
         # Wait until the run's nodes are up (the plant node's parameter file is in use).
