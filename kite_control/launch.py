@@ -20,7 +20,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Callable
 
-def sigterm_as_interrupt() -> None:
+
+def stop_signals_as_interrupt() -> None:
     """Make SIGTERM (and SIGINT) raise KeyboardInterrupt in the main thread, so a command
     stopped by ``kill`` cleans up (stops its child processes) exactly as on Ctrl-C.
     SIGINT is set explicitly too: a command started in the background by a

@@ -25,7 +25,7 @@ from typing import Callable
 import yaml
 
 from kite_control.launch import (DomainLock, NodeProcess, node_command, ros_environment,
-                                 sigterm_as_interrupt)
+                                 stop_signals_as_interrupt)
 from kite_control.settings import load_controller_settings
 from kite_plant import topics
 from kite_plant.params import KiteParameters, SettingsError, check_real
@@ -384,7 +384,7 @@ def config_from_args(args: argparse.Namespace) -> RunConfig:
 
 def main(argv: list[str] | None = None) -> None:
     args = parser().parse_args(argv)
-    sigterm_as_interrupt()
+    stop_signals_as_interrupt()
     try:
         summary = run_closed_loop(config_from_args(args))
     except SettingsError as err:

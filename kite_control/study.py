@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from kite_control.launch import sigterm_as_interrupt
+from kite_control.launch import stop_signals_as_interrupt
 from kite_control.settings import load_controller_settings, load_yaml, resolve_design
 from kite_plant.params import KiteParameters, SettingsError, check_int, check_real
 from kite_plant.simulator import DEFAULT_X_INIT_DEG
@@ -507,7 +507,7 @@ def main(argv: list[str] | None = None) -> None:
         p.add_argument('--monitor', choices=('observe', 'gate', 'off'), default='observe',
                        help='height-safety monitor mode in each run (default observe)')
     args = ap.parse_args(argv)
-    sigterm_as_interrupt()
+    stop_signals_as_interrupt()
     try:
         check_int('jobs', args.jobs, 1, 64)
         if getattr(args, 'monitor', 'observe') != 'observe' and not monitor_supported():
