@@ -52,10 +52,16 @@ class StudyRun:
     duration: float = 150.0
     x0_deg: tuple = DEFAULT_X_INIT_DEG
     monitor: str = 'observe'
+    #: [s] of wall time the lock-step plant waits for a command. A study measures the
+    #: controller, so it waits out even the slowest solve (a multi-stage step with all
+    #: its retries took up to 73 s here); with kite-run's 30 s default the plant would
+    #: hold the last command instead, and the figures would depend on the machine's load.
+    command_timeout: float = 900.0
 
     def argv(self, out: Path) -> list[str]:
         a = ['--controller', self.controller, '--out', str(out), '--duration', str(self.duration),
-             '--x0', ','.join(str(v) for v in self.x0_deg), '--quiet', '--no-plot']
+             '--x0', ','.join(str(v) for v in self.x0_deg), '--quiet', '--no-plot',
+             '--command-timeout', str(self.command_timeout)]
         for key, flag in (('E0', '--E0'), ('c_tilde', '--c-tilde'), ('L', '--L'),
                           ('A', '--A'), ('h_min', '--h-min'), ('rho', '--rho')):
             if key in self.true:
@@ -148,6 +154,9 @@ class Study:
                 text = (f"{summary['avg_thrust_kN']:.2f} kN, min h {summary['min_height_m']:.2f} m,"
                         f" below h_min {summary['time_below_hmin_s']:.1f} s, infeasible {inf}, "
                         f"solve median {summary['solve_time_s']['median'] * 1e3:.0f} ms")
+                if not summary.get('complete'):
+                    text += (f"; INCOMPLETE ({summary.get('command_timeouts', 0)} command "
+                             "timeouts; it is run again on resume)")
             else:
                 text = 'FAILED: ' + '; '.join(summary.get('errors', []))
             print(f"[kite-study] {self._done}/{total} {run.run_id}: {text} ({how})", flush=True)
