@@ -211,14 +211,16 @@ class ControllerSettings:
         fallback = data.get('fallback', 'shifted_plan')
         if fallback not in FALLBACKS:
             raise SettingsError('fallback', fallback, f"one of {list(FALLBACKS)}")
-        height = data.get('height_constraint', 'hard')
+        height = data.get('height_constraint', cls.height_constraint)
         if height not in HEIGHT_MODES:
             raise SettingsError('height_constraint', height, f"one of {list(HEIGHT_MODES)}")
-        soft = check_real('soft_height_weight', data.get('soft_height_weight', 1.0), 0.0, 1e6,
+        soft = check_real('soft_height_weight',
+                          data.get('soft_height_weight', cls.soft_height_weight), 0.0, 1e6,
                           low_open=True)
-        retries = check_int('soft_retries', data.get('soft_retries', MAX_SOFT_RETRIES), 0,
+        retries = check_int('soft_retries', data.get('soft_retries', cls.soft_retries), 0,
                             MAX_SOFT_RETRIES)
-        above = check_real('soft_retry_above_m', data.get('soft_retry_above_m', 0.0), 0.0, 1e3)
+        above = check_real('soft_retry_above_m',
+                           data.get('soft_retry_above_m', cls.soft_retry_above_m), 0.0, 1e3)
         return cls(name=name, horizon=horizon, Ts=Ts, scheme=scheme, degree=degree,
                    elements=elements, cost_sample=cost_sample, model=model,
                    uncertainty=uncertainty, robust_horizon=robust_horizon, weights=weights,
