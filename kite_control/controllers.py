@@ -24,8 +24,9 @@ def ocp_description(settings: ControllerSettings) -> OCPDescription:
                           nominal_p=tuple(KiteModel.uncertain_vector(settings.model)))
 
 
-def build_controller(settings: ControllerSettings):
-    """The NMPC a design asks for: ``step(x) -> StepResult``."""
+def build_controller(settings: ControllerSettings, realtime: bool = False):
+    """The NMPC a design asks for: ``step(x) -> StepResult``. ``realtime``: the plant
+    runs on the wall clock, so nothing may wait for a background solve."""
     desc = ocp_description(settings)
     ipopt = IpoptOptions(tol=settings.solver.tol, max_iter=settings.solver.max_iter,
                          first_max_iter=settings.solver.first_max_iter,
@@ -41,5 +42,6 @@ def build_controller(settings: ControllerSettings):
                 raise SettingsError(f'solver.{key}', extra[key],
                                     f"one of the fast-path options {sorted(known)}")
         options = FastNMPCOptions(**extra, ipopt=ipopt)
-        return FastEconomicNMPC(desc, options, fallback=settings.fallback, **height)
+        return FastEconomicNMPC(desc, options, fallback=settings.fallback, realtime=realtime,
+                                **height)
     return EconomicNMPC(desc, ipopt, fallback=settings.fallback, **height)

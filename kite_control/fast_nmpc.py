@@ -21,7 +21,11 @@ solved fast:
   to ``max_iter - 1`` further SQP iterations while the step is not converged. With
   ``prepare_solver='ipopt'`` (advanced step) the preparation solves the full NLP by
   IPOPT at the predicted state, and the step only corrects that solution for the
-  measured state.
+  measured state. With ``prepare_solver='ipopt_background'`` that IPOPT solve runs in a
+  background thread for the state predicted ``background_lead`` samples ahead, so it may
+  take that many samples, while every sample gets its real-time iterations from the
+  latest plan; the solution is merged into the plan at the sample it was solved for
+  (in real time: when it ends, shifted to the current sample).
 - **IPOPT as reference and fallback.** The first step (cold start) and every step whose
   fast solve fails (QP failure, non-finite values, constraint violation above the
   tolerances) are solved by IPOPT on the collocation NLP of
@@ -33,6 +37,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import threading
 import time
 from dataclasses import dataclass, field
 from typing import Literal
@@ -50,6 +55,7 @@ from kite_plant.params import SettingsError, check_int, check_real
 
 H_SCALE = 100.0  # height constraint scaling [m]
 _BIG = 1e4       # "infinite" upper bound of the scaled height constraint
+PREPARE_SOLVERS = ('sqp', 'ipopt', 'ipopt_background')
 
 
 @dataclass(frozen=True)
@@ -72,7 +78,9 @@ class FastNMPCOptions:
     the full NLP by IPOPT at the predicted state and linearises at that solution, so the
     step's few SQP iterations start in the basin a converged solve would pick (SQP
     iterations alone stay in the shifted plan's basin, and the economic optimum jumps
-    between basins as the horizon moves). ``compile``: gcc-compile the
+    between basins as the horizon moves); ``'ipopt_background'`` solves it in a
+    background thread for the state ``background_lead`` samples ahead (see
+    :class:`FastEconomicNMPC`). ``compile``: gcc-compile the
     derivative functions (cached). ``qp``: HPIPM settings. ``ipopt``: settings of
     the IPOPT reference/fallback solver.
     """
@@ -86,7 +94,8 @@ class FastNMPCOptions:
     tol_dynamics: float = 0.05
     tol_height: float = 0.5
     polish_iter: int = 5
-    prepare_solver: Literal['sqp', 'ipopt'] = 'sqp'
+    prepare_solver: Literal['sqp', 'ipopt', 'ipopt_background'] = 'sqp'
+    background_lead: int = 4
     compile: bool = True
     qp: HpipmOptions = field(default_factory=lambda: HpipmOptions(mode='speed', iter_max=60))
     ipopt: IpoptOptions = field(default_factory=IpoptOptions)
@@ -100,8 +109,10 @@ class FastNMPCOptions:
         check_real('fast.hessian_floor', self.hessian_floor, 0.0, 1e3, low_open=True)
         check_real('fast.tol_dynamics', self.tol_dynamics, 0.0, 1.0, low_open=True)
         check_real('fast.tol_height', self.tol_height, 0.0, 100.0)
-        if self.prepare_solver not in ('sqp', 'ipopt'):
-            raise SettingsError('fast.prepare_solver', self.prepare_solver, "'sqp' or 'ipopt'")
+        check_int('fast.background_lead', self.background_lead, 1, 50)
+        if self.prepare_solver not in PREPARE_SOLVERS:
+            raise SettingsError('fast.prepare_solver', self.prepare_solver,
+                                f"one of {list(PREPARE_SOLVERS)}")
 
 
 @dataclass
@@ -116,6 +127,40 @@ class _Iterate:
 
     def copy(self) -> '_Iterate':
         return _Iterate(self.X.copy(), self.U.copy(), self.PI.copy(), self.LAM.copy())
+
+
+def _background_counts() -> dict:
+    return {'merged': 0, 'late': 0, 'discarded': 0, 'solve_s': []}
+
+
+class _BackgroundSolve:
+    """One call of ``fn(*args)`` in a daemon thread, due at sample ``target``. CasADi
+    releases the GIL while IPOPT runs, so the real-time iterations go on beside it."""
+
+    def __init__(self, fn, args: tuple, target: int) -> None:
+        self.target = target
+        self.result = None
+        self.error: BaseException | None = None
+        self.elapsed_s = math.nan
+        self._done = threading.Event()
+        self._t0 = time.perf_counter()
+        threading.Thread(target=self._run, args=(fn, args), daemon=True,
+                         name='kite-nmpc-background-ipopt').start()
+
+    def _run(self, fn, args: tuple) -> None:
+        try:
+            self.result = fn(*args)
+        except BaseException as err:  # handed to the main thread at the merge
+            self.error = err
+        finally:
+            self.elapsed_s = time.perf_counter() - self._t0
+            self._done.set()
+
+    def done(self) -> bool:
+        return self._done.is_set()
+
+    def wait(self) -> None:
+        self._done.wait()
 
 
 def _rk4(ode, x, u, p, h: float, steps: int):
@@ -137,11 +182,23 @@ class FastEconomicNMPC:
     (call it after applying a command; ``step`` calls it itself when it was not).
     ``fallback``: what to apply when also IPOPT fails, as in ``EconomicNMPC``.
     ``last_prepare_time_s``: wall time [s] of the last preparation.
+
+    With ``prepare_solver='ipopt_background'`` the preparation before sample j starts,
+    when none is running, an IPOPT solve (the reference controller's step, with its
+    height handling and retries) in a background thread for the state at sample
+    j + ``background_lead`` predicted by the plan, warm-started from the plan shifted to
+    that sample. The solution is merged into the plan (made shooting-consistent at the
+    newest prediction) in the preparation before its sample: with ``realtime=False``
+    that preparation waits for it, so the closed loop does not depend on timing; with
+    ``realtime=True`` nothing waits, and a solve that ends late is shifted to the
+    current sample when it is merged (and discarded when N or more samples late).
+    ``background_stats`` counts merged, late and discarded (failed or too late) solves,
+    with each solve's wall time.
     """
 
     def __init__(self, desc: OCPDescription, options: FastNMPCOptions | None = None,
                  fallback: Literal['shifted_plan', 'last_iterate'] = 'shifted_plan',
-                 **reference) -> None:
+                 realtime: bool = False, **reference) -> None:
         if desc.periodic:
             raise SettingsError('periodic', True, "False: the fast path solves the NMPC problem")
         if desc.cost_sample != 'start':
@@ -168,6 +225,10 @@ class FastEconomicNMPC:
         self.last_prepare_time_s = 0.0
         self.advanced_step_status = ''
         self.timing: dict[str, float] = {}
+        self.realtime = bool(realtime)
+        self._k = 0                              # samples answered since the reset
+        self._job: _BackgroundSolve | None = None
+        self.background_stats = _background_counts()
 
     # ------------------------------------------------------------------ set-up
     def _build_tree(self) -> None:
@@ -393,10 +454,22 @@ class FastEconomicNMPC:
 
     # ------------------------------------------------------------------ public API
     def reset(self) -> None:
+        if self._job is not None:
+            self._job.wait()   # the reference controller is the background solve's
+            self._job = None
         self.reference.reset()
         self._it = None
         self._guess = None
         self._prepared = False
+        self._k = 0
+        self.background_stats = _background_counts()
+
+    def close(self) -> None:
+        """Wait for a background solve still running (so the solver is not torn down
+        under it)."""
+        if self._job is not None:
+            self._job.wait()
+            self._job = None
 
     def prepare(self) -> None:
         """Shift the last solution one sample, iterate towards the solution for the
@@ -405,10 +478,7 @@ class FastEconomicNMPC:
         if self._it is None:
             self._prepared = False
             return
-        it = self._shifted(self._it)
-        out = self._evaluate(it)
-        # The new last sample: simulate the last input from the shifted last state.
-        it.X[self.leaf] = out[self.leaf[1:], 0:3]
+        it, out = self._advance(self._it)
         self._assemble(it, out)
         # SQP iterations with the root held at its prediction (the weighted mean of the
         # scenarios' next states).
@@ -425,6 +495,8 @@ class FastEconomicNMPC:
             self._assemble(it, self._evaluate(it))
         if self.options.prepare_solver == 'ipopt':
             it = self._advanced_step(it, x_pred)
+        elif self.options.prepare_solver == 'ipopt_background':
+            it = self._background(it)
         self._guess = it
         self._prepared = True
         self.last_prepare_time_s = time.perf_counter() - t0
@@ -443,6 +515,74 @@ class FastEconomicNMPC:
         new = polished if polished is not None else new
         self._assemble(new, self._evaluate(new))
         return new
+
+    # ------------------------------------------------------------------ background IPOPT
+    def _background(self, it: _Iterate) -> _Iterate:
+        """Merge a finished background solve due at this sample (or, in real time,
+        overdue) into the guess ``it``; start the next one when none is running."""
+        j = self._k
+        job = self._job
+        if job is not None and job.target == j and not self.realtime:
+            job.wait()
+        if job is not None and job.done() and job.target <= j:
+            self._job = None
+            merged = self._merge(job, it, j)
+            if merged is not None:
+                it = merged
+        if self._job is None:
+            self._launch(it, j)
+        return it
+
+    def _launch(self, it: _Iterate, j: int) -> None:
+        lead = self.options.background_lead
+        plan = it
+        for _ in range(lead - 1):
+            plan = self._advance(plan)[0]
+        x_target = self._advance(plan)[0].X[0].copy()
+        self._ensure_maps()
+        w_prev = self._to_w(plan)   # the reference shifts it once more itself
+        self._job = _BackgroundSolve(self._solve_ahead, (x_target, w_prev), j + lead)
+
+    def _solve_ahead(self, x_target: np.ndarray, w_prev: np.ndarray):
+        """(In the background thread.) The reference controller's step at the
+        predicted state, warm-started from the plan; only this thread touches the
+        reference controller while a job runs."""
+        ref = self.reference
+        ref._w, ref._plan = w_prev, None
+        r = ref.step(x_target)
+        return r, (None if ref._w is None else ref._w.copy())
+
+    def _merge(self, job: '_BackgroundSolve', it: _Iterate, j: int) -> _Iterate | None:
+        if job.error is not None:
+            raise RuntimeError(f'background IPOPT solve failed: {job.error!r}') from job.error
+        r, w = job.result
+        stats = self.background_stats
+        stats['solve_s'].append(job.elapsed_s)
+        self.advanced_step_status = r.status
+        if (not (r.success or r.infeasible) or w is None or not np.isfinite(w).all()
+                or j - job.target >= self.N):
+            # Failed, or so late that nothing of its plan is left.
+            stats['discarded'] += 1
+            return None
+        new = self._from_w(w, None)
+        for _ in range(j - job.target):
+            new = self._advance(new)[0]
+        stats['merged'] += 1
+        stats['late'] += int(j > job.target)
+        x_pred = it.X[0].copy()
+        polished = self._polish(new, x_pred) if self.options.polish_iter else new
+        new = polished if polished is not None else new
+        self._assemble(new, self._evaluate(new))
+        return new
+
+    def _advance(self, old: _Iterate) -> tuple[_Iterate, np.ndarray]:
+        """The iterate shifted one sample, its new last samples simulated from the
+        shifted last states; and the evaluation at it (a shared buffer: use it before
+        the next evaluation)."""
+        it = self._shifted(old)
+        out = self._evaluate(it)
+        it.X[self.leaf] = out[self.leaf[1:], 0:3]
+        return it, out
 
     def _shifted(self, old: _Iterate) -> _Iterate:
         dst, src, wt = self._shift
@@ -465,6 +605,7 @@ class FastEconomicNMPC:
         if x0.shape != (3,) or not np.isfinite(x0).all():
             raise ValueError(f"state must be 3 finite numbers [theta, phi, psi], got {x0}")
         t_start = time.perf_counter()
+        self._k += 1
         if self._it is None:
             return self._cold_step(x0, t_start)
         if not self._prepared:

@@ -23,7 +23,7 @@ from kite_control.controllers import build_controller
 from kite_control.settings import load_controller_settings
 from kite_plant import messages, topics
 from kite_plant.model import state_problem
-from kite_plant.ros_params import declare_int, declare_string, run_node
+from kite_plant.ros_params import declare_choice, declare_int, declare_string, run_node
 
 QOS = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
 # A short queue: a stray message must not evict the state the plant waits for, and a
@@ -42,8 +42,11 @@ class NMPCNode(Node):
         self.status_subscribers = declare_int(
             self, 'status_subscribers', 0, 0, 100,
             'subscribers to wait for on /kite/controller/status before listening')
+        clock_mode = declare_choice(
+            self, 'clock_mode', 'lockstep', ('lockstep', 'realtime'),
+            'realtime: never wait for a background solve (the plant runs on the wall clock)')
         self.settings = load_controller_settings(design)
-        self.controller = build_controller(self.settings)
+        self.controller = build_controller(self.settings, realtime=clock_mode == 'realtime')
         tree = self.controller.desc.tree
         lo, hi = tree.branch_values.min(axis=0), tree.branch_values.max(axis=0)
         #: The parameter box the plan is robust over (every corner is a scenario).
@@ -106,6 +109,9 @@ class NMPCNode(Node):
             prepare()
 
     def close(self) -> None:
+        close = getattr(self.controller, 'close', None)
+        if close is not None:
+            close()
         if self.context.ok():
             for pub in (self.pub_cmd, self.pub_status):
                 pub.wait_for_all_acked(Duration(seconds=2.0))

@@ -138,7 +138,7 @@ class ClosedLoop:
                                    {**plant_params, 'use_sim_time': False}),
             'controller': _write_params(
                 out / 'params' / 'nmpc.yaml', 'kite_nmpc',
-                {'design': cfg.controller,
+                {'design': cfg.controller, 'clock_mode': cfg.clock,
                  'command_subscribers': 2 + int(cfg.monitor == 'observe'),
                  'status_subscribers': 1, 'use_sim_time': False}),
         }

@@ -5,6 +5,7 @@ N = 40 and the 8-scenario tree of multistage_1.
 """
 
 import math
+import time
 
 import casadi as ca
 import numpy as np
@@ -17,7 +18,7 @@ from kite_control.nmpc import EconomicNMPC
 from kite_control.transcription import OCPDescription
 from kite_control.tree import ScenarioTree
 from kite_plant.model import KiteModel
-from kite_plant.params import KiteParameters
+from kite_plant.params import KiteParameters, SettingsError
 from kite_plant.simulator import PlantSimulator
 from kite_plant.wind import SinusoidWind
 
@@ -223,3 +224,84 @@ def test_advanced_step_closed_loop_follows_the_ipopt_closed_loop():
     assert np.abs(np.array([r.u for r in r_f]) - [r.u for r in r_ip]).max() < 0.05
     assert T_f.mean() == pytest.approx(T_ip.mean(), rel=1e-3)
     assert H_f.min() >= min(H_ip.min(), H_MIN) - 0.5
+
+
+BACKGROUND = dict(prepare_iter=0, max_iter=2, prepare_solver='ipopt_background')
+
+
+def test_background_ipopt_in_lockstep_is_reproducible_and_follows_the_ipopt_closed_loop():
+    """prepare_solver='ipopt_background', lead 2: one IPOPT solve per 2 samples, each
+    waited for at its sample (realtime=False), so two runs give the same inputs; the
+    closed loop stays with the converged IPOPT one."""
+    steps = 18
+    T_ip, H_ip, r_ip, _ = closed_loop(EconomicNMPC(nominal_desc()), steps)
+    runs = []
+    for _ in range(2):
+        fast = FastEconomicNMPC(nominal_desc(),
+                                FastNMPCOptions(**BACKGROUND, background_lead=2))
+        T_f, H_f, r_f, _ = closed_loop(fast, steps)
+        fast.close()
+        runs.append([r.u for r in r_f])
+        assert all(r.success and not r.fallback for r in r_f)
+        # Launched before samples 1, 3, ..., 17; merged before 3, 5, ..., 17.
+        assert fast.background_stats['merged'] == 8
+        assert fast.background_stats['late'] == 0 and fast.background_stats['discarded'] == 0
+        assert np.abs(np.array(runs[-1]) - [r.u for r in r_ip]).max() < 0.1
+        assert T_f.mean() == pytest.approx(T_ip.mean(), rel=1e-3)
+        assert H_f.min() >= min(H_ip.min(), H_MIN) - 0.5
+    assert runs[0] == runs[1]
+
+
+def test_background_ipopt_in_realtime_never_waits_and_merges_late_solves():
+    """realtime=True: a background solve slower than the samples (held 1 s here) does not
+    delay any step or preparation; it is merged, shifted, when it ends."""
+    fast = FastEconomicNMPC(nominal_desc(), FastNMPCOptions(**BACKGROUND, background_lead=1),
+                            realtime=True)
+    solve = fast._solve_ahead
+
+    def slow(x, w):
+        time.sleep(1.0)
+        return solve(x, w)
+
+    fast._solve_ahead = slow
+    sim = sinusoid_plant()
+    s = sim.reset()
+    fast.step(s.y)            # cold start: IPOPT in the foreground
+    fast.prepare()
+    worst = 0.0
+    for _ in range(16):
+        time.sleep(0.1)
+        t0 = time.perf_counter()
+        r = fast.step(s.y)
+        s = sim.step(r.u).next
+        fast.prepare()
+        worst = max(worst, time.perf_counter() - t0)
+        assert r.success and not r.fallback
+    fast.close()
+    assert worst < 0.5
+    stats = fast.background_stats
+    assert stats['merged'] >= 1 and stats['late'] == stats['merged']
+    assert all(t >= 1.0 for t in stats['solve_s'])
+
+
+def test_background_solve_errors_reach_the_caller():
+    fast = FastEconomicNMPC(nominal_desc(), FastNMPCOptions(**BACKGROUND, background_lead=1))
+
+    def broken(x, w):
+        raise ValueError('no solver')
+
+    fast._solve_ahead = broken
+    sim = sinusoid_plant()
+    s = sim.reset()
+    fast.step(s.y)
+    fast.prepare()            # launches the broken solve
+    fast.step(s.y)
+    with pytest.raises(RuntimeError, match='background IPOPT solve failed.*no solver'):
+        fast.prepare()
+
+
+def test_fast_options_name_the_field_and_the_allowed_values():
+    with pytest.raises(SettingsError, match='fast.prepare_solver.*ipopt_background'):
+        FastNMPCOptions(prepare_solver='threads')
+    with pytest.raises(SettingsError, match='fast.background_lead'):
+        FastNMPCOptions(background_lead=0)
