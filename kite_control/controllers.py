@@ -35,11 +35,11 @@ def build_controller(settings: ControllerSettings, realtime: bool = False):
                   retries=settings.soft_retries, retry_above_m=settings.soft_retry_above_m)
     if settings.solver.backend == 'fast':
         from kite_control.fast_nmpc import FastEconomicNMPC, FastNMPCOptions
-        extra = {k: v for k, v in settings.solver.options.items() if k != 'ipopt'}
+        extra = dict(settings.solver.options.get('fast', {}) or {})
         known = {f.name for f in dataclasses.fields(FastNMPCOptions)} - {'qp', 'ipopt'}
         for key in extra:
             if key not in known:
-                raise SettingsError(f'solver.{key}', extra[key],
+                raise SettingsError(f'solver.fast.{key}', extra[key],
                                     f"one of the fast-path options {sorted(known)}")
         options = FastNMPCOptions(**extra, ipopt=ipopt)
         return FastEconomicNMPC(desc, options, fallback=settings.fallback, realtime=realtime,

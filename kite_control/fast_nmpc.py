@@ -101,17 +101,17 @@ class FastNMPCOptions:
     ipopt: IpoptOptions = field(default_factory=IpoptOptions)
 
     def __post_init__(self) -> None:
-        check_int('fast.substeps', self.substeps, 1, 50)
-        check_int('fast.max_iter', self.max_iter, 1, 100)
-        check_int('fast.prepare_iter', self.prepare_iter, 0, 100)
-        check_int('fast.polish_iter', self.polish_iter, 0, 100)
-        check_real('fast.tol_step', self.tol_step, 0.0, 1.0, low_open=True)
-        check_real('fast.hessian_floor', self.hessian_floor, 0.0, 1e3, low_open=True)
-        check_real('fast.tol_dynamics', self.tol_dynamics, 0.0, 1.0, low_open=True)
-        check_real('fast.tol_height', self.tol_height, 0.0, 100.0)
-        check_int('fast.background_lead', self.background_lead, 1, 50)
+        check_int('solver.fast.substeps', self.substeps, 1, 50)
+        check_int('solver.fast.max_iter', self.max_iter, 1, 100)
+        check_int('solver.fast.prepare_iter', self.prepare_iter, 0, 100)
+        check_int('solver.fast.polish_iter', self.polish_iter, 0, 100)
+        check_real('solver.fast.tol_step', self.tol_step, 0.0, 1.0, low_open=True)
+        check_real('solver.fast.hessian_floor', self.hessian_floor, 0.0, 1e3, low_open=True)
+        check_real('solver.fast.tol_dynamics', self.tol_dynamics, 0.0, 1.0, low_open=True)
+        check_real('solver.fast.tol_height', self.tol_height, 0.0, 100.0)
+        check_int('solver.fast.background_lead', self.background_lead, 1, 50)
         if self.prepare_solver not in PREPARE_SOLVERS:
-            raise SettingsError('fast.prepare_solver', self.prepare_solver,
+            raise SettingsError('solver.fast.prepare_solver', self.prepare_solver,
                                 f"one of {list(PREPARE_SOLVERS)}")
 
 

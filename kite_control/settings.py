@@ -42,6 +42,7 @@ from kite_plant.params import KiteParameters, SettingsError, check_int, check_re
 
 PACKAGE = 'kite_towing'
 SOLVER_BACKENDS = ('ipopt', 'fast')
+SOLVER_OPTION_GROUPS = ('ipopt', 'fast')   # solver.ipopt: IPOPT options; solver.fast: fast path
 FALLBACKS = ('shifted_plan', 'last_iterate')
 SCHEMES = ('radau', 'legendre')
 COST_SAMPLES = ('start', 'end')
@@ -238,11 +239,52 @@ def _solver_settings(data: Mapping[str, Any]) -> SolverSettings:
     tol = check_real('solver.tol', data.pop('tol', 1e-8), 0.0, 1.0, low_open=True)
     max_iter = check_int('solver.max_iter', data.pop('max_iter', 1000), 1, 100000)
     first = check_int('solver.first_max_iter', data.pop('first_max_iter', 3000), 1, 100000)
+    # The rest: IPOPT's own options (solver.ipopt) and the fast path's (solver.fast,
+    # checked against its option names when the controller is built).
+    for key, value in data.items():
+        if key not in SOLVER_OPTION_GROUPS:
+            raise SettingsError(f'solver.{key}', value,
+                                f"one of the keys {sorted(['backend', 'tol', 'max_iter', 'first_max_iter', *SOLVER_OPTION_GROUPS])}")
+        if not isinstance(value, Mapping):
+            raise SettingsError(f'solver.{key}', value, "a mapping of option -> value")
+    if 'fast' in data and backend != 'fast':
+        raise SettingsError('solver.fast', data['fast'],
+                            "given only with backend: fast (it holds the fast path's options)")
     return SolverSettings(backend=backend, tol=tol, max_iter=max_iter, first_max_iter=first,
                           options=data)
 
 
 def load_controller_settings(design: str) -> ControllerSettings:
-    """Load and validate a design by name (``config/<name>.yaml``) or file path."""
-    path = resolve_design(design)
-    return ControllerSettings.from_mapping(load_yaml(path))
+    """Load and validate a design by name (``config/<name>.yaml``) or file path.
+
+    A design may start from another one: ``extends: <design name or YAML path>`` takes
+    that design's keys, and the file's own keys replace them (mappings such as
+    ``solver`` are merged key by key)."""
+    return ControllerSettings.from_mapping(design_mapping(design))
+
+
+def design_mapping(design: str, _seen: tuple[Path, ...] = ()) -> dict:
+    """The YAML mapping of a design with its ``extends`` chain resolved."""
+    path = resolve_design(design).resolve()
+    if path in _seen:
+        chain = ' -> '.join(str(p.name) for p in (*_seen, path))
+        raise SettingsError('extends', design, f"a design that does not extend itself ({chain})")
+    data = load_yaml(path)
+    base = data.pop('extends', None)
+    if base is None:
+        return data
+    if not isinstance(base, str) or not base:
+        raise SettingsError('extends', base, "a design name or a YAML file path")
+    if base.endswith(('.yaml', '.yml')) and not Path(base).is_absolute():
+        base = str(path.parent / base)
+    return _merged(design_mapping(base, (*_seen, path)), data)
+
+
+def _merged(base: Mapping[str, Any], own: Mapping[str, Any]) -> dict:
+    out = dict(base)
+    for key, value in own.items():
+        if isinstance(value, Mapping) and isinstance(out.get(key), Mapping):
+            out[key] = _merged(out[key], value)
+        else:
+            out[key] = value
+    return out

@@ -301,7 +301,7 @@ def test_background_solve_errors_reach_the_caller():
 
 
 def test_fast_options_name_the_field_and_the_allowed_values():
-    with pytest.raises(SettingsError, match='fast.prepare_solver.*ipopt_background'):
+    with pytest.raises(SettingsError, match='solver.fast.prepare_solver.*ipopt_background'):
         FastNMPCOptions(prepare_solver='threads')
-    with pytest.raises(SettingsError, match='fast.background_lead'):
+    with pytest.raises(SettingsError, match='solver.fast.background_lead'):
         FastNMPCOptions(background_lead=0)

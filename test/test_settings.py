@@ -2,6 +2,7 @@
 
 import pytest
 
+from kite_control.controllers import build_controller
 from kite_control.settings import ControllerSettings, load_controller_settings
 from kite_plant.params import SettingsError
 
@@ -47,6 +48,9 @@ def test_shipped_designs_match_spec_section_3(name):
     ({'soft_retries': 9}, 'soft_retries', '[0, 8]'),
     ({'soft_retry_above_m': -1.0}, 'soft_retry_above_m', '[0, 1000]'),
     ({'horizn': 40}, 'horizn', 'one of the keys'),
+    ({'solver': {'max_itr': 5}}, 'solver.max_itr', 'first_max_iter'),
+    ({'solver': {'ipopt': 'mumps'}}, 'solver.ipopt', 'a mapping'),
+    ({'solver': {'fast': {'max_iter': 1}}}, 'solver.fast', 'backend: fast'),
 ])
 def test_bad_design_values_are_refused_naming_field_and_range(change, field, allowed):
     data = {'name': 'x', 'horizon': 40}
@@ -60,3 +64,46 @@ def test_bad_design_values_are_refused_naming_field_and_range(change, field, all
 def test_unknown_design_name_lists_the_shipped_ones():
     with pytest.raises(SettingsError, match='standard_1'):
         load_controller_settings('standard_9')
+
+
+@pytest.mark.parametrize('name,base', [('multistage_1_fast', 'multistage_1'),
+                                       ('standard_1_fast', 'standard_1')])
+def test_fast_designs_are_their_base_design_on_the_fast_path(name, base):
+    fast, ref = load_controller_settings(name), load_controller_settings(base)
+    assert fast.solver.backend == 'fast'
+    assert fast.solver.options['fast']['prepare_solver'] == 'ipopt_background'
+    a, b = fast.as_dict(), ref.as_dict()
+    for d in (a, b):
+        d.pop('name'), d.pop('solver')
+    assert a == b
+    # IPOPT keeps the base design's settings (solver.max_iter is IPOPT's).
+    assert (fast.solver.tol, fast.solver.max_iter) == (ref.solver.tol, ref.solver.max_iter)
+
+
+def test_extends_merges_mappings_and_refuses_cycles(tmp_path):
+    child = tmp_path / 'child.yaml'
+    child.write_text('extends: multistage_1\nname: child\nhorizon: 20\n'
+                     'uncertainty: {v0: [8.0, 12.0]}\nsolver: {tol: 1.0e-6}\n')
+    s = load_controller_settings(str(child))
+    assert (s.name, s.horizon, s.solver.tol, s.solver.max_iter) == ('child', 20, 1e-6, 1000)
+    assert s.uncertainty == {'E0': [3.0, 7.0], 'c_tilde': [0.005, 0.04], 'v0': [8.0, 12.0]}
+    (tmp_path / 'a.yaml').write_text('extends: b.yaml\nname: a\n')
+    (tmp_path / 'b.yaml').write_text('extends: a.yaml\nname: b\n')
+    with pytest.raises(SettingsError, match='does not extend itself') as err:
+        load_controller_settings(str(tmp_path / 'a.yaml'))
+    assert err.value.field == 'extends'
+    (tmp_path / 'c.yaml').write_text('extends: standard_9\n')
+    with pytest.raises(SettingsError, match='standard_1'):
+        load_controller_settings(str(tmp_path / 'c.yaml'))
+
+
+def test_unknown_fast_option_is_refused_by_its_yaml_name(tmp_path):
+    f = tmp_path / 'x.yaml'
+    f.write_text('extends: standard_1_fast\nsolver: {fast: {prepare: ipopt}}\n')
+    with pytest.raises(SettingsError, match='prepare_solver') as err:
+        build_controller(load_controller_settings(str(f)))
+    assert err.value.field == 'solver.fast.prepare'
+    f.write_text('extends: standard_1_fast\nsolver: {fast: {background_lead: 0}}\n')
+    with pytest.raises(SettingsError, match=r'\[1, 50\]') as err:
+        build_controller(load_controller_settings(str(f)))
+    assert err.value.field == 'solver.fast.background_lead'
