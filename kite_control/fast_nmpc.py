@@ -56,12 +56,18 @@ from kite_plant.params import SettingsError, check_int, check_real
 H_SCALE = 100.0  # height constraint scaling [m]
 _BIG = 1e4       # "infinite" upper bound of the scaled height constraint
 PREPARE_SOLVERS = ('sqp', 'ipopt', 'ipopt_background')
+INTEGRATORS = ('rk4', 'collocation')
 
 
 @dataclass(frozen=True)
 class FastNMPCOptions:
     """Settings of the fast SQP path.
 
+    ``integrator``: the shooting map of one sample. ``'rk4'``: ``substeps`` explicit
+    RK4 steps (close to the exact flow). ``'collocation'``: the design's own collocation
+    (scheme, degree, elements), the collocation states found by ``newton_iter`` Newton
+    iterations from an RK4 guess and their sensitivities by the implicit function
+    theorem, so the fast path solves the same discretised problem as IPOPT.
     ``substeps``: RK4 steps per sample. ``prepare_iter``: SQP iterations in
     :meth:`FastEconomicNMPC.prepare`, with the initial state at its prediction.
     ``max_iter``: SQP iterations per step (1 = pure
@@ -85,6 +91,8 @@ class FastNMPCOptions:
     the IPOPT reference/fallback solver.
     """
 
+    integrator: Literal['rk4', 'collocation'] = 'rk4'
+    newton_iter: int = 3
     substeps: int = 2
     prepare_iter: int = 3
     max_iter: int = 2
@@ -102,6 +110,10 @@ class FastNMPCOptions:
 
     def __post_init__(self) -> None:
         check_int('solver.fast.substeps', self.substeps, 1, 50)
+        check_int('solver.fast.newton_iter', self.newton_iter, 1, 20)
+        if self.integrator not in INTEGRATORS:
+            raise SettingsError('solver.fast.integrator', self.integrator,
+                                f"one of {list(INTEGRATORS)}")
         check_int('solver.fast.max_iter', self.max_iter, 1, 100)
         check_int('solver.fast.prepare_iter', self.prepare_iter, 0, 100)
         check_int('solver.fast.polish_iter', self.polish_iter, 0, 100)
@@ -181,7 +193,8 @@ class FastEconomicNMPC:
     ``reset()``; plus ``prepare()``, the work between samples that needs no measurement
     (call it after applying a command; ``step`` calls it itself when it was not).
     ``fallback``: what to apply when also IPOPT fails, as in ``EconomicNMPC``.
-    ``last_prepare_time_s``: wall time [s] of the last preparation.
+    ``last_prepare_time_s``: wall time [s] of the last preparation, ``last_wait_s`` the
+    part of it spent waiting for a background solve.
 
     With ``prepare_solver='ipopt_background'`` the preparation before sample j starts,
     when none is running, an IPOPT solve (the reference controller's step, with its
@@ -223,6 +236,7 @@ class FastEconomicNMPC:
         self._guess: _Iterate | None = None   # prepared (shifted) guess
         self._prepared = False
         self.last_prepare_time_s = 0.0
+        self.last_wait_s = 0.0   # of that, waiting for the background solve (lock-step)
         self.advanced_step_status = ''
         self.timing: dict[str, float] = {}
         self.realtime = bool(realtime)
@@ -301,13 +315,16 @@ class FastEconomicNMPC:
         w = ca.SX.sym('w')
         pi = ca.SX.sym('pi', 3)
         u = desc.u_max * us
-        F = _rk4(model.ode, x, u, p, desc.Ts, o.substeps)
         c = -w * model.thrust(x, u, p) / (self.N * THRUST_SCALE)
         z = ca.vertcat(us, x)
-        A = ca.jacobian(F, x)
-        B = ca.jacobian(F, us)
         gc = ca.gradient(c, z)
-        H = ca.hessian(c + ca.dot(pi, F), z)[0]
+        if o.integrator == 'collocation':
+            F, A, B, H = self._collocation_sample(x, us, p, pi, c)
+        else:
+            F = _rk4(model.ode, x, u, p, desc.Ts, o.substeps)
+            A = ca.jacobian(F, x)
+            B = ca.jacobian(F, us)
+            H = ca.hessian(c + ca.dot(pi, F), z)[0]
         inp = ca.vertcat(x, us, p, w, pi)
         full = ca.vertcat(F, ca.vec(A), B, c, gc, ca.vec(H))
         edge = ca.Function('kite_edge', [inp], [ca.densify(full)])
@@ -322,6 +339,56 @@ class FastEconomicNMPC:
         self._edge_out = np.zeros((E, self._n_full))
         self._check_out = np.zeros((E, 4))
         self.compiled = self._f_edge.compiled
+
+    def _collocation_sample(self, x, us, p, pi, c):
+        """One sample of the design's collocation as a shooting map: the end state F,
+        its Jacobians A (x) and B (scaled u), and the Hessian over z = [us; x] of
+        c + pi' F, with the collocation states Z eliminated.
+
+        With residuals G(z, Z) = 0: dZ/dz = -G_Z^-1 G_z; the reduced Hessian is
+        T' hess_{z,Z}(c + pi' F + lam' G) T with T = [I; dZ/dz] and lam solving
+        F_Z' pi + G_Z' lam = 0. Z itself comes from Newton iterations started at RK4
+        values at the collocation times (unrolled, so everything stays one SX function)."""
+        desc = self.desc
+        model, d, n_el = desc.model, desc.degree, desc.elements
+        C, D, tau = collocation_coefficients(d, desc.scheme)
+        h = desc.Ts / n_el
+        nZ = 3 * d * n_el
+        u = desc.u_max * us
+        z = ca.vertcat(us, x)
+        Zs = ca.SX.sym('Z', nZ)
+
+        def residuals(Z):
+            G, xs = [], x
+            for e in range(n_el):
+                pts = [xs] + [Z[3 * (e * d + j):3 * (e * d + j + 1)] for j in range(d)]
+                for j in range(1, d + 1):
+                    G.append(h * model.ode(pts[j], u, p) - sum(C[r, j] * pts[r]
+                                                               for r in range(d + 1)))
+                xs = sum(D[r] * pts[r] for r in range(d + 1))
+            return ca.vertcat(*G), xs
+
+        G, F = residuals(Zs)
+        GZ = ca.jacobian(G, Zs)
+        S = -ca.solve(GZ, ca.jacobian(G, z))            # dZ/dz
+        J = ca.jacobian(F, z) + ca.jacobian(F, Zs) @ S  # dF/dz
+        lam_s = ca.SX.sym('lam', nZ)
+        lam = -ca.solve(GZ.T, ca.jacobian(F, Zs).T @ pi)
+        Hfull = ca.hessian(c + ca.dot(pi, F) + ca.dot(lam_s, G), ca.vertcat(z, Zs))[0]
+        T = ca.vertcat(ca.SX.eye(4), S)
+        H = ca.substitute(T.T @ Hfull @ T, lam_s, lam)
+        # Z: RK4 guesses at the collocation times, then Newton on G.
+        guess, xs = [], x
+        for e in range(n_el):
+            for j in range(1, d + 1):
+                guess.append(_rk4(model.ode, xs, u, p, h * tau[j], 1))
+            xs = _rk4(model.ode, xs, u, p, h, self.options.substeps)
+        Z = ca.vertcat(*guess)
+        newton = ca.Function('colloc_newton', [Zs, x, us, p], [Zs - ca.solve(GZ, G)])
+        for _ in range(self.options.newton_iter):
+            Z = newton(Z, x, us, p)
+        out = ca.substitute([F, J[:, 1:4], J[:, 0], H], [Zs], [Z])
+        return out[0], out[1], out[2], out[3]
 
     def _init_qp_constants(self) -> None:
         qp = self.qp
@@ -475,6 +542,7 @@ class FastEconomicNMPC:
         """Shift the last solution one sample, iterate towards the solution for the
         predicted initial state and linearise there (no measurement needed)."""
         t0 = time.perf_counter()
+        self.last_wait_s = 0.0
         if self._it is None:
             self._prepared = False
             return
@@ -523,7 +591,9 @@ class FastEconomicNMPC:
         j = self._k
         job = self._job
         if job is not None and job.target == j and not self.realtime:
+            t0 = time.perf_counter()
             job.wait()
+            self.last_wait_s = time.perf_counter() - t0
         if job is not None and job.done() and job.target <= j:
             self._job = None
             merged = self._merge(job, it, j)

@@ -305,3 +305,46 @@ def test_fast_options_name_the_field_and_the_allowed_values():
         FastNMPCOptions(prepare_solver='threads')
     with pytest.raises(SettingsError, match='solver.fast.background_lead'):
         FastNMPCOptions(background_lead=0)
+
+
+def test_collocation_shooting_map_solves_the_collocation_equations_with_exact_derivatives():
+    """integrator='collocation': the end state is the design's Radau collocation step
+    (checked against casadi's Newton rootfinder on the same equations, to 1e-10), A and
+    B are its Jacobians and H the Hessian of c + pi' F (central differences, 1e-6)."""
+    from kite_control.transcription import collocation_coefficients
+    desc = nominal_desc(N=2)
+    fast = FastEconomicNMPC(desc, FastNMPCOptions(integrator='collocation', compile=False))
+    f = fast._f_edge.function
+    p = np.array([5.0, 0.028, 10.0])
+    pi = np.array([0.3, -0.7, 0.2])
+
+    def edge(z):
+        inp = np.concatenate([z[1:4], z[:1], p, [1.0], pi])
+        out = np.asarray(f(np.tile(inp[:, None], (1, f.size2_in(0)))))[:, 0]
+        F, A, B = out[0:3], out[3:12].reshape(3, 3, order='F'), out[12:15]
+        gc, H = out[16:20], out[20:36].reshape(4, 4, order='F')
+        return F, np.column_stack([B, A]), gc, H
+
+    z0 = np.array([0.4, 0.45, 0.3, -0.2])   # [u / u_max, theta, phi, psi]
+    F, J, gc, H = edge(z0)
+    # The same collocation equations solved by casadi's rootfinder.
+    C, D, _ = collocation_coefficients(desc.degree, desc.scheme)
+    d, h = desc.degree, desc.Ts
+    Z = ca.SX.sym('Z', 3 * d)
+    x0 = ca.DM(z0[1:4])
+    pts = [x0] + [Z[3 * j:3 * j + 3] for j in range(d)]
+    G = ca.vertcat(*[h * desc.model.ode(pts[j], desc.u_max * z0[0], p)
+                     - sum(C[r, j] * pts[r] for r in range(d + 1)) for j in range(1, d + 1)])
+    rf = ca.rootfinder('rf', 'newton', ca.Function('g', [Z], [G]), {'abstol': 1e-14})
+    Zs = np.asarray(rf(np.tile(z0[1:4], d))).ravel()
+    x_end = D[0] * z0[1:4] + sum(D[j + 1] * Zs[3 * j:3 * j + 3] for j in range(d))
+    assert np.abs(F - x_end).max() < 1e-10
+    eps = 1e-6
+    for i in range(4):
+        dz = np.zeros(4)
+        dz[i] = eps
+        Fp, Jp, gcp, _ = edge(z0 + dz)
+        Fm, Jm, gcm, _ = edge(z0 - dz)
+        np.testing.assert_allclose((Fp - Fm) / (2 * eps), J[:, i], atol=1e-6)
+        grad_p, grad_m = gcp + Jp.T @ pi, gcm + Jm.T @ pi
+        np.testing.assert_allclose((grad_p - grad_m) / (2 * eps), H[:, i], atol=1e-6)
