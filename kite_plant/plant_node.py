@@ -10,7 +10,10 @@ Clock modes (parameter ``clock_mode``):
   for the first sample: then the last command is applied and counted), then integrates
   to t_k+1. Deterministic.
 - ``realtime``: samples follow the wall clock every Ts; the latest command is applied
-  from its arrival; the delay from state to command is measured.
+  from its arrival; the delay from state to command is measured. The wall clock starts
+  with the first answer (the controller's cold start, like a kite held until its
+  controller is ready; at most ``startup_timeout``): sample 0 then runs Ts from that
+  answer, and its latency (the cold start, logged) is left out of the latencies.
 
 A kite at or under the water (h <= 0) ends the run: its state is published with a last
 plant status ``crashed`` (ERROR).
@@ -118,6 +121,7 @@ class PlantNode(Node):
         self.started = False
         self.t_start = time.monotonic()
         self.sample_wall = 0.0
+        self.live = False   # real time: the wall clock runs (from the first answer)
         self.poll = self.create_timer(0.005, self.on_poll, clock=self.wall)
         self.get_logger().info(
             f"{self.mode}, {steps} samples of {Ts} s, E0 {params.E0}, c_tilde {params.c_tilde}, "
@@ -140,9 +144,6 @@ class PlantNode(Node):
             if self._ready():
                 self.started = True
                 self.get_logger().info('subscribers matched; starting')
-                if self.mode == 'realtime':
-                    self.poll.cancel()
-                    self.tick = self.create_timer(self.Ts, self.on_tick, clock=self.wall)
                 self.publish_sample()
             elif now - self.t_start > self.startup_timeout:
                 self.get_logger().error(
@@ -154,8 +155,21 @@ class PlantNode(Node):
             return
         # The first answer may take a cold-start solve: it gets the start-up timeout.
         limit = self.startup_timeout if self.session.current.k == 0 else self.command_timeout
-        if self.mode == 'lockstep' and now - self.sample_wall > limit:
+        if self.mode == 'realtime':
+            if now - self.sample_wall > self.startup_timeout:
+                self.get_logger().warning(
+                    f"no answer to the first state after {self.startup_timeout} s: "
+                    "starting the real-time clock without it")
+                self.go_live()
+        elif now - self.sample_wall > limit:
             self.end_sample()
+
+    def go_live(self) -> None:
+        """Real time: start the wall clock; the current sample (0) begins now."""
+        self.poll.cancel()
+        self.live = True
+        self.sample_wall = time.monotonic()
+        self.tick = self.create_timer(self.Ts, self.on_tick, clock=self.wall)
 
     # --- samples -----------------------------------------------------------------
     def publish_sample(self) -> None:
@@ -178,8 +192,18 @@ class PlantNode(Node):
             self.session.rejected_commands += 1
             return
         offset = time.monotonic() - self.sample_wall
-        answers = self.session.command(messages.stamp_seconds(msg.header.stamp), u,
-                                       offset, offset)
+        stamp = messages.stamp_seconds(msg.header.stamp)
+        if self.mode == 'realtime' and not self.live:
+            if not self.session.answers_current(stamp):
+                self.session.stale_commands += 1
+                return
+            # The first answer: it holds from the start of sample 0, which starts now.
+            self.get_logger().info(f"first answer after {offset:.3f} s (the controller's "
+                                   "cold start); starting the real-time clock")
+            self.session.command(stamp, u, 0.0, math.nan)
+            self.go_live()
+            return
+        answers = self.session.command(stamp, u, offset, offset)
         if answers and self.mode == 'lockstep':
             self.end_sample()
 

@@ -1,6 +1,7 @@
 """kite-run and kite-chaos as a user runs them: separate processes over DDS."""
 
 import json
+import re
 import subprocess
 import sys
 
@@ -39,14 +40,21 @@ def test_lockstep_run_is_complete_recorded_and_deterministic(tmp_path):
 
 
 def test_realtime_run_measures_latency_and_deadline_misses(tmp_path):
-    proc, out = kite_run(tmp_path, 'rt', '--controller', 'standard_1', '--clock', 'realtime',
-                         '--duration', '6', '--no-plot', '--monitor', 'off')
+    """The fast design in real time: the clock starts with the first answer (a cold
+    start of well over Ts is not a miss); the background IPOPT solve never holds up a
+    command (one miss allowed for a loaded machine)."""
+    proc, out = kite_run(tmp_path, 'rt', '--controller', 'standard_1_fast', '--clock',
+                         'realtime', '--duration', '6', '--no-plot', '--monitor', 'off')
     assert proc.returncode == 0, proc.stderr
     s = json.loads((out / 'summary.json').read_text())
     assert s['clock'] == 'realtime' and s['steps'] == 20
-    assert 0.0 < s['latency_s']['median'] < 0.3
+    assert 0.0 < s['latency_s']['median'] < 0.1
     assert s['latency_s']['max'] >= s['latency_s']['p95'] >= s['latency_s']['median']
-    assert 0 <= s['deadline_misses'] <= 20
+    assert s['deadline_misses'] <= 1
+    plant_log = (out / 'logs' / 'plant.log').read_text()
+    assert 'starting the real-time clock' in plant_log
+    first = float(re.search(r'first answer after ([0-9.]+) s', plant_log).group(1))
+    assert first > 0.0
 
 
 @pytest.mark.parametrize('args,field', [
