@@ -578,7 +578,11 @@ class FastEconomicNMPC:
         w = self.reference._w
         if not (r.success or r.infeasible) or w is None or not np.isfinite(w).all():
             return it
-        new = self._from_w(w, None)
+        return self._adopt(self._from_w(w, None), x_pred)
+
+    def _adopt(self, new: _Iterate, x_pred: np.ndarray) -> _Iterate:
+        """An IPOPT plan as the guess: made shooting-consistent at ``x_pred`` by
+        ``polish_iter`` SQP iterations (kept as it is if they fail), linearised."""
         polished = self._polish(new, x_pred) if self.options.polish_iter else new
         new = polished if polished is not None else new
         self._assemble(new, self._evaluate(new))
@@ -639,11 +643,7 @@ class FastEconomicNMPC:
             new = self._advance(new)[0]
         stats['merged'] += 1
         stats['late'] += int(j > job.target)
-        x_pred = it.X[0].copy()
-        polished = self._polish(new, x_pred) if self.options.polish_iter else new
-        new = polished if polished is not None else new
-        self._assemble(new, self._evaluate(new))
-        return new
+        return self._adopt(new, it.X[0].copy())
 
     def _advance(self, old: _Iterate) -> tuple[_Iterate, np.ndarray]:
         """The iterate shifted one sample, its new last samples simulated from the
