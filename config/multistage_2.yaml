@@ -25,3 +25,8 @@ soft_height_weight: 1.0
 # infeasible steps and from 100.02 m to 98.36 m minimum height.)
 soft_retries: 8
 soft_retry_above_m: 0.0
+# Where the robust problem has no solution the retries all fail, at 30 to 60 s a step:
+# on multistage_1 with E0=3, c=0.028 two stretches of 19 steps in a row took 1771 s of
+# the first 2062 s of solving. After a step whose retries all failed, the next 4
+# softened steps are not retried; a step that meets h_min ends the stretch.
+soft_retry_cooldown: 4

@@ -32,7 +32,8 @@ def build_controller(settings: ControllerSettings, realtime: bool = False):
                          first_max_iter=settings.solver.first_max_iter,
                          extra=dict(settings.solver.options.get('ipopt', {}) or {}))
     height = dict(soft_weight=settings.soft_height_weight, height=settings.height_constraint,
-                  retries=settings.soft_retries, retry_above_m=settings.soft_retry_above_m)
+                  retries=settings.soft_retries, retry_above_m=settings.soft_retry_above_m,
+                  retry_cooldown=settings.soft_retry_cooldown)
     if settings.solver.backend == 'fast':
         from kite_control.fast_nmpc import FastEconomicNMPC, FastNMPCOptions
         extra = dict(settings.solver.options.get('fast', {}) or {})

@@ -184,17 +184,25 @@ class EconomicNMPC:
     ``retry_above_m`` [m]. Each retry costs a full solve, and all of them fail where
     the true plant has left the tree's reach; but wrong-basin minima come with small
     violations as well as large ones, so a threshold above 0 also keeps some of them.
+    ``retry_cooldown``: after a step whose retries all ended under h_min, the next
+    ``retry_cooldown`` softened steps are not retried (a stretch where the robust
+    problem has no solution, e.g. 19 steps in a row on E0 = 3, c_tilde = 0.028, costs
+    one set of retries per ``retry_cooldown + 1`` steps); a step that meets h_min ends
+    the stretch.
     """
 
     def __init__(self, desc: OCPDescription, ipopt: IpoptOptions | None = None,
                  fallback: Literal['shifted_plan', 'last_iterate'] = 'shifted_plan',
                  soft_weight: float = 0.0,
                  height: Literal['hard', 'soften_on_failure', 'soft'] = 'hard',
-                 retries: int = MAX_SOFT_RETRIES, retry_above_m: float = 0.0) -> None:
+                 retries: int = MAX_SOFT_RETRIES, retry_above_m: float = 0.0,
+                 retry_cooldown: int = 0) -> None:
         if height not in HEIGHT_MODES:
             raise ValueError(f"height must be one of {HEIGHT_MODES}, got {height!r}")
         if not retry_above_m >= 0:
             raise ValueError(f"retry_above_m must be >= 0, got {retry_above_m}")
+        if not (isinstance(retry_cooldown, int) and retry_cooldown >= 0):
+            raise ValueError(f"retry_cooldown must be an integer >= 0, got {retry_cooldown}")
         if not 0 <= retries <= MAX_SOFT_RETRIES:
             raise ValueError(f"retries must be in [0, {MAX_SOFT_RETRIES}], got {retries}")
         if height != 'hard' and not soft_weight > 0:
@@ -203,6 +211,8 @@ class EconomicNMPC:
         self.height = height
         self.retries = retries
         self.retry_above_m = retry_above_m
+        self.retry_cooldown = retry_cooldown
+        self._cooldown = 0   # softened steps left to take without retries
         self.soft_weight = soft_weight
         self._soft = None
         self.ipopt = ipopt or IpoptOptions()
@@ -225,6 +235,7 @@ class EconomicNMPC:
     def reset(self) -> None:
         self._w = None
         self._plan = None
+        self._cooldown = 0
 
     def _solve(self, x0: np.ndarray, w0: np.ndarray, first: bool):
         solver = self._solver
@@ -350,8 +361,15 @@ class EconomicNMPC:
             elapsed += more
         if (not first and self.height == 'soft' and self.retries > 0
                 and self._softened(sol, stats, max(self.retry_above_m, SOFT_VIOLATION_TOL_M))):
-            sol, stats, more = self._retry(x0, sol, stats)
-            elapsed += more
+            if self._cooldown > 0:
+                self._cooldown -= 1
+            else:
+                sol, stats, more = self._retry(x0, sol, stats)
+                elapsed += more
+                if self._softened(sol, stats):
+                    self._cooldown = self.retry_cooldown
+        elif not self._softened(sol, stats):
+            self._cooldown = 0
         status = str(stats.get('return_status', 'unknown'))
         iterations = int(stats.get('iter_count', -1))
         w = np.asarray(sol['x']).ravel()

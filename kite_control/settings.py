@@ -21,6 +21,7 @@ A controller design file (``config/<design>.yaml``)::
                                 # (1 = 100 kN of average thrust)
     soft_retries: 8             # 'soft': other guesses tried when a step ends softened
     soft_retry_above_m: 0.0     # ... by more than this many metres [m]
+    soft_retry_cooldown: 0      # softened steps not retried after a step whose retries all failed
 
 Every field is checked; a bad one raises :class:`SettingsError` naming the field,
 the value and the allowed range.
@@ -122,6 +123,7 @@ class ControllerSettings:
     soft_height_weight: float = 1.0
     soft_retries: int = MAX_SOFT_RETRIES
     soft_retry_above_m: float = 0.0
+    soft_retry_cooldown: int = 0
 
     @property
     def multistage(self) -> bool:
@@ -149,6 +151,7 @@ class ControllerSettings:
             'fallback': self.fallback, 'height_constraint': self.height_constraint,
             'soft_height_weight': self.soft_height_weight, 'soft_retries': self.soft_retries,
             'soft_retry_above_m': self.soft_retry_above_m,
+            'soft_retry_cooldown': self.soft_retry_cooldown,
         }
 
     @classmethod
@@ -157,7 +160,7 @@ class ControllerSettings:
         known = {'name', 'horizon', 'Ts', 'collocation', 'cost_sample', 'model', 'uncertainty',
                  'robust_horizon', 'weights', 'solver', 'fallback', 'height_constraint',
                  'soft_height_weight', 'soft_retries', 'soft_retry_above_m',
-                 'description'}
+                 'soft_retry_cooldown', 'description'}
         for key in data:
             if key not in known:
                 raise SettingsError(key, data[key], f"one of the keys {sorted(known)}")
@@ -222,11 +225,14 @@ class ControllerSettings:
                             MAX_SOFT_RETRIES)
         above = check_real('soft_retry_above_m',
                            data.get('soft_retry_above_m', cls.soft_retry_above_m), 0.0, 1e3)
+        cooldown = check_int('soft_retry_cooldown',
+                             data.get('soft_retry_cooldown', cls.soft_retry_cooldown), 0, 1000)
         return cls(name=name, horizon=horizon, Ts=Ts, scheme=scheme, degree=degree,
                    elements=elements, cost_sample=cost_sample, model=model,
                    uncertainty=uncertainty, robust_horizon=robust_horizon, weights=weights,
                    solver=solver, fallback=fallback, height_constraint=height,
-                   soft_height_weight=soft, soft_retries=retries, soft_retry_above_m=above)
+                   soft_height_weight=soft, soft_retries=retries, soft_retry_above_m=above,
+                   soft_retry_cooldown=cooldown)
 
 
 def _solver_settings(data: Mapping[str, Any]) -> SolverSettings:

@@ -118,6 +118,28 @@ def test_soft_height_reports_an_unavoidable_violation_as_infeasible():
     assert r.predicted_min_height_m < 100.0 - 1e-3
 
 
+def test_retries_pause_for_the_cooldown_after_they_all_failed():
+    """retry_cooldown 2: a softened step retries; when all retries fail, the next 2
+    softened steps do not; a step that meets h_min ends the stretch."""
+    ctrl = EconomicNMPC(ocp_description(load_controller_settings('standard_1')),
+                        soft_weight=1.0, height='soft', retries=1, retry_cooldown=2)
+    calls = []
+    retry = ctrl._retry
+
+    def counting(*args):
+        calls.append(len(trace))
+        return retry(*args)
+
+    ctrl._retry = counting
+    trace = []
+    for x in [X_INIT] + [_infeasible_start()] * 5 + [X_INIT, _infeasible_start()]:
+        r = ctrl.step(x)
+        trace.append('ok' if r.success else 'inf')
+    assert trace == ['ok'] + ['inf'] * 5 + ['ok', 'inf']
+    # Steps 1..5 infeasible: retried at 1 and 4; after the feasible step 6, at once at 7.
+    assert calls == [1, 4, 7]
+
+
 def test_soft_height_needs_a_positive_weight():
     with pytest.raises(ValueError, match='soft_weight'):
         EconomicNMPC(ocp_description(load_controller_settings('standard_1')), height='soft')

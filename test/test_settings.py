@@ -47,6 +47,7 @@ def test_shipped_designs_match_spec_section_3(name):
     ({'soft_height_weight': 0.0}, 'soft_height_weight', '(0, 1e+06]'),
     ({'soft_retries': 9}, 'soft_retries', '[0, 8]'),
     ({'soft_retry_above_m': -1.0}, 'soft_retry_above_m', '[0, 1000]'),
+    ({'soft_retry_cooldown': -1}, 'soft_retry_cooldown', '[0, 1000]'),
     ({'horizn': 40}, 'horizn', 'one of the keys'),
     ({'solver': {'max_itr': 5}}, 'solver.max_itr', 'first_max_iter'),
     ({'solver': {'ipopt': 'mumps'}}, 'solver.ipopt', 'a mapping'),
