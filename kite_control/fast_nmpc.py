@@ -47,8 +47,8 @@ import numpy as np
 
 from kite_control.fast_codegen import CompiledFunction
 from kite_control.fast_hpipm import HPIPM_STATUS, HpipmOptions, ScenarioTreeQPStructure, TreeOcpQp
-from kite_control.nmpc import (INFEASIBLE_STATUSES, SUCCESS_STATUSES, EconomicNMPC, IpoptOptions,
-                               StepResult)
+from kite_control.nmpc import (INFEASIBLE_STATUSES, SOFT_VIOLATION_TOL_M, SUCCESS_STATUSES,
+                               EconomicNMPC, IpoptOptions, StepResult)
 from kite_control.transcription import (THRUST_SCALE, OCPDescription, collocation_coefficients,
                                         trajectories)
 from kite_plant.params import SettingsError, check_int, check_real
@@ -850,11 +850,17 @@ class FastEconomicNMPC:
         finite = bool(np.isfinite(w).all() and np.isfinite(lam_g).all())
         success = finite and (bool(stats.get('success', False)) or status in SUCCESS_STATUSES)
         infeasible = status in INFEASIBLE_STATUSES
+        softened = success and self.reference._violation(w) > SOFT_VIOLATION_TOL_M
+        if softened:
+            # A softened design's plan that still misses h_min: flown (the least-violating
+            # plan) and reported infeasible, as the reference does.
+            status = f'{status}; height softened by up to {self.reference._violation(w):.3g} m'
+            success, infeasible = False, True
         pred_h = pred_t = math.nan
         if finite:
             pred_h = float(np.min(np.asarray(nlp.heights(w))[:, 1:]))
             pred_t = float(nlp.avg_thrust(w)) / 1e3
-        if success or (finite and self.fallback == 'last_iterate'):
+        if success or softened or (finite and self.fallback == 'last_iterate'):
             it = self._from_w(w, lam_g)
             u = float(it.U[0] * self.u_max)
             polished = self._polish(it, x0) if self.options.polish_iter else it

@@ -348,3 +348,18 @@ def test_collocation_shooting_map_solves_the_collocation_equations_with_exact_de
         np.testing.assert_allclose((Fp - Fm) / (2 * eps), J[:, i], atol=1e-6)
         grad_p, grad_m = gcp + Jp.T @ pi, gcm + Jm.T @ pi
         np.testing.assert_allclose((grad_p - grad_m) / (2 * eps), H[:, i], atol=1e-6)
+
+
+def test_fast_fallback_on_a_soft_design_reports_an_unavoidable_violation_as_infeasible():
+    """A soft design (the robust designs): the fallback IPOPT solve of a state no input
+    can keep above h_min ends softened; the step is infeasible and flies that plan."""
+    fast = FastEconomicNMPC(nominal_desc(), FastNMPCOptions(tol_height=0.0),
+                            soft_weight=1.0, height='soft', retries=0)
+    sim = sinusoid_plant()
+    assert fast.step(sim.reset().y).success
+    fast.prepare()
+    r = fast.step(np.radians([15.0, 0.0, 180.0]))   # low and diving
+    assert r.fallback and r.infeasible and not r.success
+    assert 'softened by' in r.status
+    assert r.predicted_min_height_m < H_MIN - 1e-3
+    assert math.isfinite(r.u) and abs(r.u) <= 10.0
