@@ -4,7 +4,13 @@ horizon: 60
 Ts: 0.3
 collocation: {scheme: radau, degree: 3, elements: 1}
 cost_sample: start
-model: {E0: 5.0, c_tilde: 0.028, v0: 10.0}
+# h_min 103 m in the controller (the plant's is 100 m): a 3 m back-off. The scenarios
+# hold v0 constant over the horizon, the true wind is not, and with robust horizon 1
+# each scenario is assumed known after the first sample; without the back-off
+# multistage_1 on E0=3, c=0.028 flew down to 94 m (38 infeasible steps in 205). With it,
+# 150 s ROS-free loops: E0=3, c=0.028 95.46 kN, min 103.02 m; E0=3, c=0.04 76.98 kN,
+# min 102.97 m (2 and 17 steps infeasible against 103 m, none under 100 m).
+model: {E0: 5.0, c_tilde: 0.028, v0: 10.0, h_min: 103.0}
 uncertainty:
   E0: [3.0, 7.0]
   c_tilde: [0.005, 0.04]

@@ -171,7 +171,7 @@ def test_dompc_multistage_tree_maps_onto_ours():
         r.predicted_avg_thrust_kN, abs=1e-9)
     assert peer.max_violation_at(opt_x, X_INIT) < 1e-8
     lbg = np.asarray(peer.mpc.nlp_cons_lb).ravel()
-    assert np.count_nonzero(lbg == 100.0) == 8               # sample N of each scenario
+    assert np.count_nonzero(lbg == settings.model.h_min) == 8  # sample N of each scenario
 
 
 def test_bench_with_dompc_reports_its_figures_and_the_ratio():

@@ -1,5 +1,7 @@
 """Multi-stage NMPC: reduction to the nominal NMPC, robustness of the prediction."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -49,7 +51,8 @@ def test_multistage_1_keeps_h_min_in_every_scenario_and_shares_the_first_input()
     xs, us = trajectories(ctrl.nlp, ctrl._w)
     assert xs.shape == (8, 41, 3)
     h = 400.0 * np.sin(xs[:, 1:, 0]) * np.cos(xs[:, 1:, 1])
-    assert h.min() >= 100.0 - 1e-6
+    h_min = ctrl.desc.h_min   # the design's (backed-off) h_min
+    assert h_min == 103.0 and h.min() >= h_min - 1e-6
     np.testing.assert_allclose(us[:, 0], r.u, atol=0)
     # Later inputs differ between scenarios (each reacts to its own parameters).
     assert np.ptp(us[:, 10]) > 1e-3
@@ -62,7 +65,7 @@ def test_multistage_1_keeps_h_min_in_every_scenario_and_shares_the_first_input()
     _, us_mean = trajectories(ctrl.nlp, shift_solution(ctrl.nlp, ctrl._w))
     assert us_mean[0, 0] == pytest.approx(np.mean(us[:, 1]), abs=1e-12)
     _, us_urgent = trajectories(ctrl.nlp, shift_solution(ctrl.nlp, ctrl._w, shared='urgent'))
-    near = h[:, 1:] <= 100.0 + 0.5
+    near = h[:, 1:] <= h_min + 0.5
     first = np.where(near.any(axis=1), near.argmax(axis=1), 99)
     assert first.min() < 39
     assert us_urgent[0, 0] == pytest.approx(us[int(np.argmin(first)), 1], abs=1e-12)
@@ -73,7 +76,9 @@ def test_softened_step_is_retried_from_other_guesses_until_the_robust_plan_is_fe
     # A warm start from the mirror-image state turns the wrong way: from it alone IPOPT
     # ends in a local minimum of the penalised problem, 50 m under h_min, although a
     # plan keeping h_min in all 8 scenarios exists; the retries find it.
-    desc = ocp_description(load_controller_settings('multistage_1'))
+    # (States found with h_min = 100 m, before the designs' 3 m back-off.)
+    desc = dataclasses.replace(ocp_description(load_controller_settings('multistage_1')),
+                               h_min=100.0)
     here, mirrored = np.radians([23.84, -10.04, 151.52]), np.radians([23.84, 10.04, -151.52])
     results = {}
     for retries in (0, 8):
@@ -83,4 +88,4 @@ def test_softened_step_is_retried_from_other_guesses_until_the_robust_plan_is_fe
     assert results[0].infeasible and results[0].predicted_min_height_m < 90.0
     r = results[8]
     assert r.success and not r.infeasible and not r.fallback
-    assert r.predicted_min_height_m >= 100.0 - 1e-6
+    assert r.predicted_min_height_m >= desc.h_min - 1e-6
