@@ -247,10 +247,10 @@ def _solver_settings(data: Mapping[str, Any]) -> SolverSettings:
     first = check_int('solver.first_max_iter', data.pop('first_max_iter', 3000), 1, 100000)
     # The rest: IPOPT's own options (solver.ipopt) and the fast path's (solver.fast,
     # checked against its option names when the controller is built).
+    keys = sorted(['backend', 'tol', 'max_iter', 'first_max_iter', *SOLVER_OPTION_GROUPS])
     for key, value in data.items():
         if key not in SOLVER_OPTION_GROUPS:
-            raise SettingsError(f'solver.{key}', value,
-                                f"one of the keys {sorted(['backend', 'tol', 'max_iter', 'first_max_iter', *SOLVER_OPTION_GROUPS])}")
+            raise SettingsError(f'solver.{key}', value, f"one of the keys {keys}")
         if not isinstance(value, Mapping):
             raise SettingsError(f'solver.{key}', value, "a mapping of option -> value")
     if 'fast' in data and backend != 'fast':
