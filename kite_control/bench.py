@@ -334,12 +334,12 @@ def summarize(c: Contender, h_min: float, Ts: float) -> dict[str, Any]:
     }
     bg = getattr(c.controller, 'background_stats', None)
     if bg and (bg['solve_s'] or bg['merged'] or bg['discarded']):
-        solve = _stats(bg['solve_s'])
+        solve, wait = _stats(bg['solve_s']), _stats(c.wait_s)
         out['background'] = {
             'merged': bg['merged'], 'late': bg['late'], 'discarded': bg['discarded'],
             'solve_median_s': solve['median'], 'solve_p95_s': solve['p95'],
-            'solve_max_s': solve['max'], 'wait_median_s': _stats(c.wait_s)['median'],
-            'wait_max_s': _stats(c.wait_s)['max'],
+            'solve_max_s': solve['max'], 'wait_median_s': wait['median'],
+            'wait_max_s': wait['max'],
             'lead_s': c.controller.options.background_lead * Ts}
     if c.error:
         out['error'] = c.error

@@ -186,6 +186,20 @@ def _rk4(ode, x, u, p, h: float, steps: int):
     return x
 
 
+def _collocation_guesses(ode, x, u, p, h_el: float, tau, n_el: int, point_steps: int,
+                         element_steps: int):
+    """RK4 values at the collocation points (``point_steps`` steps from each element's
+    start) and at the inner element ends (``element_steps`` steps per element)."""
+    pts, ends, xs = [], [], x
+    for e in range(n_el):
+        for j in range(1, len(tau)):
+            pts.append(_rk4(ode, xs, u, p, h_el * tau[j], point_steps))
+        xs = _rk4(ode, xs, u, p, h_el, element_steps)
+        if e < n_el - 1:
+            ends.append(xs)
+    return pts, ends
+
+
 class FastEconomicNMPC:
     """Economic NMPC (nominal or multi-stage) by SQP / real-time iterations with HPIPM.
 
@@ -378,11 +392,8 @@ class FastEconomicNMPC:
         T = ca.vertcat(ca.SX.eye(4), S)
         H = ca.substitute(T.T @ Hfull @ T, lam_s, lam)
         # Z: RK4 guesses at the collocation times, then Newton on G.
-        guess, xs = [], x
-        for e in range(n_el):
-            for j in range(1, d + 1):
-                guess.append(_rk4(model.ode, xs, u, p, h * tau[j], 1))
-            xs = _rk4(model.ode, xs, u, p, h, self.options.substeps)
+        guess, _ = _collocation_guesses(model.ode, x, u, p, h, tau, n_el, 1,
+                                        self.options.substeps)
         Z = ca.vertcat(*guess)
         newton = ca.Function('colloc_newton', [Zs, x, us, p], [Zs - ca.solve(GZ, G)])
         for _ in range(self.options.newton_iter):
@@ -521,9 +532,7 @@ class FastEconomicNMPC:
 
     # ------------------------------------------------------------------ public API
     def reset(self) -> None:
-        if self._job is not None:
-            self._job.wait()   # the reference controller is the background solve's
-            self._job = None
+        self.close()   # the reference controller is the background solve's until it ends
         self.reference.reset()
         self._it = None
         self._guess = None
@@ -612,7 +621,7 @@ class FastEconomicNMPC:
         plan = it
         for _ in range(lead - 1):
             plan = self._advance(plan)[0]
-        x_target = self._advance(plan)[0].X[0].copy()
+        x_target = self._shifted(plan).X[0].copy()   # the root: no simulation needed
         self._ensure_maps()
         w_prev = self._to_w(plan)   # the reference shifts it once more itself
         self._job = _BackgroundSolve(self._solve_ahead, (x_target, w_prev), j + lead)
@@ -740,15 +749,9 @@ class FastEconomicNMPC:
         us = ca.SX.sym('us')
         p = ca.SX.sym('p', 3)
         h_el = self.desc.Ts / n_el
-        pts, ends = [], []
-        xs = x
-        for e in range(n_el):
-            for j in range(d):
-                pts.append(_rk4(self.desc.model.ode, xs, self.u_max * us, p,
-                                h_el * tau[j + 1], self.options.substeps))
-            xs = _rk4(self.desc.model.ode, xs, self.u_max * us, p, h_el, self.options.substeps)
-            if e < n_el - 1:
-                ends.append(xs)
+        sub = self.options.substeps
+        pts, ends = _collocation_guesses(self.desc.model.ode, x, self.u_max * us, p, h_el, tau,
+                                         n_el, sub, sub)
         self._f_colloc = ca.Function('colloc_guess', [x, us, p], [ca.horzcat(*pts, *ends)]).map(
             self.N * len(lay.x))
 
@@ -850,11 +853,12 @@ class FastEconomicNMPC:
         finite = bool(np.isfinite(w).all() and np.isfinite(lam_g).all())
         success = finite and (bool(stats.get('success', False)) or status in SUCCESS_STATUSES)
         infeasible = status in INFEASIBLE_STATUSES
-        softened = success and self.reference._violation(w) > SOFT_VIOLATION_TOL_M
+        violation = self.reference._violation(w) if success else 0.0
+        softened = violation > SOFT_VIOLATION_TOL_M
         if softened:
             # A softened design's plan that still misses h_min: flown (the least-violating
             # plan) and reported infeasible, as the reference does.
-            status = f'{status}; height softened by up to {self.reference._violation(w):.3g} m'
+            status = f'{status}; height softened by up to {violation:.3g} m'
             success, infeasible = False, True
         pred_h = pred_t = math.nan
         if finite:
