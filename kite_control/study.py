@@ -336,7 +336,7 @@ def tabulate(out: Path, name: str, runs: list[StudyRun], summaries: list[dict]) 
         for ctrl in controllers:
             r = cell.get((c, ctrl))
             if r is None or not r['complete']:
-                cells.append('pending' if r is not None and r['pending'] else 'failed')
+                cells.append(_unfinished(r))
             elif r['crashed']:
                 cells.append(f"crashed at {r['crash_time_s']:.0f} s")
             elif r['infeasible_steps']:
@@ -346,7 +346,7 @@ def tabulate(out: Path, name: str, runs: list[StudyRun], summaries: list[dict]) 
         md.append(f"| {', '.join(f'{v:g}' for _, v in c)} | " + ' | '.join(cells) + ' |')
     md.append('| **average performance** | ' + ' | '.join(
         '-' if average[c] is None else f'**{average[c]:.2f}**' for c in controllers) + ' |')
-    pending = sum(1 for r in rows if r['pending'])
+    pending = result['pending_runs']
     md += ['', f"Average over the {len(clean)} cases where no controller went infeasible; "
            f"excluded: {', '.join(str(tuple(d.values())) for d in excluded) or 'none'}."
            + (f" {pending} runs are still pending: the table is partial." if pending else ''),
@@ -356,8 +356,7 @@ def tabulate(out: Path, name: str, runs: list[StudyRun], summaries: list[dict]) 
         cells = []
         for ctrl in controllers:
             r = cell.get((c, ctrl))
-            cells.append(('pending' if r is not None and r['pending'] else 'failed')
-                         if r is None or not r['complete'] else
+            cells.append(_unfinished(r) if r is None or not r['complete'] else
                          f"{fmt(r, 'min_height_m', '.2f')} / {fmt(r, 'time_below_hmin_s', '.1f')} / "
                          f"{r['infeasible_steps']}")
         md.append(f"| {', '.join(f'{v:g}' for _, v in c)} | " + ' | '.join(cells) + ' |')
@@ -374,6 +373,11 @@ def tabulate(out: Path, name: str, runs: list[StudyRun], summaries: list[dict]) 
     (out / f'{name}.md').write_text(text)
     print(text, flush=True)
     return result
+
+
+def _unfinished(row: dict | None) -> str:
+    """The table cell of a run without a complete summary."""
+    return 'pending' if row is not None and row['pending'] else 'failed'
 
 
 def table4(out: Path, jobs: int, controllers, duration: float, monitor: str,
