@@ -4,13 +4,14 @@ horizon: 60
 Ts: 0.3
 collocation: {scheme: radau, degree: 3, elements: 1}
 cost_sample: start
-# h_min 103 m in the controller (the plant's is 100 m): a 3 m back-off. The scenarios
+# h_min 106 m in the controller (the plant's is 100 m): a 6 m back-off. The scenarios
 # hold v0 constant over the horizon, the true wind is not, and with robust horizon 1
-# each scenario is assumed known after the first sample; without the back-off
-# multistage_1 on E0=3, c=0.028 flew down to 94 m (38 infeasible steps in 205). With it,
-# 150 s ROS-free loops: E0=3, c=0.028 95.46 kN, min 103.02 m; E0=3, c=0.04 76.98 kN,
-# min 102.97 m (2 and 17 steps infeasible against 103 m, none under 100 m).
-model: {E0: 5.0, c_tilde: 0.028, v0: 10.0, h_min: 103.0}
+# each scenario is assumed known after the first sample; the longer horizon (18 s, almost
+# two wind periods) needs a larger back-off than multistage_1's 3 m. With 3 m,
+# multistage_2 on E0=3, c=0.028 flew down to 94.84 m (24 infeasible steps, 4.8 s below
+# h_min in 150 s); with 6 m its first 75 samples (the dip) kept 106.56 m, 0 infeasible
+# (ROS-free loop).
+model: {E0: 5.0, c_tilde: 0.028, v0: 10.0, h_min: 106.0}
 uncertainty:
   E0: [3.0, 7.0]
   c_tilde: [0.005, 0.04]
