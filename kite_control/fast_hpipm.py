@@ -13,6 +13,11 @@ The QP, over the nodes ``n`` of the tree (``n = 0`` the root) and the edges ``e`
          lb_n <= [u; x]_n[idxb_n] <= ub_n
          lg_n <= C_n x_n + D_n u_n <= ug_n
 
+With ``soft=True`` the general constraints are soft: one slack per row and side,
+``lg_n - sl_n <= C_n x_n <= ug_n + su_n``, ``sl_n, su_n >= 0``, costing
+``1/2 Zl sl^2 + zl' sl`` (and likewise for ``su``); an exact L1 penalty when the linear
+weight ``zl`` exceeds the row's multiplier.
+
 Every node has ``nx`` states; inner nodes ``nu`` inputs, leaves none. Matrices are
 filled into the numpy buffers of :class:`TreeOcpQp` (HPIPM wants column-major data,
 so the buffers hold transposes: ``A_T[e] = A_e.T`` and so on) and then copied into
@@ -144,12 +149,14 @@ class TreeOcpQp:
     ``nbx_inner``: indices (within x) of the bounded states of non-root nodes; the root
     has all its states bounded (that is how the measured initial state enters), and
     every inner node its inputs. ``ng``: general constraints per non-root node
-    (``C x`` only, ``D = 0``), none at the root.
+    (``C x`` only, ``D = 0``), none at the root. ``soft``: every general constraint is
+    soft, its slack weights in ``Zl``, ``Zu`` (quadratic) and ``zl``, ``zu`` (linear),
+    the slacks of the solution in ``sl_sol``, ``su_sol``.
     """
 
     def __init__(self, structure: ScenarioTreeQPStructure, nx: int, nu: int,
                  idxbx_inner: tuple[int, ...], ng: int,
-                 options: HpipmOptions | None = None) -> None:
+                 options: HpipmOptions | None = None, soft: bool = False) -> None:
         lib = _lib()
         self.options = options or HpipmOptions()
         self.structure = structure
@@ -165,7 +172,8 @@ class TreeOcpQp:
         nbu = self.nu_n.copy()
         ng_n = np.full(Nn, ng, dtype=np.int32)
         ng_n[0] = 0
-        ns = np.zeros(Nn, dtype=np.int32)
+        ns = ng_n.copy() if soft else np.zeros(Nn, dtype=np.int32)
+        self.soft = bool(soft)
         self.nb_n = nbx + nbu
         nbM = int(self.nb_n.max())
         # Dimensions.
@@ -226,8 +234,16 @@ class TreeOcpQp:
                 off = self.nu_n[n]
                 self.idxb[n, :off] = np.arange(off)
                 self.idxb[n, off:off + len(idxbx_inner)] = off + np.asarray(idxbx_inner)
-        self._dummy_d = z((Nn, 1))
-        self._dummy_i = z((Nn, 1), dtype=np.int32)
+        # Slacks (soft general constraints): slack j softens constraint nb_n + j of node n.
+        ngs = max(ng, 1)
+        self.Zl, self.Zu, self.zl, self.zu = (z((Nn, ngs)) for _ in range(4))
+        self._ls0 = z((Nn, ngs))   # slack lower bounds: 0
+        self._idxs = z((Nn, ngs), dtype=np.int32)
+        self._idxs_rev = np.full((Nn, nbM + ngs), -1, dtype=np.int32)
+        for n in range(Nn):
+            for j in range(int(ns[n])):
+                self._idxs[n, j] = self.nb_n[n] + j
+                self._idxs_rev[n, self.nb_n[n] + j] = j
         # Solution buffers.
         self.u_sol = z((Nn, max(nu, 1)))
         self.x_sol = z((Nn, nx))
@@ -236,18 +252,20 @@ class TreeOcpQp:
         self.lam_ub = z((Nn, max(nbM, 1)))
         self.lam_lg = z((Nn, max(ng, 1)))
         self.lam_ug = z((Nn, max(ng, 1)))
-        self._dummy_sol = [z((Nn, 1)) for _ in range(4)]
+        self.sl_sol = z((Nn, ngs))
+        self.su_sol = z((Nn, ngs))
+        self._lam_s = [z((Nn, ngs)) for _ in range(2)]
         P = _ptr_array
         self._set_args = [P(self.A_T), P(self.B_T), P(self.b), P(self.Q), P(self.S), P(self.R),
                           P(self.q), P(self.r), P(self.idxb, ct.c_int), P(self.lb), P(self.ub),
                           P(self.C_T), P(self.D_T), P(self.lg), P(self.ug),
-                          P(self._dummy_d), P(self._dummy_d), P(self._dummy_d), P(self._dummy_d),
-                          P(self._dummy_i, ct.c_int), P(self._dummy_i, ct.c_int),
-                          P(self._dummy_d), P(self._dummy_d)]
-        self._get_args = [P(self.u_sol), P(self.x_sol), P(self._dummy_sol[0]),
-                          P(self._dummy_sol[1]), P(self.pi_sol), P(self.lam_lb), P(self.lam_ub),
-                          P(self.lam_lg), P(self.lam_ug), P(self._dummy_sol[2]),
-                          P(self._dummy_sol[3])]
+                          P(self.Zl), P(self.Zu), P(self.zl), P(self.zu),
+                          P(self._idxs, ct.c_int), P(self._idxs_rev, ct.c_int),
+                          P(self._ls0), P(self._ls0)]
+        self._get_args = [P(self.u_sol), P(self.x_sol), P(self.sl_sol),
+                          P(self.su_sol), P(self.pi_sol), P(self.lam_lb), P(self.lam_ub),
+                          P(self.lam_lg), P(self.lam_ug), P(self._lam_s[0]),
+                          P(self._lam_s[1])]
         self._qpp = self._qp.ctypes.data_as(ct.c_void_p)
         self._solp = self._sol.ctypes.data_as(ct.c_void_p)
         self._argp = argp

@@ -30,7 +30,9 @@ solved fast:
   fast solve fails (QP failure, non-finite values, constraint violation above the
   tolerances) are solved by IPOPT on the collocation NLP of
   :mod:`kite_control.transcription` (the problem ``EconomicNMPC`` solves), warm-started
-  from the fast iterate; such steps are flagged ``fallback=True``.
+  from the fast iterate; such steps are flagged ``fallback=True``. In real time
+  (``realtime=True``) no step waits for IPOPT: such a step flies the fast iterate (or,
+  when the QP failed, the shifted plan), also flagged ``fallback=True``.
 """
 
 from __future__ import annotations
@@ -55,6 +57,7 @@ from kite_plant.params import SettingsError, check_int, check_real
 
 H_SCALE = 100.0  # height constraint scaling [m]
 _BIG = 1e4       # "infinite" upper bound of the scaled height constraint
+SLACK_CURVATURE = 1e-4  # quadratic weight of the QP's height slacks (regularisation)
 PREPARE_SOLVERS = ('sqp', 'ipopt', 'ipopt_background')
 INTEGRATORS = ('rk4', 'collocation')
 
@@ -237,13 +240,17 @@ class FastEconomicNMPC:
         self.u_max = desc.u_max
         self._build_tree()
         self._build_functions()
-        self.qp = TreeOcpQp(self._structure, 3, 1, (0, 1), 1, self.options.qp)
-        self._init_qp_constants()
         # IPOPT: the reference controller (cold start) and a warm-startable solver on
         # the same NLP (fallback).
         # (``reference``: the height-constraint keywords of EconomicNMPC, e.g. the
         # soft constraint and retries of the multi-stage designs)
         self.reference = EconomicNMPC(desc, self.options.ipopt, fallback, **reference)
+        # A soft design's height constraint is soft in the QP too, with the NLP's L1
+        # weight per metre and scenario through the node, so the QP has a solution where
+        # the tree cannot keep h_min.
+        self.soft = self.reference.height == 'soft'
+        self.qp = TreeOcpQp(self._structure, 3, 1, (0, 1), 1, self.options.qp, soft=self.soft)
+        self._init_qp_constants()
         self._ipopt = None
         self._rows_h = None
         self._it: _Iterate | None = None      # last accepted solution
@@ -280,8 +287,10 @@ class FastEconomicNMPC:
             for k in range(N + 1):
                 paths[s, k] = node_of[(k, h[:min(k, R)])]
         w_node = np.zeros(Nn)
+        self.node_scenarios = np.zeros(Nn)   # scenarios through each node
         for s in range(S):
             np.add.at(w_node, paths[s], tree.weights[s])
+            np.add.at(self.node_scenarios, paths[s], 1.0)
         # Edge e leads into node e + 1; its parameters are the branch of the sample.
         E = Nn - 1
         kid = np.arange(1, Nn)
@@ -406,6 +415,11 @@ class FastEconomicNMPC:
         qp.lb[:, 0] = -1.0
         qp.ub[:, 0] = 1.0
         qp.ug[1:, 0] = _BIG
+        if self.soft:
+            # Slack in H_SCALE metres; the NLP charges soft_weight per metre per scenario.
+            qp.zl[1:, 0] = qp.zu[1:, 0] = (H_SCALE * self.reference.soft_weight
+                                           * self.node_scenarios[1:])
+            qp.Zl[1:, 0] = qp.Zu[1:, 0] = SLACK_CURVATURE
 
     # ------------------------------------------------------------------ evaluation
     def _evaluate(self, it: _Iterate, full: bool = True) -> np.ndarray:
@@ -726,6 +740,8 @@ class FastEconomicNMPC:
         if not ok:
             reason = (f"qp:{HPIPM_STATUS.get(status_qp, status_qp)}" if status_qp not in (0, 1)
                       else f"defect={defect:.1e},violation={viol:.2f}m")
+            if self.realtime:
+                return self._realtime_fallback(it, status_qp, viol, t_start, reason)
             return self._ipopt_step(x0, t_start, reason)
         self._it = it
         u = float(np.clip(it.U[0] * self.u_max, -self.u_max, self.u_max))
@@ -734,6 +750,30 @@ class FastEconomicNMPC:
                           success=True, infeasible=False, fallback=False, iterations=n_iter,
                           solve_time_s=elapsed, predicted_min_height_m=float(h.min()),
                           predicted_avg_thrust_kN=-float(chk[:, 3].sum()) * THRUST_SCALE / 1e3)
+
+    def _realtime_fallback(self, it: _Iterate, status_qp: int, viol: float, t_start: float,
+                           reason: str) -> StepResult:
+        """In real time a step outside the tolerances is not re-solved by IPOPT (that
+        takes many samples): the iterate is flown when the QP solved and it is finite,
+        reported infeasible when its prediction misses h_min by more than ``tol_height``;
+        otherwise the prepared (shifted) plan is flown. The background solve goes on."""
+        usable = status_qp in (0, 1) and bool(np.isfinite(it.X).all()
+                                              and np.isfinite(it.U).all())
+        if usable:
+            self._it = it
+            u, plan = float(it.U[0]), 'iterate'
+        else:
+            self._it = self._guess
+            u, plan = float(self._guess.U[0]), 'shifted_plan'
+        u = float(np.clip(u * self.u_max if math.isfinite(u) else 0.0, -self.u_max, self.u_max))
+        infeasible = not usable or viol > self.options.tol_height
+        h = self._heights(self._it.X)[0][1:]
+        return StepResult(u=u, status=f'realtime_fallback({reason}):{plan}', success=usable,
+                          infeasible=infeasible, fallback=True,
+                          iterations=self.timing.get('sqp_iterations', 0),
+                          solve_time_s=time.perf_counter() - t_start,
+                          predicted_min_height_m=float(h.min()) if np.isfinite(h).all()
+                          else math.nan, predicted_avg_thrust_kN=math.nan)
 
     # ------------------------------------------------------------------ IPOPT path
     def _build_maps(self) -> None:
@@ -780,6 +820,11 @@ class FastEconomicNMPC:
             w[lay.xc[s].reshape(N, n_el * d, 3)] = blk[:, :n_el * d]
             if lay.xe[s].size:
                 w[lay.xe[s]] = blk[:, n_el * d:].reshape(lay.xe[s].shape)
+        n_hard = lay.n_w
+        if w.size > n_hard:
+            # Soft NLP: each height slack at the plan's violation of its row.
+            h = np.asarray(nlp.heights(w))[:, 1:].ravel()   # samples 1..N, scenario-major
+            w[n_hard:] = np.maximum(self.desc.h_min - h, 0.0)
         return np.clip(w, nlp.lbw, nlp.ubw)
 
     def _from_w(self, w: np.ndarray, lam_g: np.ndarray | None) -> _Iterate:

@@ -4,6 +4,7 @@ Short horizons keep the IPOPT reference cheap; the fast path is the same code fo
 N = 40 and the 8-scenario tree of multistage_1.
 """
 
+import dataclasses
 import math
 import time
 
@@ -60,10 +61,14 @@ def closed_loop(ctrl, steps):
     return np.array(thrust), np.array(height), results, states
 
 
-def test_hpipm_tree_qp_matches_a_dense_qp_solve_to_1e8():
+@pytest.mark.parametrize('soft', [False, True], ids=['hard', 'soft'])
+def test_hpipm_tree_qp_matches_a_dense_qp_solve_to_1e8(soft):
+    """The tree QP against qpOASES on the same QP written out densely; soft: the
+    general constraints' lower bounds are out of reach, so the slacks are active."""
     st = ScenarioTreeQPStructure(3, 1, 4)
     assert st.topology.Nn == 13
-    qp = TreeOcpQp(st, 3, 1, (0, 1), 1, HpipmOptions(mode='robust'))
+    qp = TreeOcpQp(st, 3, 1, (0, 1), 1, HpipmOptions(mode='robust'), soft=soft)
+    lg, Zl, zl = (3.0, 0.1, 1.0) if soft else (-0.5, 0.0, 0.0)
     rng = np.random.default_rng(0)
     t, nx = st.topology, 3
     offs = np.cumsum([0] + [qp.nu_n[n] + nx for n in range(t.Nn)])
@@ -92,11 +97,12 @@ def test_hpipm_tree_qp_matches_a_dense_qp_solve_to_1e8():
             ubx[offs[n] + nu:offs[n] + nu + 2] = 1.0
             qp.lb[n, nu:nu + 2], qp.ub[n, nu:nu + 2] = -1.0, 1.0
             c = rng.standard_normal(nx)
-            qp.C_T[n, :, 0], qp.lg[n], qp.ug[n] = c, -0.5, 1e4
+            qp.C_T[n, :, 0], qp.lg[n], qp.ug[n] = c, lg, 1e4
+            qp.Zl[n], qp.Zu[n], qp.zl[n], qp.zu[n] = Zl, Zl, zl, zl
             row = np.zeros(nv)
             row[offs[n] + nu:offs[n + 1]] = c
             rows.append(row)
-            lba.append(-0.5)
+            lba.append(lg)
             uba.append(1e4)
     for e in range(t.Nn - 1):
         kid, dad = e + 1, t.dad[e + 1]
@@ -113,10 +119,29 @@ def test_hpipm_tree_qp_matches_a_dense_qp_solve_to_1e8():
     status, _ = qp.solve()
     assert status == 0
     Aall = np.array(rows)
+    lba, uba = np.array(lba), np.array(uba)
+    ns = t.Nn - 1 if soft else 0
+    if soft:
+        # Slacks sl (lower) and su (upper) of the general rows, after the tree variables:
+        # c x + sl >= lg and c x - su <= ug.
+        G = Aall[:ns]
+        eye = np.eye(ns)
+        Aall = np.block([[G, eye, 0 * eye], [G, 0 * eye, -eye],
+                         [Aall[ns:], np.zeros((len(Aall) - ns, 2 * ns))]])
+        lba = np.r_[lba[:ns], np.full(ns, -np.inf), lba[ns:]]
+        uba = np.r_[np.full(ns, np.inf), uba[:ns], uba[ns:]]
+        H = np.block([[H, np.zeros((nv, 2 * ns))],
+                      [np.zeros((2 * ns, nv)), Zl * np.eye(2 * ns)]])
+        g = np.r_[g, np.full(2 * ns, zl)]
+        lbx, ubx = np.r_[lbx, np.zeros(2 * ns)], np.r_[ubx, np.full(2 * ns, np.inf)]
     ref = ca.conic('ref', 'qpoases', {'h': ca.DM(H).sparsity(), 'a': ca.DM(Aall).sparsity()},
                    {'printLevel': 'none'})(h=H, g=g, a=Aall, lba=lba, uba=uba, lbx=lbx, ubx=ubx)
     z = np.concatenate([np.r_[qp.u_sol[n, :qp.nu_n[n]], qp.x_sol[n]] for n in range(t.Nn)])
-    assert np.abs(z - np.asarray(ref['x']).ravel()).max() < 1e-8
+    z_ref = np.asarray(ref['x']).ravel()
+    assert np.abs(z - z_ref[:nv]).max() < 1e-8
+    if soft:
+        assert np.abs(qp.sl_sol[1:, 0] - z_ref[nv:nv + ns]).max() < 1e-8
+        assert qp.sl_sol[1:, 0].max() > 0.1   # the soft rows are violated
 
 
 def test_compiled_derivatives_equal_casadi_evaluation_to_1e12():
@@ -154,6 +179,34 @@ def test_converged_fast_first_input_equals_ipopt_to_0_02(desc_fn):
         s = sim.step(r.u).next
         fast.prepare()
     assert compared >= 4
+
+
+def test_soft_design_fast_path_solves_the_soft_problem_where_h_min_is_out_of_reach():
+    """A soft design with h_min = 180 m, out of reach of the first samples (x_init is at
+    118 m): the QP's slacks carry the NLP's L1 weight, so the converged fast step and
+    IPOPT on the soft NLP (started at the fast solution) take the same first input, with
+    h_min missed. (With the hard QP these steps fail and go to IPOPT.)"""
+    desc = OCPDescription(model=KiteModel.create(), tree=nominal_desc().tree, h_min=180.0)
+    fast = FastEconomicNMPC(desc, dataclasses.replace(CONVERGED, tol_height=100.0),
+                            height='soft', soft_weight=1.0, retries=0)
+    assert fast.soft
+    solver, nlp = fast._ipopt_solver(), fast.reference.nlp
+    sim = sinusoid_plant()
+    s = sim.reset()
+    compared = 0
+    for _ in range(5):
+        r = fast.step(s.y)
+        if r.status.startswith('fast'):
+            assert r.predicted_min_height_m < 179.0
+            w0 = fast._to_w(fast._it)
+            sol = solver(x0=w0, p=s.y, lbx=nlp.lbw, ubx=nlp.ubw, lbg=nlp.lbg, ubg=nlp.ubg)
+            assert solver.stats()['success']
+            u_ipopt = float(np.asarray(sol['x']).ravel()[nlp.layout.u[0][0]])
+            assert r.u == pytest.approx(u_ipopt, abs=0.02)
+            compared += 1
+        s = sim.step(r.u).next
+        fast.prepare()
+    assert compared >= 3
 
 
 def test_fast_prediction_holds_the_height_constraint_within_its_tolerance():
@@ -282,6 +335,32 @@ def test_background_ipopt_in_realtime_never_waits_and_merges_late_solves():
     stats = fast.background_stats
     assert stats['merged'] >= 1 and stats['late'] == stats['merged']
     assert all(t >= 1.0 for t in stats['solve_s'])
+
+
+def test_realtime_step_outside_the_tolerances_flies_the_iterate_without_ipopt():
+    """realtime=True: a step whose prediction misses h_min by more than tol_height (here
+    every step: tol_height 0 on a design whose h_min is above the kite's reach) is not
+    re-solved by IPOPT; it flies the fast iterate, flagged fallback and infeasible."""
+    desc = OCPDescription(model=KiteModel.create(), tree=nominal_desc().tree, h_min=400.0)
+    fast = FastEconomicNMPC(desc, FastNMPCOptions(tol_height=0.0), realtime=True,
+                            height='soft', soft_weight=1.0, retries=0)
+    sim = sinusoid_plant()
+    s = sim.reset()
+    fast.step(s.y)            # cold start: IPOPT in the foreground
+
+    def no_ipopt(*args):
+        raise AssertionError('IPOPT called in a real-time step')
+
+    fast._ipopt_step = no_ipopt
+    for _ in range(5):
+        fast.prepare()
+        r = fast.step(s.y)
+        s = sim.step(r.u).next
+        assert r.fallback and r.infeasible
+        assert r.status.startswith('realtime_fallback(') and r.status.endswith(':iterate')
+        assert -10.0 <= r.u <= 10.0 and r.predicted_min_height_m < 400.0
+        assert r.solve_time_s < 0.5
+    fast.close()
 
 
 def test_background_solve_errors_reach_the_caller():
