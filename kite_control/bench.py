@@ -8,7 +8,10 @@ its own closed loop against its own copy of the same plant:
   design's ``<name>_fast`` variant when one is shipped (``standard_1_fast``,
   ``multistage_1_fast``: real-time iterations with the full IPOPT solve in a background
   thread), else the design with ``solver: {backend: fast}``; its ``prepare()`` (no
-  measurement needed) is timed apart from ``step()``, and the time a lock-step
+  measurement needed) is timed apart from ``step()``. By default it runs as under
+  ``kite-run --clock realtime`` (``--fast-clock realtime``): no step waits for IPOPT, a
+  step outside the fast path's tolerances flies the fast iterate. With
+  ``--fast-clock lockstep`` such steps are re-solved by IPOPT, and the time a
   preparation waits for the background solve (work done on another core, reported on
   its own) is not counted as the controller's work per sample;
 - **do-mpc** (when installed): :class:`kite_control.dompc_peer.DompcNMPC`, do-mpc's MPC
@@ -71,6 +74,10 @@ TRUE_E0 = 5.0
 TRUE_C_TILDE = 0.028
 WIND = SinusoidWind(mean=10.0, amplitude=5.0, frequency=0.1)
 PATHS = ('ipopt', 'fast')
+#: How the fast path runs: as in real time (a step outside its tolerances flies the fast
+#: iterate, a late background solve is merged when it ends) or in lock-step (such a step
+#: is re-solved by IPOPT, the preparation waits for the background solve).
+FAST_CLOCKS = ('realtime', 'lockstep')
 PROGRESS_EVERY_S = 30.0  # a progress line at least this often [s]
 
 
@@ -155,9 +162,11 @@ def _nlp_size(controller: Any) -> dict:
 
 
 def build_contenders(settings: ControllerSettings, use_fast: bool, use_dompc: bool,
-                     notes: dict[str, str], log: Callable[[str], None]) -> list[Contender]:
+                     notes: dict[str, str], log: Callable[[str], None],
+                     fast_clock: str = 'realtime') -> list[Contender]:
     """The implementations available for ``settings``; why others are missing goes to
-    ``notes`` (keys ``fast``, ``do_mpc``)."""
+    ``notes`` (keys ``fast``, ``do_mpc``). ``fast_clock``: the fast path runs as under
+    ``kite-run --clock`` (``realtime``: no step or preparation waits for IPOPT)."""
     out: list[Contender] = []
     name = settings.name
     ipopt_settings = dataclasses.replace(
@@ -177,7 +186,8 @@ def build_contenders(settings: ControllerSettings, use_fast: bool, use_dompc: bo
         else:
             try:
                 t0 = time.perf_counter()
-                fast = build_controller(fast_settings(settings))
+                fast = build_controller(fast_settings(settings),
+                                        realtime=fast_clock == 'realtime')
                 setup = time.perf_counter() - t0
             except Exception as err:  # noqa: BLE001
                 notes[f'fast.{name}'] = f'the fast path does not build ({_reason(err)})'
@@ -232,9 +242,10 @@ def warm_up(c: Contender) -> None:
 
 
 def run_design(settings: ControllerSettings, steps: int, use_fast: bool, use_dompc: bool,
-               notes: dict[str, str], log: Callable[[str], None]) -> list[Contender]:
+               notes: dict[str, str], log: Callable[[str], None],
+               fast_clock: str = 'realtime') -> list[Contender]:
     """Build, warm up and run every contender of one design, steps interleaved."""
-    contenders = build_contenders(settings, use_fast, use_dompc, notes, log)
+    contenders = build_contenders(settings, use_fast, use_dompc, notes, log, fast_clock)
     for c in contenders:
         warm_up(c)
         w = c.warmup
@@ -353,8 +364,11 @@ def _ratio(a: float | None, b: float | None) -> float | None:
 
 
 def benchmark(designs: list[str], steps: int, use_fast: bool = True, use_dompc: bool = True,
-              log: Callable[[str], None] = lambda s: None) -> dict[str, Any]:
+              log: Callable[[str], None] = lambda s: None,
+              fast_clock: str = 'realtime') -> dict[str, Any]:
     """Run the benchmark; the JSON-ready report (see the module docstring)."""
+    if fast_clock not in FAST_CLOCKS:
+        raise SettingsError('fast_clock', fast_clock, f'one of {list(FAST_CLOCKS)}')
     notes: dict[str, str] = {}
     ours: dict[str, Any] = {}
     paths: dict[str, dict[str, Any]] = {p: {} for p in PATHS}
@@ -367,6 +381,7 @@ def benchmark(designs: list[str], steps: int, use_fast: bool = True, use_dompc: 
                  'frequency': WIND.frequency},
         'plant': 'PlantSimulator (CVODES, abstol = reltol = 1e-10) for every implementation',
         'warm_up': 't = 0 solved once per controller before timing, untimed',
+        'fast_clock': fast_clock,
         'designs': {},
     }
     interrupted = None
@@ -375,7 +390,8 @@ def benchmark(designs: list[str], steps: int, use_fast: bool = True, use_dompc: 
         config['designs'][settings.name] = settings.as_dict()
         config['Ts'] = settings.Ts
         try:
-            contenders = run_design(settings, steps, use_fast, use_dompc, notes, log)
+            contenders = run_design(settings, steps, use_fast, use_dompc, notes, log,
+                                    fast_clock)
         except BenchInterrupted as stop:
             contenders = stop.contenders
             interrupted = settings.name
@@ -444,7 +460,8 @@ def format_report(report: dict[str, Any]) -> str:
         f"x_init = {cfg['x_init_deg']} deg, true E0 = {cfg['true']['E0']:g}, "
         f"c_tilde = {cfg['true']['c_tilde']:g}, wind 10 + 5 sin(0.2 pi t) m/s;",
         'plant: PlantSimulator (CVODES) for every implementation; times are the wall time of '
-        'the controller per sample (prepare + step on the fast path).',
+        'the controller per sample (prepare + step on the fast path, which runs as with '
+        f"--clock {cfg.get('fast_clock', 'realtime')}).",
         'Each controller solved t = 0 once before its timed loop (untimed warm-up; do-mpc starts '
         'cold from its constant guess, every state at x_init and u = 0).',
         '',
@@ -547,6 +564,10 @@ def parser() -> argparse.ArgumentParser:
                     help='also write the JSON report to this file')
     ap.add_argument('--no-dompc', action='store_true', help='do not run do-mpc even if installed')
     ap.add_argument('--no-fast', action='store_true', help='do not run our fast path')
+    ap.add_argument('--fast-clock', choices=FAST_CLOCKS, default='realtime',
+                    help='run the fast path as under kite-run --clock realtime (default: no '
+                         'step waits for IPOPT) or lockstep (a step outside the tolerances is '
+                         're-solved by IPOPT; the preparation waits for the background solve)')
     ap.add_argument('--quiet', action='store_true', help='no progress lines')
     return ap
 
@@ -567,7 +588,7 @@ def main(argv: list[str] | None = None) -> None:
         for name in args.designs:  # fail on a bad design before any long work
             load_controller_settings(name)
         report = benchmark(args.designs, args.steps, use_fast=not args.no_fast,
-                           use_dompc=not args.no_dompc, log=log)
+                           use_dompc=not args.no_dompc, log=log, fast_clock=args.fast_clock)
     except SettingsError as err:
         print(f'kite-bench: {err}', file=sys.stderr)
         sys.exit(2)

@@ -80,6 +80,14 @@ def test_fast_path_is_timed_or_its_absence_explained():
     else:
         assert fast['standard_1']['steps'] == 1
         assert r['ours']['standard_1']['path'] in ('ipopt', 'fast')
+    assert r['config']['fast_clock'] == 'realtime'
+
+
+def test_bad_fast_clock_is_refused_by_name(capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(['--fast-clock', 'wall'])
+    assert exc.value.code == 2
+    assert "'realtime', 'lockstep'" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize('steps', ['0', '-3', 'ten', '100001'])
