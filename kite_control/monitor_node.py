@@ -7,9 +7,10 @@ recovery law's when the kite is predicted to cross h_min or the controller is st
 ``mode: observe``: listens to /kite/steering_cmd and reports what it would do.
 
 Each state is answered once: when the controller's command for it arrives, or when
-none came within the answer timeout (lock-step: ``answer_timeout_s`` of wall time, 20 s,
-once the controller has answered once, ``startup_timeout_s`` before; real-time:
-``stale_command_s``, default 2 Ts). Publishes /diagnostics (DiagnosticArray, 1 Hz and
+none came within the answer timeout: ``startup_timeout_s`` of wall time until the
+controller has answered once (its cold start; the real-time plant starts its clock at
+the first answer), then ``answer_timeout_s`` (20 s) in lock-step and
+``stale_command_s`` (default 2 Ts) in real time. Publishes /diagnostics (DiagnosticArray, 1 Hz and
 on every level change) and /kite/monitor/status (one DiagnosticArray per decision).
 The checks and the recovery law live in :mod:`kite_control.monitor`.
 """
@@ -146,11 +147,13 @@ class MonitorNode(Node):
         if reason:
             self.get_logger().warning(f"command rejected: {reason}")
             return
+        first = not self.seen_command
         self.seen_command = True
         t = messages.stamp_seconds(msg.header.stamp)
         if self.pending is None or abs(t - self.pending[1]) > 1e-6 or self._decided():
             return  # the answer to an older state: stale
-        late = (self.clock_mode == 'realtime'
+        # The first answer ends the cold start; the real-time plant's clock starts with it.
+        late = (self.clock_mode == 'realtime' and not first
                 and now - self.pending[2] > self.settings.stale_command_s)
         self.answer(u, healthy=not late,
                     certified=self.certificates.get(round(t, 6), False))
@@ -166,10 +169,14 @@ class MonitorNode(Node):
             return
         now = time.monotonic()
         if self.pending is not None and not self._decided():
-            if self.clock_mode == 'realtime':
+            if not self.seen_command:
+                # The controller's cold start (seconds for a multi-stage design); the
+                # real-time plant starts its clock at the first answer.
+                limit = self.startup_timeout
+            elif self.clock_mode == 'realtime':
                 limit = self.settings.stale_command_s
             else:
-                limit = self.answer_timeout if self.seen_command else self.startup_timeout
+                limit = self.answer_timeout
             if now - self.pending[2] > limit:
                 self.answer(None, healthy=False)
         if (self.clock_mode == 'realtime' and self.last_state_wall is not None

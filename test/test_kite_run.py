@@ -57,6 +57,21 @@ def test_realtime_run_measures_latency_and_deadline_misses(tmp_path):
     assert first > 0.0
 
 
+def test_realtime_gate_waits_for_a_multi_second_cold_start(tmp_path):
+    """multistage_1_fast in real time behind the gating monitor: its cold start takes
+    seconds (far above the monitor's 2 Ts stale-command limit), and the plant's clock
+    starts with the controller's first answer, not with a monitor fallback."""
+    proc, out = kite_run(tmp_path, 'rt_ms', '--controller', 'multistage_1_fast', '--clock',
+                         'realtime', '--duration', '3', '--no-plot', '--monitor', 'gate')
+    assert proc.returncode == 0, proc.stderr
+    s = json.loads((out / 'summary.json').read_text())
+    plant_log = (out / 'logs' / 'plant.log').read_text()
+    first = float(re.search(r'first answer after ([0-9.]+) s', plant_log).group(1))
+    assert first > 2 * 0.3
+    assert s['steps'] == 10 and s['monitor_overrides'] == 0
+    assert s['deadline_misses'] <= 1 and s['latency_s']['median'] < 0.3
+
+
 @pytest.mark.parametrize('args,field', [
     (['--E0', '50'], 'E0 = 50.0'),
     (['--controller', 'nonexistent'], 'design'),
