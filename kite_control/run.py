@@ -26,7 +26,7 @@ import yaml
 
 from kite_control.launch import (DomainLock, NodeProcess, node_command, ros_environment,
                                  stop_signals_as_interrupt)
-from kite_control.settings import load_controller_settings
+from kite_control.settings import available_designs, load_controller_settings
 from kite_plant import topics
 from kite_plant.params import KiteParameters, SettingsError, check_real
 from kite_plant.simulator import DEFAULT_X_INIT_DEG
@@ -77,6 +77,32 @@ class RunConfig:
         for k, v in self.drift.items():
             p[f'drift.{k}'] = float(v)
         return p
+
+
+SOLVER_CHOICES = ('auto', 'design', 'fast')
+
+
+def solver_design(controller: str, clock: str, solver: str) -> str:
+    """The design ``kite-run --solver`` runs: ``design`` keeps ``controller``; ``fast``
+    takes its shipped ``<controller>_fast`` variant; ``auto`` takes that variant in real
+    time when the design itself is solved by IPOPT (a multi-stage IPOPT step takes
+    several samples), else keeps ``controller``."""
+    if solver not in SOLVER_CHOICES:
+        raise SettingsError('solver', solver, f'one of {list(SOLVER_CHOICES)}')
+    if solver == 'design' or controller.endswith('_fast'):
+        return controller
+    fast = f'{Path(controller).stem}_fast'
+    shipped = fast in available_designs() and Path(controller).suffix not in ('.yaml', '.yml')
+    if solver == 'fast':
+        if not shipped:
+            have = [d for d in available_designs() if d.endswith('_fast')]
+            raise SettingsError('solver', solver,
+                                f'a design with a shipped fast variant ({", ".join(have)})')
+        return fast
+    if clock == 'realtime' and shipped and \
+            load_controller_settings(controller).solver.backend == 'ipopt':
+        return fast
+    return controller
 
 
 def validate(cfg: RunConfig) -> None:
@@ -342,6 +368,10 @@ def parser() -> argparse.ArgumentParser:
     r.add_argument('--duration', type=float, default=150.0, help='run length [s] (default 150)')
     r.add_argument('--clock', choices=('lockstep', 'realtime'), default='lockstep',
                    help='lockstep (deterministic) or realtime (wall clock at Ts)')
+    r.add_argument('--solver', choices=SOLVER_CHOICES, default='auto',
+                   help='auto (default): in real time a design with a shipped <design>_fast '
+                        'variant (standard_1, multistage_1) runs on it, else the design as '
+                        'configured; design: as configured (IPOPT); fast: <design>_fast')
     r.add_argument('--command-timeout', type=float, default=30.0,
                    help='lock-step: wall time the plant waits for a command [s] (the monitor '
                         'waits two thirds of it for the controller)')
@@ -372,8 +402,9 @@ def config_from_args(args: argparse.Namespace) -> RunConfig:
         drift['E0_rate'] = args.drift_E0
     if args.drift_c_tilde:
         drift['c_tilde_rate'] = args.drift_c_tilde
-    name = Path(args.controller).stem
-    return RunConfig(controller=args.controller, out=args.out or Path('runs') / name,
+    controller = solver_design(args.controller, args.clock, args.solver)
+    name = Path(controller).stem
+    return RunConfig(controller=controller, out=args.out or Path('runs') / name,
                      true=true, wind=wind, x0_deg=args.x0, noise_std_deg=args.noise_std,
                      noise_seed=args.noise_seed, drift=drift, duration=args.duration,
                      clock=args.clock, command_timeout=args.command_timeout,
@@ -386,7 +417,12 @@ def main(argv: list[str] | None = None) -> None:
     args = parser().parse_args(argv)
     stop_signals_as_interrupt()
     try:
-        summary = run_closed_loop(config_from_args(args))
+        cfg = config_from_args(args)
+        if cfg.controller != args.controller and not cfg.quiet:
+            print(f'kite-run: {args.controller} in real time runs on its fast path, '
+                  f'{cfg.controller} (--solver design keeps the design as configured)',
+                  file=sys.stderr)
+        summary = run_closed_loop(cfg)
     except SettingsError as err:
         print(f'kite-run: {err}', file=sys.stderr)
         sys.exit(2)

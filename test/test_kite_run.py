@@ -9,6 +9,8 @@ import pytest
 
 from kite_control.analysis import summarize
 from kite_control.bag import read_run
+from kite_control.run import solver_design
+from kite_plant.params import SettingsError
 
 RUN = [sys.executable, '-m', 'kite_control.run']
 
@@ -58,18 +60,38 @@ def test_realtime_run_measures_latency_and_deadline_misses(tmp_path):
 
 
 def test_realtime_gate_waits_for_a_multi_second_cold_start(tmp_path):
-    """multistage_1_fast in real time behind the gating monitor: its cold start takes
+    """multistage_1 in real time (on its fast path, multistage_1_fast, by --solver auto)
+    behind the gating monitor: its cold start takes
     seconds (far above the monitor's 2 Ts stale-command limit), and the plant's clock
     starts with the controller's first answer, not with a monitor fallback."""
-    proc, out = kite_run(tmp_path, 'rt_ms', '--controller', 'multistage_1_fast', '--clock',
+    proc, out = kite_run(tmp_path, 'rt_ms', '--controller', 'multistage_1', '--clock',
                          'realtime', '--duration', '3', '--no-plot', '--monitor', 'gate')
     assert proc.returncode == 0, proc.stderr
     s = json.loads((out / 'summary.json').read_text())
+    assert s['controller'] == 'multistage_1_fast'
     plant_log = (out / 'logs' / 'plant.log').read_text()
     first = float(re.search(r'first answer after ([0-9.]+) s', plant_log).group(1))
     assert first > 2 * 0.3
     assert s['steps'] == 10 and s['monitor_overrides'] == 0
     assert s['deadline_misses'] <= 1 and s['latency_s']['median'] < 0.3
+
+
+@pytest.mark.parametrize('controller,clock,solver,expected', [
+    ('multistage_1', 'realtime', 'auto', 'multistage_1_fast'),
+    ('standard_1', 'realtime', 'auto', 'standard_1_fast'),
+    ('multistage_1', 'lockstep', 'auto', 'multistage_1'),
+    ('multistage_2', 'realtime', 'auto', 'multistage_2'),      # no fast variant shipped
+    ('multistage_1', 'realtime', 'design', 'multistage_1'),
+    ('multistage_1', 'lockstep', 'fast', 'multistage_1_fast'),
+    ('standard_1_fast', 'realtime', 'auto', 'standard_1_fast'),
+])
+def test_solver_choice_picks_the_fast_variant_in_real_time(controller, clock, solver, expected):
+    assert solver_design(controller, clock, solver) == expected
+
+
+def test_fast_solver_without_a_fast_variant_is_refused_by_name():
+    with pytest.raises(SettingsError, match='solver.*multistage_1_fast'):
+        solver_design('standard_2', 'lockstep', 'fast')
 
 
 @pytest.mark.parametrize('args,field', [
