@@ -491,13 +491,15 @@ def format_report(report: dict[str, Any]) -> str:
     for name, s in rows:
         b = s.get('background')
         if b:
-            lines.append(
-                f"  {name} {s['implementation']}: background IPOPT solves {b['merged']} merged "
-                f"({b['late']} late), {b['discarded']} discarded; solve median "
-                f"{_fmt(b['solve_median_s'], '.3f')} s, p95 {_fmt(b['solve_p95_s'], '.3f')} s "
-                f"against a lead of {b['lead_s']:.2f} s; lock-step wait for it (not counted "
-                f"above) median {_fmt(b['wait_median_s'], '.3f')} s, max "
-                f"{_fmt(b['wait_max_s'], '.3f')} s")
+            text = (f"  {name} {s['implementation']}: background IPOPT solves {b['merged']} "
+                    f"merged ({b['late']} late), {b['discarded']} discarded; solve median "
+                    f"{_fmt(b['solve_median_s'], '.3f')} s, p95 "
+                    f"{_fmt(b['solve_p95_s'], '.3f')} s against a lead of {b['lead_s']:.2f} s")
+            if cfg.get('fast_clock') == 'lockstep':
+                text += (f"; lock-step wait for it (not counted above) median "
+                         f"{_fmt(b['wait_median_s'], '.3f')} s, max "
+                         f"{_fmt(b['wait_max_s'], '.3f')} s")
+            lines.append(text)
     lines.append('')
     lines.append('warm-up solve at t = 0 (untimed):')
     for name, s in rows:
