@@ -59,6 +59,7 @@ H_SCALE = 100.0  # height constraint scaling [m]
 _BIG = 1e4       # "infinite" upper bound of the scaled height constraint
 SLACK_CURVATURE = 1e-4  # quadratic weight of the QP's height slacks (regularisation)
 PREPARE_SOLVERS = ('sqp', 'ipopt', 'ipopt_background')
+NOT_FINITE = -1   # step status: the iterate could not be linearised (not finite)
 INTEGRATORS = ('rk4', 'collocation')
 
 
@@ -89,7 +90,9 @@ class FastNMPCOptions:
     iterations alone stay in the shifted plan's basin, and the economic optimum jumps
     between basins as the horizon moves); ``'ipopt_background'`` solves it in a
     background thread for the state ``background_lead`` samples ahead (see
-    :class:`FastEconomicNMPC`). ``compile``: gcc-compile the
+    :class:`FastEconomicNMPC`); ``polish_iter`` then runs in that thread, at the state
+    solved for, and ``merge_iter`` SQP iterations in the preparation that merges the
+    plan, at the newest prediction of the sample's state. ``compile``: gcc-compile the
     derivative functions (cached). ``qp``: HPIPM settings. ``ipopt``: settings of
     the IPOPT reference/fallback solver.
     """
@@ -107,8 +110,12 @@ class FastNMPCOptions:
     polish_iter: int = 5
     prepare_solver: Literal['sqp', 'ipopt', 'ipopt_background'] = 'sqp'
     background_lead: int = 4
+    merge_iter: int = 1
     compile: bool = True
-    qp: HpipmOptions = field(default_factory=lambda: HpipmOptions(mode='speed', iter_max=60))
+    # mu0 100: 13 instead of 18 IPM iterations on multistage_1's tree QP (11 instead of 12
+    # on standard_1's), the solution as close to a 1e-10 solve.
+    qp: HpipmOptions = field(default_factory=lambda: HpipmOptions(mode='speed', iter_max=60,
+                                                                  mu0=100.0))
     ipopt: IpoptOptions = field(default_factory=IpoptOptions)
 
     def __post_init__(self) -> None:
@@ -125,9 +132,22 @@ class FastNMPCOptions:
         check_real('solver.fast.tol_dynamics', self.tol_dynamics, 0.0, 1.0, low_open=True)
         check_real('solver.fast.tol_height', self.tol_height, 0.0, 100.0)
         check_int('solver.fast.background_lead', self.background_lead, 1, 50)
+        check_int('solver.fast.merge_iter', self.merge_iter, 0, 100)
         if self.prepare_solver not in PREPARE_SOLVERS:
             raise SettingsError('solver.fast.prepare_solver', self.prepare_solver,
                                 f"one of {list(PREPARE_SOLVERS)}")
+
+
+@dataclass
+class _Workspace:
+    """One thread's QP and evaluation buffers."""
+
+    qp: TreeOcpQp
+    f_edge: CompiledFunction
+    f_check: CompiledFunction
+    edge_in: np.ndarray
+    edge_out: np.ndarray
+    check_out: np.ndarray
 
 
 @dataclass
@@ -139,6 +159,10 @@ class _Iterate:
     U: np.ndarray
     PI: np.ndarray
     LAM: np.ndarray
+
+    def finite(self) -> bool:
+        return bool(np.isfinite(self.X).all() and np.isfinite(self.U).all()
+                    and np.isfinite(self.PI).all() and np.isfinite(self.LAM).all())
 
     def copy(self) -> '_Iterate':
         return _Iterate(self.X.copy(), self.U.copy(), self.PI.copy(), self.LAM.copy())
@@ -217,8 +241,9 @@ class FastEconomicNMPC:
     when none is running, an IPOPT solve (the reference controller's step, with its
     height handling and retries) in a background thread for the state at sample
     j + ``background_lead`` predicted by the plan, warm-started from the plan shifted to
-    that sample. The solution is merged into the plan (made shooting-consistent at the
-    newest prediction) in the preparation before its sample: with ``realtime=False``
+    that sample, and its plan made shooting-consistent at that state by ``polish_iter``
+    SQP iterations, still in the thread (with its own QP and evaluation buffers). The
+    plan replaces the guess in the preparation before its sample: with ``realtime=False``
     that preparation waits for it, so the closed loop does not depend on timing; with
     ``realtime=True`` nothing waits, and a solve that ends late is shifted to the
     current sample when it is merged (and discarded when N or more samples late).
@@ -249,8 +274,8 @@ class FastEconomicNMPC:
         # weight per metre and scenario through the node, so the QP has a solution where
         # the tree cannot keep h_min.
         self.soft = self.reference.height == 'soft'
-        self.qp = TreeOcpQp(self._structure, 3, 1, (0, 1), 1, self.options.qp, soft=self.soft)
-        self._init_qp_constants()
+        self._ws = self._workspace()   # the caller's; the background thread has its own
+        self.qp = self._ws.qp
         self._ipopt = None
         self._rows_h = None
         self._it: _Iterate | None = None      # last accepted solution
@@ -263,6 +288,7 @@ class FastEconomicNMPC:
         self.realtime = bool(realtime)
         self._k = 0                              # samples answered since the reset
         self._job: _BackgroundSolve | None = None
+        self._bg_ws: _Workspace | None = None    # the background thread's, made there
         self.background_stats = _background_counts()
 
     # ------------------------------------------------------------------ set-up
@@ -354,14 +380,23 @@ class FastEconomicNMPC:
         check = ca.Function('kite_edge_value', [inp], [ca.densify(ca.vertcat(F, c))])
         self._n_full = full.numel()
         E = self.E
-        self._f_edge = CompiledFunction(edge.map(E), compile=o.compile)
-        self._f_check = CompiledFunction(check.map(E), compile=o.compile)
-        self._edge_in = np.zeros((E, 11))
-        self._edge_in[:, 4:7] = self.edge_p
-        self._edge_in[:, 7] = self.edge_w
-        self._edge_out = np.zeros((E, self._n_full))
-        self._check_out = np.zeros((E, 4))
-        self.compiled = self._f_edge.compiled
+        self._edge_map, self._check_map = edge.map(E), check.map(E)
+        self.compiled = CompiledFunction(self._edge_map, compile=o.compile).compiled
+
+    def _workspace(self) -> '_Workspace':
+        """The buffers of one thread's evaluations and QP solves (the compiled library
+        is shared; its work arrays and the QP are not)."""
+        o, E = self.options, self.E
+        ws = _Workspace(
+            qp=TreeOcpQp(self._structure, 3, 1, (0, 1), 1, o.qp, soft=self.soft),
+            f_edge=CompiledFunction(self._edge_map, compile=o.compile),
+            f_check=CompiledFunction(self._check_map, compile=o.compile),
+            edge_in=np.zeros((E, 11)), edge_out=np.zeros((E, self._n_full)),
+            check_out=np.zeros((E, 4)))
+        ws.edge_in[:, 4:7] = self.edge_p
+        ws.edge_in[:, 7] = self.edge_w
+        self._init_qp_constants(ws.qp)
+        return ws
 
     def _collocation_sample(self, x, us, p, pi, c):
         """One sample of the design's collocation as a shooting map: the end state F,
@@ -410,8 +445,7 @@ class FastEconomicNMPC:
         out = ca.substitute([F, J[:, 1:4], J[:, 0], H], [Zs], [Z])
         return out[0], out[1], out[2], out[3]
 
-    def _init_qp_constants(self) -> None:
-        qp = self.qp
+    def _init_qp_constants(self, qp: TreeOcpQp) -> None:
         qp.lb[:, 0] = -1.0
         qp.ub[:, 0] = 1.0
         qp.ug[1:, 0] = _BIG
@@ -422,17 +456,19 @@ class FastEconomicNMPC:
             qp.Zl[1:, 0] = qp.Zu[1:, 0] = SLACK_CURVATURE
 
     # ------------------------------------------------------------------ evaluation
-    def _evaluate(self, it: _Iterate, full: bool = True) -> np.ndarray:
-        ein = self._edge_in
+    def _evaluate(self, it: _Iterate, full: bool = True,
+                  ws: '_Workspace | None' = None) -> np.ndarray:
+        ws = ws or self._ws
+        ein = ws.edge_in
         d = self.edge_dad
         ein[:, 0:3] = it.X[d]
         ein[:, 3] = it.U[d]
         if full:
             ein[:, 8:11] = it.PI
-            self._f_edge([ein], [self._edge_out])
-            return self._edge_out
-        self._f_check([ein], [self._check_out])
-        return self._check_out
+            ws.f_edge([ein], [ws.edge_out])
+            return ws.edge_out
+        ws.f_check([ein], [ws.check_out])
+        return ws.check_out
 
     def _heights(self, X: np.ndarray):
         L = self.desc.model.params.L
@@ -442,9 +478,13 @@ class FastEconomicNMPC:
         dh = np.stack([L * ct_ * cp, -L * st * sp, np.zeros_like(h)], axis=1)
         return h, dh, (st, sp, ct_, cp)
 
-    def _assemble(self, it: _Iterate, out: np.ndarray) -> None:
-        """Fill the QP (all but the root state bound) from an evaluation at ``it``."""
-        qp, Nn, E = self.qp, self.Nn, self.E
+    def _assemble(self, it: _Iterate, out: np.ndarray, ws: '_Workspace | None' = None) -> bool:
+        """Fill the QP (all but the root state bound) from an evaluation at ``it``;
+        False, with the QP left as it was, where the point or its evaluation is not
+        finite (an iterate far off, e.g. after a wild full SQP step)."""
+        if not (it.finite() and np.isfinite(out).all()):
+            return False
+        qp, Nn, E = (ws or self._ws).qp, self.Nn, self.E
         d = self.edge_dad
         F = out[:, 0:3]
         qp.A_T[:] = out[:, 3:12].reshape(E, 3, 3)
@@ -482,13 +522,14 @@ class FastEconomicNMPC:
         qp.lb[:, 0] = -1.0 - it.U
         qp.ub[:, 0] = 1.0 - it.U
         inner = np.arange(1, Nn)
-        off = self.qp.nu_n[inner]
+        off = qp.nu_n[inner]
         qp.lb[inner, off] = -it.X[1:, 0]
         qp.ub[inner, off] = math.pi / 2 - it.X[1:, 0]
         qp.lb[inner, off + 1] = -math.pi / 2 - it.X[1:, 1]
         qp.ub[inner, off + 1] = math.pi / 2 - it.X[1:, 1]
         qp.C_T[1:, :, 0] = dh[1:] / H_SCALE
         qp.lg[1:, 0] = (self.desc.h_min - h[1:]) / H_SCALE
+        return True
 
     def _convexify_riccati(self, Hn: np.ndarray, out: np.ndarray) -> np.ndarray:
         """Modify the Hessian only as far as the backward Riccati recursion needs.
@@ -528,14 +569,16 @@ class FastEconomicNMPC:
                 P[nodes] = Mt[:, 1:, 1:] - (Mt[:, 1:, 0:1] * Mt[:, 0:1, 1:]) / Mt[:, 0:1, 0:1]
         return Hc
 
-    def _solve_qp(self, it: _Iterate, x0: np.ndarray) -> tuple[int, int]:
-        qp = self.qp
+    def _solve_qp(self, it: _Iterate, x0: np.ndarray,
+                  ws: '_Workspace | None' = None) -> tuple[int, int]:
+        qp = (ws or self._ws).qp
         qp.lb[0, 1:4] = x0 - it.X[0]
         qp.ub[0, 1:4] = x0 - it.X[0]
         return qp.solve()
 
-    def _apply_step(self, it: _Iterate, alpha: float = 1.0) -> float:
-        qp = self.qp
+    def _apply_step(self, it: _Iterate, alpha: float = 1.0,
+                    ws: '_Workspace | None' = None) -> float:
+        qp = (ws or self._ws).qp
         du = qp.u_sol[:, 0] * self.inner
         it.X += alpha * qp.x_sol
         it.U += alpha * du
@@ -570,7 +613,12 @@ class FastEconomicNMPC:
             self._prepared = False
             return
         it, out = self._advance(self._it)
-        self._assemble(it, out)
+        if not self._assemble(it, out):
+            # The last plan cannot be linearised: start again from IPOPT (cold step).
+            self.close()
+            self._it = None
+            self._prepared = False
+            return
         # SQP iterations with the root held at its prediction (the weighted mean of the
         # scenarios' next states).
         x_pred = it.X[0].copy()
@@ -580,10 +628,10 @@ class FastEconomicNMPC:
                 break
             cand = it.copy()
             self._apply_step(cand)
-            if not (np.isfinite(cand.X).all() and np.isfinite(cand.U).all()):
+            if not (cand.finite() and self._assemble(cand, self._evaluate(cand))):
+                self._assemble(it, self._evaluate(it))
                 break
             it = cand
-            self._assemble(it, self._evaluate(it))
         if self.options.prepare_solver == 'ipopt':
             it = self._advanced_step(it, x_pred)
         elif self.options.prepare_solver == 'ipopt_background':
@@ -601,15 +649,19 @@ class FastEconomicNMPC:
         w = self.reference._w
         if not (r.success or r.infeasible) or w is None or not np.isfinite(w).all():
             return it
-        return self._adopt(self._from_w(w, None), x_pred)
+        adopted = self._adopt(self._from_w(w, None), x_pred)
+        if adopted is None:
+            self._assemble(it, self._evaluate(it))
+            return it
+        return adopted
 
-    def _adopt(self, new: _Iterate, x_pred: np.ndarray) -> _Iterate:
+    def _adopt(self, new: _Iterate, x_pred: np.ndarray) -> _Iterate | None:
         """An IPOPT plan as the guess: made shooting-consistent at ``x_pred`` by
-        ``polish_iter`` SQP iterations (kept as it is if they fail), linearised."""
+        ``polish_iter`` SQP iterations (kept as it is if they fail), linearised (None
+        if it cannot be)."""
         polished = self._polish(new, x_pred) if self.options.polish_iter else new
         new = polished if polished is not None else new
-        self._assemble(new, self._evaluate(new))
-        return new
+        return new if self._assemble(new, self._evaluate(new)) else None
 
     # ------------------------------------------------------------------ background IPOPT
     def _background(self, it: _Iterate) -> _Iterate:
@@ -637,36 +689,56 @@ class FastEconomicNMPC:
             plan = self._advance(plan)[0]
         x_target = self._shifted(plan).X[0].copy()   # the root: no simulation needed
         self._ensure_maps()
-        w_prev = self._to_w(plan)   # the reference shifts it once more itself
-        self._job = _BackgroundSolve(self._solve_ahead, (x_target, w_prev), j + lead)
+        plan = plan.copy() if plan is it else plan   # the thread's own
+        self._job = _BackgroundSolve(self._solve_ahead, (x_target, plan), j + lead)
 
-    def _solve_ahead(self, x_target: np.ndarray, w_prev: np.ndarray):
+    def _solve_ahead(self, x_target: np.ndarray, plan: _Iterate):
         """(In the background thread.) The reference controller's step at the
-        predicted state, warm-started from the plan; only this thread touches the
-        reference controller while a job runs."""
+        predicted state, warm-started from the plan (converted to the collocation NLP
+        here; the reference shifts it once more itself), and its solution made
+        shooting-consistent there by ``polish_iter`` SQP iterations (in the thread's own
+        workspace); only this thread touches the reference controller while a job runs."""
         ref = self.reference
-        ref._w, ref._plan = w_prev, None
+        ref._w, ref._plan = self._to_w(plan), None
         r = ref.step(x_target)
-        return r, (None if ref._w is None else ref._w.copy())
+        w = None if ref._w is None else ref._w.copy()
+        solved = None
+        if (r.success or r.infeasible) and w is not None and np.isfinite(w).all():
+            solved = self._from_w(w, None)
+            if self.options.polish_iter:
+                if self._bg_ws is None:
+                    self._bg_ws = self._workspace()
+                polished = self._polish(solved, x_target, self._bg_ws)
+                solved = polished if polished is not None else solved
+        return r, solved
 
     def _merge(self, job: '_BackgroundSolve', it: _Iterate, j: int) -> _Iterate | None:
         if job.error is not None:
             raise RuntimeError(f'background IPOPT solve failed: {job.error!r}') from job.error
-        r, w = job.result
+        r, new = job.result
         stats = self.background_stats
         stats['solve_s'].append(job.elapsed_s)
         self.advanced_step_status = r.status
-        if (not (r.success or r.infeasible) or w is None or not np.isfinite(w).all()
-                or j - job.target >= self.N):
+        if new is None or j - job.target >= self.N:
             # Failed, or so late that nothing of its plan is left.
             stats['discarded'] += 1
             return None
-        new = self._from_w(w, None)
         for _ in range(j - job.target):
             new = self._advance(new)[0]
         stats['merged'] += 1
         stats['late'] += int(j > job.target)
-        return self._adopt(new, it.X[0].copy())
+        # Polished in the thread at the state it was solved for (predicted lead samples
+        # ago); merge_iter SQP iterations take it to the newest prediction of this
+        # sample's state.
+        x_pred = it.X[0].copy()
+        refined = self._polish(new, x_pred, iterations=self.options.merge_iter)
+        new = refined if refined is not None else new
+        if not self._assemble(new, self._evaluate(new)):
+            stats['merged'] -= 1
+            stats['discarded'] += 1
+            self._assemble(it, self._evaluate(it))
+            return None
+        return new
 
     def _advance(self, old: _Iterate) -> tuple[_Iterate, np.ndarray]:
         """The iterate shifted one sample, its new last samples simulated from the
@@ -711,8 +783,11 @@ class FastEconomicNMPC:
         for n_iter in range(1, o.max_iter + 1):
             if n_iter > 1:
                 t1 = time.perf_counter()
-                self._assemble(it, self._evaluate(it))
+                linearised = self._assemble(it, self._evaluate(it))
                 t_eval += time.perf_counter() - t1
+                if not linearised:
+                    status_qp = NOT_FINITE
+                    break
             t1 = time.perf_counter()
             status_qp, k = self._solve_qp(it, x0)
             t_qp += time.perf_counter() - t1
@@ -726,7 +801,7 @@ class FastEconomicNMPC:
                 converged = True
                 break
         t1 = time.perf_counter()
-        ok = status_qp in (0, 1) and bool(np.isfinite(it.X).all() and np.isfinite(it.U).all())
+        ok = status_qp in (0, 1) and it.finite()
         defect = viol = math.inf
         if ok:
             chk = self._evaluate(it, full=False)
@@ -738,8 +813,12 @@ class FastEconomicNMPC:
         self.timing = {'eval_s': t_eval, 'qp_s': t_qp, 'qp_iterations': qp_iters,
                        'sqp_iterations': n_iter, 'defect': defect, 'height_violation_m': viol}
         if not ok:
-            reason = (f"qp:{HPIPM_STATUS.get(status_qp, status_qp)}" if status_qp not in (0, 1)
-                      else f"defect={defect:.1e},violation={viol:.2f}m")
+            if status_qp == NOT_FINITE:
+                reason = 'not_finite'
+            elif status_qp not in (0, 1):
+                reason = f"qp:{HPIPM_STATUS.get(status_qp, status_qp)}"
+            else:
+                reason = f"defect={defect:.1e},violation={viol:.2f}m"
             if self.realtime:
                 return self._realtime_fallback(it, status_qp, viol, t_start, reason)
             return self._ipopt_step(x0, t_start, reason)
@@ -757,8 +836,7 @@ class FastEconomicNMPC:
         takes many samples): the iterate is flown when the QP solved and it is finite,
         reported infeasible when its prediction misses h_min by more than ``tol_height``;
         otherwise the prepared (shifted) plan is flown. The background solve goes on."""
-        usable = status_qp in (0, 1) and bool(np.isfinite(it.X).all()
-                                              and np.isfinite(it.U).all())
+        usable = status_qp in (0, 1) and it.finite()
         if usable:
             self._it = it
             u, plan = float(it.U[0]), 'iterate'
@@ -844,18 +922,23 @@ class FastEconomicNMPC:
             np.add.at(LAM, P[s, 1:], -lam_g[self._rows_h[s]] * H_SCALE)
         return _Iterate(X, U, PIn[1:], LAM)
 
-    def _polish(self, it: _Iterate, x0: np.ndarray) -> _Iterate | None:
-        """SQP iterations at fixed x0 from an IPOPT solution (shooting-consistent point)."""
+    def _polish(self, it: _Iterate, x0: np.ndarray, ws: '_Workspace | None' = None,
+                iterations: int | None = None) -> _Iterate | None:
+        """SQP iterations (``polish_iter`` unless given) at fixed x0 from an IPOPT
+        solution (shooting-consistent point)."""
         cand = it.copy()
-        for _ in range(self.options.polish_iter):
-            self._assemble(cand, self._evaluate(cand))
-            status, _ = self._solve_qp(cand, x0)
+        n = self.options.polish_iter if iterations is None else iterations
+        for _ in range(n):
+            if not self._assemble(cand, self._evaluate(cand, ws=ws), ws):
+                return None
+            status, _ = self._solve_qp(cand, x0, ws)
             if status not in (0, 1):
                 return None
-            if self._apply_step(cand) < self.options.tol_step:
+            step = self._apply_step(cand, ws=ws)
+            if not cand.finite():
+                return None
+            if step < self.options.tol_step:
                 break
-        if not (np.isfinite(cand.X).all() and np.isfinite(cand.U).all()):
-            return None
         return cand
 
     def _cold_step(self, x0: np.ndarray, t_start: float) -> StepResult:

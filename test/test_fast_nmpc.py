@@ -363,6 +363,33 @@ def test_realtime_step_outside_the_tolerances_flies_the_iterate_without_ipopt():
     fast.close()
 
 
+def test_a_plan_that_cannot_be_linearised_is_dropped_not_raised():
+    """A non-finite iterate (a wild full SQP step) must not reach the eigen-decomposition:
+    a step whose second linearisation is not finite falls back to IPOPT; a last plan that
+    cannot be linearised in the preparation is dropped, and the next step cold-starts."""
+    fast = FastEconomicNMPC(nominal_desc())
+    sim = sinusoid_plant()
+    s = sim.reset()
+    fast.step(s.y)
+    fast.prepare()
+    evaluate = fast._evaluate
+    calls = []
+
+    def broken_after_first(it, full=True, ws=None):
+        out = evaluate(it, full, ws)
+        calls.append(full)
+        return np.full_like(out, np.nan) if full and len(calls) == 1 else out
+
+    fast._evaluate = broken_after_first
+    r = fast.step(s.y)
+    assert r.fallback and r.status.startswith('ipopt_fallback(not_finite)')
+    fast._evaluate = evaluate
+    fast._it.X[5] = np.inf
+    fast.prepare()
+    r = fast.step(s.y)
+    assert r.status.startswith('cold_start') and math.isfinite(r.u)
+
+
 def test_background_solve_errors_reach_the_caller():
     fast = FastEconomicNMPC(nominal_desc(), FastNMPCOptions(**BACKGROUND, background_lead=1))
 
@@ -393,7 +420,7 @@ def test_collocation_shooting_map_solves_the_collocation_equations_with_exact_de
     from kite_control.transcription import collocation_coefficients
     desc = nominal_desc(N=2)
     fast = FastEconomicNMPC(desc, FastNMPCOptions(integrator='collocation', compile=False))
-    f = fast._f_edge.function
+    f = fast._edge_map
     p = np.array([5.0, 0.028, 10.0])
     pi = np.array([0.3, -0.7, 0.2])
 
