@@ -4,13 +4,15 @@ horizon: 40
 Ts: 0.3
 collocation: {scheme: radau, degree: 3, elements: 1}
 cost_sample: start
-# h_min 103 m in the controller (the plant's is 100 m): a 3 m back-off. The scenarios
+# h_min 106 m in the controller (the plant's is 100 m): a 6 m back-off. The scenarios
 # hold v0 constant over the horizon, the true wind is not, and with robust horizon 1
-# each scenario is assumed known after the first sample; without the back-off
-# multistage_1 on E0=3, c=0.028 flew down to 94 m (38 infeasible steps in 205). With it,
-# 150 s ROS-free loops: E0=3, c=0.028 95.46 kN, min 103.02 m; E0=3, c=0.04 76.98 kN,
-# min 102.97 m (2 and 17 steps infeasible against 103 m, none under 100 m).
-model: {E0: 5.0, c_tilde: 0.028, v0: 10.0, h_min: 103.0}
+# each scenario is assumed known after the first sample. A dive in rising wind followed
+# by the recovery turn in falling wind is in no scenario: with a 3 m back-off
+# multistage_1 on E0=5, c=0.04 flew down to 94.63 m (27 infeasible steps, 3.3 s below
+# h_min; E0=3, c=0.028 and c=0.04 held 103.02 and 102.97 m); with 6 m the same run's
+# first 340 samples, through that dip, kept 106.85 m, 0 infeasible (ROS-free loop).
+# Without a back-off, on E0=3, c=0.028 it went down to 94 m (38 infeasible steps in 205).
+model: {E0: 5.0, c_tilde: 0.028, v0: 10.0, h_min: 106.0}
 uncertainty:
   E0: [3.0, 7.0]
   c_tilde: [0.005, 0.04]

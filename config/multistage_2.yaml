@@ -6,8 +6,7 @@ collocation: {scheme: radau, degree: 3, elements: 1}
 cost_sample: start
 # h_min 106 m in the controller (the plant's is 100 m): a 6 m back-off. The scenarios
 # hold v0 constant over the horizon, the true wind is not, and with robust horizon 1
-# each scenario is assumed known after the first sample; the longer horizon (18 s, almost
-# two wind periods) needs a larger back-off than multistage_1's 3 m. With 3 m,
+# each scenario is assumed known after the first sample (see multistage_1). With 3 m,
 # multistage_2 on E0=3, c=0.028 flew down to 94.84 m (24 infeasible steps, 4.8 s below
 # h_min in 150 s); with 6 m its first 75 samples (the dip) kept 106.56 m, 0 infeasible
 # (ROS-free loop).

@@ -26,8 +26,7 @@ def test_shipped_designs_match_spec_section_3(name):
         assert s.uncertainty == {'E0': [3.0, 7.0], 'c_tilde': [0.005, 0.04], 'v0': [5.0, 15.0]}
         assert s.robust_horizon == 1
         assert s.height_constraint == 'soft' and s.soft_height_weight == 1.0
-        # Back-offs from the plant's 100 m: 3 m (N = 40), 6 m (N = 60).
-        assert s.model.h_min == {40: 103.0, 60: 106.0}[s.horizon]
+        assert s.model.h_min == 106.0   # a 6 m back-off from the plant's 100 m
     else:
         assert s.height_constraint == 'hard' and s.model.h_min == 100.0
 
