@@ -28,9 +28,10 @@ solved fast:
   (in real time: when it ends, shifted to the current sample).
 - **IPOPT as reference and fallback.** The first step (cold start) and every step whose
   fast solve fails (QP failure, non-finite values, constraint violation above the
-  tolerances) are solved by IPOPT on the collocation NLP of
-  :mod:`kite_control.transcription` (the problem ``EconomicNMPC`` solves), warm-started
-  from the fast iterate; such steps are flagged ``fallback=True``. In real time
+  tolerances) are solved by the reference :class:`EconomicNMPC` on the collocation NLP
+  of :mod:`kite_control.transcription` (its soft height constraint and retries
+  included), started from the prepared guess; such steps are flagged
+  ``fallback=True``. In real time
   (``realtime=True``) no step waits for IPOPT: such a step flies the fast iterate (or,
   when the QP failed, the shifted plan), also flagged ``fallback=True``.
 """
@@ -49,8 +50,7 @@ import numpy as np
 
 from kite_control.fast_codegen import CompiledFunction
 from kite_control.fast_hpipm import HPIPM_STATUS, HpipmOptions, ScenarioTreeQPStructure, TreeOcpQp
-from kite_control.nmpc import (INFEASIBLE_STATUSES, SOFT_VIOLATION_TOL_M, SUCCESS_STATUSES,
-                               EconomicNMPC, IpoptOptions, StepResult)
+from kite_control.nmpc import EconomicNMPC, IpoptOptions, StepResult
 from kite_control.transcription import (THRUST_SCALE, OCPDescription, collocation_coefficients,
                                         trajectories)
 from kite_plant.params import SettingsError, check_int, check_real
@@ -276,7 +276,6 @@ class FastEconomicNMPC:
         self.soft = self.reference.height == 'soft'
         self._ws = self._workspace()   # the caller's; the background thread has its own
         self.qp = self._ws.qp
-        self._ipopt = None
         self._rows_h = None
         self._it: _Iterate | None = None      # last accepted solution
         self._guess: _Iterate | None = None   # prepared (shifted) guess
@@ -898,12 +897,7 @@ class FastEconomicNMPC:
             w[lay.xc[s].reshape(N, n_el * d, 3)] = blk[:, :n_el * d]
             if lay.xe[s].size:
                 w[lay.xe[s]] = blk[:, n_el * d:].reshape(lay.xe[s].shape)
-        n_hard = lay.n_w
-        if w.size > n_hard:
-            # Soft NLP: each height slack at the plan's violation of its row.
-            h = np.asarray(nlp.heights(w))[:, 1:].ravel()   # samples 1..N, scenario-major
-            w[n_hard:] = np.maximum(self.desc.h_min - h, 0.0)
-        return np.clip(w, nlp.lbw, nlp.ubw)
+        return np.clip(w, nlp.lbw, nlp.ubw)   # a soft NLP's height slacks start at 0
 
     def _from_w(self, w: np.ndarray, lam_g: np.ndarray | None) -> _Iterate:
         xs, us = trajectories(self.reference.nlp, w)
@@ -958,52 +952,28 @@ class FastEconomicNMPC:
         if self._rows_h is None:
             self._build_maps()
 
-    def _ipopt_solver(self):
-        if self._ipopt is None:
-            self._ensure_maps()
-            ip = self.options.ipopt
-            self._ipopt = ca.nlpsol('kite_fast_fallback', 'ipopt', self.reference.nlp.nlp,
-                                    ip.casadi_options(ip.max_iter))
-        return self._ipopt
-
     def _ipopt_step(self, x0: np.ndarray, t_start: float, reason: str) -> StepResult:
-        """IPOPT on the collocation NLP, warm-started from the prepared (shifted) guess."""
-        solver = self._ipopt_solver()
+        """The step the design itself takes (the reference controller's IPOPT solve, with
+        its soft height constraint and retries), started from the prepared guess; a
+        running background solve is waited for first (the reference is its until then)."""
+        if self._job is not None:
+            self._job.wait()
+        self._ensure_maps()
         nlp = self.reference.nlp
         w0 = self._to_w(self._guess)
         for xi in nlp.layout.x:
             w0[xi[0]] = x0
-        sol = solver(x0=w0, p=x0, lbx=nlp.lbw, ubx=nlp.ubw, lbg=nlp.lbg, ubg=nlp.ubg)
-        stats = solver.stats()
-        status = str(stats.get('return_status', 'unknown'))
-        w = np.asarray(sol['x']).ravel()
-        lam_g = np.asarray(sol['lam_g']).ravel()
-        finite = bool(np.isfinite(w).all() and np.isfinite(lam_g).all())
-        success = finite and (bool(stats.get('success', False)) or status in SUCCESS_STATUSES)
-        infeasible = status in INFEASIBLE_STATUSES
-        violation = self.reference._violation(w) if success else 0.0
-        softened = violation > SOFT_VIOLATION_TOL_M
-        if softened:
-            # A softened design's plan that still misses h_min: flown (the least-violating
-            # plan) and reported infeasible, as the reference does.
-            status = f'{status}; height softened by up to {violation:.3g} m'
-            success, infeasible = False, True
-        pred_h = pred_t = math.nan
-        if finite:
-            pred_h = float(np.min(np.asarray(nlp.heights(w))[:, 1:]))
-            pred_t = float(nlp.avg_thrust(w)) / 1e3
-        if success or softened or (finite and self.fallback == 'last_iterate'):
-            it = self._from_w(w, lam_g)
-            u = float(it.U[0] * self.u_max)
+        r = self.reference.step(x0, guess=w0)
+        w = self.reference._w
+        flown = (r.success or r.infeasible) and w is not None and np.isfinite(w).all()
+        if flown:
+            it = self._from_w(w, None)
             polished = self._polish(it, x0) if self.options.polish_iter else it
             self._it = polished if polished is not None else it
+            u = r.u
         else:
             # Shifted plan: the prepared guess holds the previous plan moved one sample.
-            u = float(self._guess.U[0] * self.u_max)
+            u = float(np.clip(self._guess.U[0] * self.u_max, -self.u_max, self.u_max))
             self._it = self._guess
-        u = float(np.clip(u if math.isfinite(u) else 0.0, -self.u_max, self.u_max))
-        return StepResult(u=u, status=f'ipopt_fallback({reason}):{status}', success=success,
-                          infeasible=infeasible, fallback=True,
-                          iterations=int(stats.get('iter_count', -1)),
-                          solve_time_s=time.perf_counter() - t_start,
-                          predicted_min_height_m=pred_h, predicted_avg_thrust_kN=pred_t)
+        return dataclasses.replace(r, u=u, status=f'ipopt_fallback({reason}):{r.status}',
+                                   fallback=True, solve_time_s=time.perf_counter() - t_start)

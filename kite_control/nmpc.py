@@ -271,7 +271,8 @@ class EconomicNMPC:
         return (bool(stats.get('success', False)) and bool(np.isfinite(w).all())
                 and self._violation(w) > above)
 
-    def _retry(self, x0: np.ndarray, sol: dict, stats: dict) -> tuple[dict, dict, float]:
+    def _retry(self, x0: np.ndarray, sol: dict, stats: dict,
+               guess: np.ndarray | None = None) -> tuple[dict, dict, float]:
         """A softened solution is often a local minimum of the penalised problem while
         the robust problem is still feasible: the economic optimum is multi-modal and
         the shifted guess can sit in the wrong basin (turning the wrong way). Re-solve
@@ -279,24 +280,28 @@ class EconomicNMPC:
         solution with the lowest penalised objective. The guesses: each scenario
         simulated from the measured state with a constant input at either bound, the
         shifted plan with the most urgent scenario's next input shared, then constant
-        inputs in between and the shifted plan with the first input at either bound."""
+        inputs in between and the shifted plan with the first input at either bound.
+        With a ``guess`` (the step started from it) the guess stands in for the shifted
+        plan, and the urgent-input variant is left out."""
         lay = self.nlp.layout
         prev = self._w
 
         def shifted_with(u: float) -> np.ndarray:
-            g = shift_solution(self.nlp, prev)
+            g = shift_solution(self.nlp, prev) if guess is None else guess.copy()
             g[lay.u_index[0]] = u
             return g
 
         m = self.u_max
         guesses = [lambda: simulated_guess(self.nlp, x0, -m),
                    lambda: simulated_guess(self.nlp, x0, m),
-                   lambda: shift_solution(self.nlp, prev, shared='urgent'),
+                   None if guess is not None else
+                   (lambda: shift_solution(self.nlp, prev, shared='urgent')),
                    lambda: simulated_guess(self.nlp, x0, -m / 2),
                    lambda: simulated_guess(self.nlp, x0, m / 2),
                    lambda: simulated_guess(self.nlp, x0, 0.0),
                    lambda: shifted_with(m),
-                   lambda: shifted_with(-m)][:self.retries]
+                   lambda: shifted_with(-m)]
+        guesses = [g for g in guesses if g is not None][:self.retries]
         best, best_stats, elapsed = sol, stats, 0.0
         for guess in guesses:
             cand, cand_stats, t = self._solve(x0, guess(), first=False)
@@ -339,13 +344,23 @@ class EconomicNMPC:
             return constant_guess(self.nlp, x0), r.solve_time_s
         return tree_guess_from(self.nlp, nominal.nlp, nominal._w), r.solve_time_s
 
-    def step(self, x0) -> StepResult:
+    def step(self, x0, guess: np.ndarray | None = None) -> StepResult:
+        """One NMPC step at the measured state ``x0``. ``guess``: a primal point of
+        this NLP (e.g. another solver's plan) to start from instead of the shifted last
+        solution; the retries and the fallback work as without it."""
         x0 = np.asarray(x0, dtype=float).ravel()
         if x0.shape != (3,) or not np.isfinite(x0).all():
             raise ValueError(f"state must be 3 finite numbers [theta, phi, psi], got {x0}")
-        first = self._w is None
+        if guess is not None:
+            guess = np.asarray(guess, dtype=float).ravel()
+            if guess.shape != self.nlp.lbw.shape or not np.isfinite(guess).all():
+                raise ValueError(f"guess must be {self.nlp.lbw.size} finite numbers, "
+                                 f"got shape {guess.shape}")
+        first = self._w is None and guess is None
         elapsed = 0.0
-        if not first:
+        if guess is not None:
+            w0 = np.clip(guess, self.nlp.lbw, self.nlp.ubw)
+        elif not first:
             w0 = shift_solution(self.nlp, self._w)
         elif self.desc.tree.n_scenarios > 1:
             # Cold start of a tree: solve the nominal problem first, start every
@@ -364,7 +379,8 @@ class EconomicNMPC:
             if self._cooldown > 0:
                 self._cooldown -= 1
             else:
-                sol, stats, more = self._retry(x0, sol, stats)
+                sol, stats, more = self._retry(x0, sol, stats,
+                                               None if guess is None else w0)
                 elapsed += more
                 if self._softened(sol, stats):
                     self._cooldown = self.retry_cooldown

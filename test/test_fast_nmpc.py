@@ -162,7 +162,7 @@ def test_converged_fast_first_input_equals_ipopt_to_0_02(desc_fn):
     converges to the same first input (the SQP solves the same OCP, RK4 vs Radau)."""
     desc = desc_fn()
     fast = FastEconomicNMPC(desc, CONVERGED)
-    solver, nlp = fast._ipopt_solver(), fast.reference.nlp
+    solver, nlp = fast.reference._solver, fast.reference.nlp
     sim = sinusoid_plant()
     s = sim.reset()
     compared = 0
@@ -190,7 +190,7 @@ def test_soft_design_fast_path_solves_the_soft_problem_where_h_min_is_out_of_rea
     fast = FastEconomicNMPC(desc, dataclasses.replace(CONVERGED, tol_height=100.0),
                             height='soft', soft_weight=1.0, retries=0)
     assert fast.soft
-    solver, nlp = fast._ipopt_solver(), fast.reference.nlp
+    solver, nlp = fast.reference._solver, fast.reference.nlp
     sim = sinusoid_plant()
     s = sim.reset()
     compared = 0

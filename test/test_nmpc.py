@@ -65,6 +65,21 @@ def test_shifted_warm_start_moves_every_trajectory_one_sample(standard_1):
     np.testing.assert_array_equal(us2[0, -1], us[0, -1])
 
 
+def test_step_from_a_guess_equals_the_shifted_warm_start_when_given_it(standard_1):
+    """step(x, guess=...) starts from the given point: handed the shifted last solution,
+    it takes the step the shifted warm start takes; a malformed guess is refused."""
+    standard_1.reset()
+    standard_1.step(X_INIT)
+    w1 = standard_1._w.copy()
+    x1 = np.radians([21.0, 29.0, 2.0])
+    r_shift = standard_1.step(x1)
+    standard_1._w = w1.copy()
+    r_guess = standard_1.step(x1, guess=shift_solution(standard_1.nlp, w1))
+    assert r_guess.u == pytest.approx(r_shift.u, abs=1e-9)
+    with pytest.raises(ValueError, match='guess must be'):
+        standard_1.step(x1, guess=np.zeros(3))
+
+
 def test_state_with_nan_is_refused():
     ctrl = EconomicNMPC(ocp_description(load_controller_settings('standard_1')))
     with pytest.raises(ValueError, match='finite'):
