@@ -272,7 +272,7 @@ class EconomicNMPC:
                 and self._violation(w) > above)
 
     def _retry(self, x0: np.ndarray, sol: dict, stats: dict,
-               guess: np.ndarray | None = None) -> tuple[dict, dict, float]:
+               start: np.ndarray | None = None) -> tuple[dict, dict, float]:
         """A softened solution is often a local minimum of the penalised problem while
         the robust problem is still feasible: the economic optimum is multi-modal and
         the shifted guess can sit in the wrong basin (turning the wrong way). Re-solve
@@ -281,20 +281,20 @@ class EconomicNMPC:
         simulated from the measured state with a constant input at either bound, the
         shifted plan with the most urgent scenario's next input shared, then constant
         inputs in between and the shifted plan with the first input at either bound.
-        With a ``guess`` (the step started from it) the guess stands in for the shifted
+        With a ``start`` (the guess the step started from) it stands in for the shifted
         plan, and the urgent-input variant is left out."""
         lay = self.nlp.layout
         prev = self._w
 
         def shifted_with(u: float) -> np.ndarray:
-            g = shift_solution(self.nlp, prev) if guess is None else guess.copy()
+            g = shift_solution(self.nlp, prev) if start is None else start.copy()
             g[lay.u_index[0]] = u
             return g
 
         m = self.u_max
         guesses = [lambda: simulated_guess(self.nlp, x0, -m),
                    lambda: simulated_guess(self.nlp, x0, m),
-                   None if guess is not None else
+                   None if start is not None else
                    (lambda: shift_solution(self.nlp, prev, shared='urgent')),
                    lambda: simulated_guess(self.nlp, x0, -m / 2),
                    lambda: simulated_guess(self.nlp, x0, m / 2),

@@ -133,6 +133,20 @@ def test_soft_height_reports_an_unavoidable_violation_as_infeasible():
     assert r.predicted_min_height_m < 100.0 - 1e-3
 
 
+def test_retries_from_a_guess_use_the_guess_for_the_shifted_plan():
+    """A softened step started from a guess runs every retry (8, the shifted-plan ones
+    built from the guess) and still reports the unavoidable violation."""
+    ctrl = EconomicNMPC(ocp_description(load_controller_settings('standard_1')),
+                        soft_weight=1.0, height='soft', retries=8)
+    assert ctrl.step(X_INIT).success
+    calls = []
+    solve = ctrl._solve
+    ctrl._solve = lambda *a, **k: calls.append(1) or solve(*a, **k)
+    r = ctrl.step(_infeasible_start(), guess=shift_solution(ctrl.nlp, ctrl._w))
+    assert len(calls) == 1 + 7   # the step, then 7 retries (no urgent-input variant)
+    assert r.infeasible and 'softened by' in r.status and abs(r.u) <= 10.0
+
+
 def test_retries_pause_for_the_cooldown_after_they_all_failed():
     """retry_cooldown 2: a softened step retries; when all retries fail, the next 2
     softened steps do not; a step that meets h_min ends the stretch."""
