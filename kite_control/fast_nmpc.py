@@ -31,9 +31,9 @@ solved fast:
   tolerances) are solved by the reference :class:`EconomicNMPC` on the collocation NLP
   of :mod:`kite_control.transcription` (its soft height constraint and retries
   included), started from the prepared guess; such steps are flagged
-  ``fallback=True``. In real time
-  (``realtime=True``) no step waits for IPOPT: such a step flies the fast iterate (or,
-  when the QP failed, the shifted plan), also flagged ``fallback=True``.
+  ``fallback=True``. In real time (``realtime=True``) no step waits for IPOPT: such a
+  step flies the fast iterate (or, when the QP failed, the shifted plan), also flagged
+  ``fallback=True``.
 """
 
 from __future__ import annotations
@@ -265,10 +265,9 @@ class FastEconomicNMPC:
         self.u_max = desc.u_max
         self._build_tree()
         self._build_functions()
-        # IPOPT: the reference controller (cold start) and a warm-startable solver on
-        # the same NLP (fallback).
-        # (``reference``: the height-constraint keywords of EconomicNMPC, e.g. the
-        # soft constraint and retries of the multi-stage designs)
+        # IPOPT: the reference controller takes the cold start, the background solves
+        # and the fallback steps. (``reference``: the height-constraint keywords of
+        # EconomicNMPC, e.g. the soft constraint and retries of the multi-stage designs)
         self.reference = EconomicNMPC(desc, self.options.ipopt, fallback, **reference)
         # A soft design's height constraint is soft in the QP too, with the NLP's L1
         # weight per metre and scenario through the node, so the QP has a solution where
