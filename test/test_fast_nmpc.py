@@ -156,13 +156,21 @@ def test_compiled_derivatives_equal_casadi_evaluation_to_1e12():
     assert np.abs(a - b).max() < 1e-12
 
 
+def ipopt_first_input_from_fast_solution(fast, y):
+    """The first input IPOPT converges to on the reference NLP from the fast solution."""
+    solver, nlp = fast.reference._solver, fast.reference.nlp
+    sol = solver(x0=fast._to_w(fast._it), p=y, lbx=nlp.lbw, ubx=nlp.ubw, lbg=nlp.lbg,
+                 ubg=nlp.ubg)
+    assert solver.stats()['success']
+    return float(np.asarray(sol['x']).ravel()[nlp.layout.u[0][0]])
+
+
 @pytest.mark.parametrize('desc_fn', [nominal_desc, tree_desc], ids=['nominal', 'tree'])
 def test_converged_fast_first_input_equals_ipopt_to_0_02(desc_fn):
     """States from a short fast closed loop; at each, IPOPT started at the fast solution
     converges to the same first input (the SQP solves the same OCP, RK4 vs Radau)."""
     desc = desc_fn()
     fast = FastEconomicNMPC(desc, CONVERGED)
-    solver, nlp = fast.reference._solver, fast.reference.nlp
     sim = sinusoid_plant()
     s = sim.reset()
     compared = 0
@@ -170,11 +178,8 @@ def test_converged_fast_first_input_equals_ipopt_to_0_02(desc_fn):
         r = fast.step(s.y)
         assert r.success
         if r.status.startswith('fast'):
-            w0 = fast._to_w(fast._it)
-            sol = solver(x0=w0, p=s.y, lbx=nlp.lbw, ubx=nlp.ubw, lbg=nlp.lbg, ubg=nlp.ubg)
-            assert solver.stats()['success']
-            u_ipopt = float(np.asarray(sol['x']).ravel()[nlp.layout.u[0][0]])
-            assert r.u == pytest.approx(u_ipopt, abs=0.02)
+            assert r.u == pytest.approx(ipopt_first_input_from_fast_solution(fast, s.y),
+                                        abs=0.02)
             compared += 1
         s = sim.step(r.u).next
         fast.prepare()
@@ -190,7 +195,6 @@ def test_soft_design_fast_path_solves_the_soft_problem_where_h_min_is_out_of_rea
     fast = FastEconomicNMPC(desc, dataclasses.replace(CONVERGED, tol_height=100.0),
                             height='soft', soft_weight=1.0, retries=0)
     assert fast.soft
-    solver, nlp = fast.reference._solver, fast.reference.nlp
     sim = sinusoid_plant()
     s = sim.reset()
     compared = 0
@@ -198,11 +202,8 @@ def test_soft_design_fast_path_solves_the_soft_problem_where_h_min_is_out_of_rea
         r = fast.step(s.y)
         if r.status.startswith('fast'):
             assert r.predicted_min_height_m < 179.0
-            w0 = fast._to_w(fast._it)
-            sol = solver(x0=w0, p=s.y, lbx=nlp.lbw, ubx=nlp.ubw, lbg=nlp.lbg, ubg=nlp.ubg)
-            assert solver.stats()['success']
-            u_ipopt = float(np.asarray(sol['x']).ravel()[nlp.layout.u[0][0]])
-            assert r.u == pytest.approx(u_ipopt, abs=0.02)
+            assert r.u == pytest.approx(ipopt_first_input_from_fast_solution(fast, s.y),
+                                        abs=0.02)
             compared += 1
         s = sim.step(r.u).next
         fast.prepare()
