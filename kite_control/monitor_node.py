@@ -10,8 +10,9 @@ Each state is answered once: when the controller's command for it arrives, or wh
 none came within the answer timeout: ``startup_timeout_s`` of wall time until the
 controller has answered once (its cold start; the real-time plant starts its clock at
 the first answer), then ``answer_timeout_s`` (20 s) in lock-step and
-``stale_command_s`` (default 2 Ts) in real time. Publishes /diagnostics (DiagnosticArray, 1 Hz and
-on every level change) and /kite/monitor/status (one DiagnosticArray per decision).
+``stale_command_s`` (default 2 Ts) in real time. Publishes /diagnostics
+(DiagnosticArray, 1 Hz and on every level change) and /kite/monitor/status (one
+DiagnosticArray per decision).
 The checks and the recovery law live in :mod:`kite_control.monitor`.
 """
 

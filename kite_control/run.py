@@ -419,9 +419,9 @@ def main(argv: list[str] | None = None) -> None:
     try:
         cfg = config_from_args(args)
         if cfg.controller != args.controller and not cfg.quiet:
-            print(f'kite-run: {args.controller} in real time runs on its fast path, '
-                  f'{cfg.controller} (--solver design keeps the design as configured)',
-                  file=sys.stderr)
+            print(f'kite-run: --solver {args.solver} --clock {args.clock}: {args.controller} '
+                  f'runs on its fast path, {cfg.controller} (--solver design keeps the '
+                  f'design as configured)', file=sys.stderr)
         summary = run_closed_loop(cfg)
     except SettingsError as err:
         print(f'kite-run: {err}', file=sys.stderr)
