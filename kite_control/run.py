@@ -58,12 +58,19 @@ class RunConfig:
     plot: bool = True
     quiet: bool = False
 
+    def startup_timeout(self) -> float:
+        """Wall time the plant gives the first answer [s]: a multi-stage cold start on
+        a loaded machine takes about a minute, and a lock-step sample 0 flown without
+        the controller's command is no longer the controller's run."""
+        return max(STARTUP_TIMEOUT_S, self.command_timeout)
+
     def plant_parameters(self) -> dict:
         p = {'clock_mode': self.clock, 'Ts': self.Ts, 'duration': self.duration,
              'x0_deg': [float(v) for v in self.x0_deg],
              'noise_std_deg': [float(v) for v in self.noise_std_deg],
              'noise_seed': int(self.noise_seed),
              'command_timeout': self.command_timeout,
+             'startup_timeout': self.startup_timeout(),
              'state_subscribers': 2, 'record_subscribers': 1}
         p.update({k: float(v) for k, v in self.true.items()})
         w = dict(self.wind)
@@ -80,6 +87,7 @@ class RunConfig:
 
 
 SOLVER_CHOICES = ('auto', 'design', 'fast')
+STARTUP_TIMEOUT_S = 120.0  # least wall time the plant gives the first answer
 
 
 def solver_design(controller: str, clock: str, solver: str) -> str:
@@ -180,7 +188,8 @@ class ClosedLoop:
             {'mode': 'gate' if self.gate else 'observe', 'clock_mode': cfg.clock,
              'Ts': cfg.Ts, 'h_min': true.h_min, 'L': true.L, 'u_max': true.u_max,
              'output_subscribers': 2, 'use_sim_time': self.lockstep,
-             'answer_timeout_s': 2.0 * cfg.command_timeout / 3.0, **cfg.monitor_params})
+             'answer_timeout_s': 2.0 * cfg.command_timeout / 3.0,
+             'startup_timeout_s': 2.0 * cfg.startup_timeout() / 3.0, **cfg.monitor_params})
         with open(out / 'run.json', 'w', encoding='utf-8') as f:
             json.dump({'controller': cfg.controller, 'true': cfg.true, 'wind': cfg.wind,
                        'x0_deg': list(cfg.x0_deg), 'duration_s': cfg.duration, 'Ts_s': cfg.Ts,

@@ -41,6 +41,12 @@ TABLE4_CASES = [(E0, c) for E0 in (3.0, 5.0, 7.0) for c in (0.005, 0.028, 0.04)]
 SINUSOID = {'kind': 'sinusoid', 'mean': 10.0, 'amplitude': 5.0, 'frequency': 0.1}
 
 
+def clean(summary: dict) -> bool:
+    """A run the study keeps: complete, and no sample flown without the controller's
+    command (a lock-step command timeout)."""
+    return bool(summary.get('complete')) and not summary.get('command_timeouts')
+
+
 @dataclass(frozen=True)
 class StudyRun:
     """One closed-loop run of a study."""
@@ -119,7 +125,7 @@ class Study:
             config = json.loads((d / 'study_run.json').read_text())
         except (OSError, ValueError):
             return None
-        return summary if summary.get('complete') and config == run.config() else None
+        return summary if clean(summary) and config == run.config() else None
 
     def _execute(self, run: StudyRun, total: int) -> dict:
         summary = self._finished(run)
@@ -154,7 +160,7 @@ class Study:
                 text = (f"{summary['avg_thrust_kN']:.2f} kN, min h {summary['min_height_m']:.2f} m,"
                         f" below h_min {summary['time_below_hmin_s']:.1f} s, infeasible {inf}, "
                         f"solve median {summary['solve_time_s']['median'] * 1e3:.0f} ms")
-                if not summary.get('complete'):
+                if not clean(summary):
                     text += (f"; INCOMPLETE ({summary.get('command_timeouts', 0)} command "
                              "timeouts; it is run again on resume)")
             else:

@@ -5,6 +5,9 @@ import subprocess
 import sys
 from pathlib import Path
 
+from kite_control.run import RunConfig
+from kite_control.study import clean
+
 STUDY = [sys.executable, '-m', 'kite_control.study']
 
 
@@ -51,3 +54,14 @@ def test_table4_report_only_tabulates_what_exists_and_runs_nothing(tmp_path):
     assert result['pending_runs'] == 45 and all(v is None for v in result['average_row'].values())
     assert not (out / 'runs').exists()
     assert (out / 'table4.md').read_text().count('pending') >= 45
+
+
+def test_a_run_with_a_command_timeout_is_not_kept():
+    """A lock-step run whose sample 0 was flown without the controller's command (its
+    cold start outlasted the plant's start-up timeout) is run again on resume."""
+    assert clean({'complete': True, 'command_timeouts': 0})
+    assert not clean({'complete': True, 'command_timeouts': 1})
+    assert not clean({'complete': False})
+    # kite-run gives the first answer at least the command timeout (the study's 900 s).
+    assert RunConfig(command_timeout=900.0).plant_parameters()['startup_timeout'] == 900.0
+    assert RunConfig().plant_parameters()['startup_timeout'] >= 120.0
