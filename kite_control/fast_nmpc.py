@@ -274,7 +274,7 @@ class FastEconomicNMPC:
         # the tree cannot keep h_min.
         self.soft = self.reference.height == 'soft'
         self._ws = self._workspace()   # the caller's; the background thread has its own
-        self.qp = self._ws.qp
+        self.compiled = self._ws.f_edge.compiled
         self._rows_h = None
         self._it: _Iterate | None = None      # last accepted solution
         self._guess: _Iterate | None = None   # prepared (shifted) guess
@@ -379,7 +379,6 @@ class FastEconomicNMPC:
         self._n_full = full.numel()
         E = self.E
         self._edge_map, self._check_map = edge.map(E), check.map(E)
-        self.compiled = CompiledFunction(self._edge_map, compile=o.compile).compiled
 
     def _workspace(self) -> '_Workspace':
         """The buffers of one thread's evaluations and QP solves (the compiled library
@@ -657,8 +656,7 @@ class FastEconomicNMPC:
         """An IPOPT plan as the guess: made shooting-consistent at ``x_pred`` by
         ``polish_iter`` SQP iterations (kept as it is if they fail), linearised (None
         if it cannot be)."""
-        polished = self._polish(new, x_pred) if self.options.polish_iter else new
-        new = polished if polished is not None else new
+        new = self._polished(new, x_pred)
         return new if self._assemble(new, self._evaluate(new)) else None
 
     # ------------------------------------------------------------------ background IPOPT
@@ -706,8 +704,7 @@ class FastEconomicNMPC:
             if self.options.polish_iter:
                 if self._bg_ws is None:
                     self._bg_ws = self._workspace()
-                polished = self._polish(solved, x_target, self._bg_ws)
-                solved = polished if polished is not None else solved
+                solved = self._polished(solved, x_target, self._bg_ws)
         return r, solved
 
     def _merge(self, job: '_BackgroundSolve', it: _Iterate, j: int) -> _Iterate | None:
@@ -723,19 +720,17 @@ class FastEconomicNMPC:
             return None
         for _ in range(j - job.target):
             new = self._advance(new)[0]
-        stats['merged'] += 1
-        stats['late'] += int(j > job.target)
         # Polished in the thread at the state it was solved for (predicted lead samples
         # ago); merge_iter SQP iterations take it to the newest prediction of this
         # sample's state.
         x_pred = it.X[0].copy()
-        refined = self._polish(new, x_pred, iterations=self.options.merge_iter)
-        new = refined if refined is not None else new
+        new = self._polished(new, x_pred, iterations=self.options.merge_iter)
         if not self._assemble(new, self._evaluate(new)):
-            stats['merged'] -= 1
             stats['discarded'] += 1
             self._assemble(it, self._evaluate(it))
             return None
+        stats['merged'] += 1
+        stats['late'] += int(j > job.target)
         return new
 
     def _advance(self, old: _Iterate) -> tuple[_Iterate, np.ndarray]:
@@ -915,6 +910,12 @@ class FastEconomicNMPC:
             np.add.at(LAM, P[s, 1:], -lam_g[self._rows_h[s]] * H_SCALE)
         return _Iterate(X, U, PIn[1:], LAM)
 
+    def _polished(self, it: _Iterate, x0: np.ndarray, ws: '_Workspace | None' = None,
+                  iterations: int | None = None) -> _Iterate:
+        """``it`` after :meth:`_polish`, or ``it`` itself where the polish fails."""
+        polished = self._polish(it, x0, ws, iterations)
+        return it if polished is None else polished
+
     def _polish(self, it: _Iterate, x0: np.ndarray, ws: '_Workspace | None' = None,
                 iterations: int | None = None) -> _Iterate | None:
         """SQP iterations (``polish_iter`` unless given) at fixed x0 from an IPOPT
@@ -942,8 +943,7 @@ class FastEconomicNMPC:
         if w is not None and np.isfinite(w).all():
             self._ensure_maps()
             it = self._from_w(w, None)
-            polished = self._polish(it, x0)
-            self._it = polished if polished is not None else it
+            self._it = self._polished(it, x0)
         return dataclasses.replace(r, status=f'cold_start:{r.status}',
                                    solve_time_s=time.perf_counter() - t_start)
 
@@ -967,8 +967,7 @@ class FastEconomicNMPC:
         flown = (r.success or r.infeasible) and w is not None and np.isfinite(w).all()
         if flown:
             it = self._from_w(w, None)
-            polished = self._polish(it, x0) if self.options.polish_iter else it
-            self._it = polished if polished is not None else it
+            self._it = self._polished(it, x0)
             u = r.u
         else:
             # Shifted plan: the prepared guess holds the previous plan moved one sample.
