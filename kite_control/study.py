@@ -38,6 +38,9 @@ TABLE2_REFERENCE_KN = {20: 243.11, 40: 250.21, 60: 241.24, 80: 255.10, 100: 252.
 PERIODIC_REFERENCE_KN = 256.18
 TABLE4_CONTROLLERS = ('standard_1', 'standard_2', 'standard_3', 'multistage_1', 'multistage_2')
 TABLE4_CASES = [(E0, c) for E0 in (3.0, 5.0, 7.0) for c in (0.005, 0.028, 0.04)]
+#: The cases the published study left out of its average row (SPEC section 3); the
+#: table's second average row is over the other seven, for comparison with it.
+TABLE4_PUBLISHED_EXCLUDED = [(3.0, 0.028), (3.0, 0.04)]
 SINUSOID = {'kind': 'sinusoid', 'mean': 10.0, 'amplitude': 5.0, 'frequency': 0.1}
 
 
@@ -287,9 +290,23 @@ def grid_runs(controllers, cases, duration, wind, monitor) -> list[StudyRun]:
     return runs
 
 
-def tabulate(out: Path, name: str, runs: list[StudyRun], summaries: list[dict]) -> dict:
+def _mean_thrust(cell: dict, cases: list, controllers: list) -> dict:
+    """Per controller, the mean thrust over ``cases`` (None unless every run of those
+    cases is complete and did not crash)."""
+    average = {}
+    for ctrl in controllers:
+        rows = [cell.get((c, ctrl)) for c in cases]
+        ok = cases and all(r is not None and r['complete'] and not r['crashed'] for r in rows)
+        average[ctrl] = float(np.mean([r['avg_thrust_kN'] for r in rows])) if ok else None
+    return average
+
+
+def tabulate(out: Path, name: str, runs: list[StudyRun], summaries: list[dict],
+             published_excluded: list[tuple] | None = None) -> dict:
     """Write DIR/<name>.md, .csv, .json: thrust per case and controller, `inf.` where a run
-    had an infeasible solve, and the average over cases where no controller did."""
+    had an infeasible solve, and the average over cases where no controller did. With
+    ``published_excluded`` ((E0, c_tilde) pairs), a second average row over the other
+    cases, infeasible solves or not, as the published study averaged."""
     rows = []
     for run, s in zip(runs, summaries):
         rows.append({'run_id': run.run_id, 'controller': Path(run.controller).stem,
@@ -310,15 +327,19 @@ def tabulate(out: Path, name: str, runs: list[StudyRun], summaries: list[dict]) 
     clean = [c for c in cases if all(
         (c, ctrl) in cell and cell[(c, ctrl)]['complete'] and not cell[(c, ctrl)]['crashed']
         and not cell[(c, ctrl)]['infeasible_steps'] for ctrl in controllers)]
-    average = {}
-    for ctrl in controllers:
-        vals = [cell[(c, ctrl)]['avg_thrust_kN'] for c in clean]
-        average[ctrl] = float(np.mean(vals)) if vals else None
+    average = _mean_thrust(cell, clean, controllers)
     excluded = [dict(c) for c in cases if c not in clean]
     result = {'runs': rows, 'average_row': average, 'average_over_cases': [dict(c) for c in clean],
               'excluded_cases': excluded,
               'pending_runs': sum(1 for r in rows if r['pending']),
               'run_wall_time_sum_s': float(sum(r['wall_time_s'] or 0.0 for r in rows))}
+    published = None
+    if published_excluded is not None:
+        skip = {tuple(float(v) for v in pair) for pair in published_excluded}
+        kept = [c for c in cases if (dict(c).get('E0'), dict(c).get('c_tilde')) not in skip]
+        published = _mean_thrust(cell, kept, controllers)
+        result['average_row_published_cases'] = published
+        result['published_cases'] = [dict(c) for c in kept]
     (out / f'{name}.json').write_text(json.dumps(result, indent=2))
     with open(out / f'{name}.csv', 'w', newline='', encoding='utf-8') as f:
         w = csv.writer(f)
@@ -352,9 +373,17 @@ def tabulate(out: Path, name: str, runs: list[StudyRun], summaries: list[dict]) 
         md.append(f"| {', '.join(f'{v:g}' for _, v in c)} | " + ' | '.join(cells) + ' |')
     md.append('| **average performance** | ' + ' | '.join(
         '-' if average[c] is None else f'**{average[c]:.2f}**' for c in controllers) + ' |')
+    if published is not None:
+        md.append(f'| average over the published {len(result["published_cases"])} cases | '
+                  + ' | '.join('-' if published[c] is None else f'{published[c]:.2f}'
+                               for c in controllers) + ' |')
     pending = result['pending_runs']
-    md += ['', f"Average over the {len(clean)} cases where no controller went infeasible; "
-           f"excluded: {', '.join(str(tuple(d.values())) for d in excluded) or 'none'}."
+    md += ['', f"Average performance: over the {len(clean)} cases where no controller went "
+           f"infeasible; excluded: {', '.join(str(tuple(d.values())) for d in excluded) or 'none'}."
+           + ('' if published is None else
+              " The row below it averages every case but those the published study left out ("
+              + ', '.join(str(tuple(p)) for p in published_excluded)
+              + "), infeasible steps or not.")
            + (f" {pending} runs are still pending: the table is partial." if pending else ''),
            '',
            '## Minimum height [m] / time below h_min [s] / infeasible steps', '', head, sep]
@@ -397,14 +426,14 @@ def table4(out: Path, jobs: int, controllers, duration: float, monitor: str,
         pending = sum(1 for s in summaries if s.get('pending'))
         print(f"[kite-study] table4 report: {len(runs) - pending} of {len(runs)} runs "
               f"finished, {pending} pending (nothing is run)", flush=True)
-        result = tabulate(out, 'table4', runs, summaries)
+        result = tabulate(out, 'table4', runs, summaries, TABLE4_PUBLISHED_EXCLUDED)
         _plot_table4(out, runs)
         return result
     print(f"[kite-study] table4: {len(runs)} runs ({len(cases)} cases x {len(controllers)} "
           f"controllers) of {duration:g} s, {jobs} at a time", flush=True)
     t0 = time.monotonic()
     summaries = study.run_all(runs)
-    result = tabulate(out, 'table4', runs, summaries)
+    result = tabulate(out, 'table4', runs, summaries, TABLE4_PUBLISHED_EXCLUDED)
     result['wall_time_s'] = time.monotonic() - t0
     (out / 'table4.json').write_text(json.dumps(result, indent=2))
     _plot_table4(out, runs)

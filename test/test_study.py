@@ -65,3 +65,31 @@ def test_a_run_with_a_command_timeout_is_not_kept():
     # kite-run gives the first answer at least the command timeout (the study's 900 s).
     assert RunConfig(command_timeout=900.0).plant_parameters()['startup_timeout'] == 900.0
     assert RunConfig().plant_parameters()['startup_timeout'] >= 120.0
+
+
+def test_table4_average_rows_follow_the_rule_and_the_published_cases(tmp_path):
+    """The average-performance row is over the cases where no controller went
+    infeasible; the second row over the published study's seven cases, inf. or not."""
+    from kite_control.study import (TABLE4_CASES, TABLE4_PUBLISHED_EXCLUDED, StudyRun,
+                                    tabulate)
+    runs, summaries = [], []
+    for E0, c in TABLE4_CASES:
+        for ctrl, base in (('a', 100.0), ('b', 200.0)):
+            runs.append(StudyRun(run_id=f'{ctrl}_{E0}_{c}', controller=ctrl,
+                                 true={'E0': E0, 'c_tilde': c}))
+            # b goes infeasible on E0 = 3 only; a is never infeasible.
+            inf = int(ctrl == 'b' and E0 == 3.0)
+            summaries.append({'complete': True, 'avg_thrust_kN': base + E0 + 100 * c,
+                              'min_height_m': 100.0, 'time_below_hmin_s': 0.0,
+                              'infeasible_steps': inf, 'solve_time_s': {}})
+    result = tabulate(tmp_path, 't4', runs, summaries, TABLE4_PUBLISHED_EXCLUDED)
+    mean_c = (0.005 + 0.028 + 0.04) / 3
+    assert len(result['average_over_cases']) == 6     # E0 = 5 and 7
+    assert abs(result['average_row']['a'] - (100 + 6 + 100 * mean_c)) < 1e-9
+    assert abs(result['average_row']['b'] - (200 + 6 + 100 * mean_c)) < 1e-9
+    published = result['average_row_published_cases']
+    assert len(result['published_cases']) == 7
+    kept = [(E0, c) for E0, c in TABLE4_CASES if (E0, c) not in TABLE4_PUBLISHED_EXCLUDED]
+    assert abs(published['a'] - sum(100 + E0 + 100 * c for E0, c in kept) / 7) < 1e-9
+    md = (tmp_path / 't4.md').read_text()
+    assert 'average over the published 7 cases' in md
