@@ -75,7 +75,9 @@ class FastNMPCOptions:
     ``substeps``: RK4 steps per sample. ``prepare_iter``: SQP iterations in
     :meth:`FastEconomicNMPC.prepare`, with the initial state at its prediction.
     ``max_iter``: SQP iterations per step (1 = pure
-    real-time iteration). ``tol_step``: stop iterating when the largest change of the
+    real-time iteration). ``rescue_iter``: further SQP iterations for a step whose
+    ``max_iter`` iterations end outside the tolerances below while still moving (not
+    converged), before it falls back. ``tol_step``: stop iterating when the largest change of the
     inputs [-] falls below it. ``hessian_floor``: smallest eigenvalue kept in each
     node's Hessian block (inputs scaled to [-1, 1]). ``convexify``: ``'clip'`` clips
     each node's block, ``'abs'`` mirrors its negative eigenvalues, ``'riccati'`` clips
@@ -102,6 +104,7 @@ class FastNMPCOptions:
     substeps: int = 2
     prepare_iter: int = 3
     max_iter: int = 2
+    rescue_iter: int = 0
     tol_step: float = 1e-4
     hessian_floor: float = 1e-6
     convexify: Literal['riccati', 'clip', 'abs'] = 'clip'
@@ -125,6 +128,7 @@ class FastNMPCOptions:
             raise SettingsError('solver.fast.integrator', self.integrator,
                                 f"one of {list(INTEGRATORS)}")
         check_int('solver.fast.max_iter', self.max_iter, 1, 100)
+        check_int('solver.fast.rescue_iter', self.rescue_iter, 0, 100)
         check_int('solver.fast.prepare_iter', self.prepare_iter, 0, 100)
         check_int('solver.fast.polish_iter', self.polish_iter, 0, 100)
         check_real('solver.fast.tol_step', self.tol_step, 0.0, 1.0, low_open=True)
@@ -773,36 +777,45 @@ class FastEconomicNMPC:
         o = self.options
         t_eval = t_qp = 0.0
         status_qp, qp_iters, n_iter, converged = 0, 0, 0, False
-        for n_iter in range(1, o.max_iter + 1):
-            if n_iter > 1:
+        limit = o.max_iter
+        while True:
+            while n_iter < limit:
+                n_iter += 1
+                if n_iter > 1:
+                    t1 = time.perf_counter()
+                    linearised = self._assemble(it, self._evaluate(it))
+                    t_eval += time.perf_counter() - t1
+                    if not linearised:
+                        status_qp = NOT_FINITE
+                        break
                 t1 = time.perf_counter()
-                linearised = self._assemble(it, self._evaluate(it))
-                t_eval += time.perf_counter() - t1
-                if not linearised:
-                    status_qp = NOT_FINITE
+                status_qp, k = self._solve_qp(it, x0)
+                t_qp += time.perf_counter() - t1
+                qp_iters += k
+                if status_qp not in (0, 1):
+                    break
+                step = self._apply_step(it)
+                if not np.isfinite(step):
+                    break
+                if step < o.tol_step:
+                    converged = True
                     break
             t1 = time.perf_counter()
-            status_qp, k = self._solve_qp(it, x0)
-            t_qp += time.perf_counter() - t1
-            qp_iters += k
-            if status_qp not in (0, 1):
+            ok = status_qp in (0, 1) and it.finite()
+            defect = viol = math.inf
+            if ok:
+                chk = self._evaluate(it, full=False)
+                defect = float(np.max(np.abs(chk[:, 0:3] - it.X[1:])))
+                h = self._heights(it.X)[0][1:]
+                viol = float(self.desc.h_min - h.min())
+                ok = defect <= o.tol_dynamics and viol <= o.tol_height
+            t_eval += time.perf_counter() - t1
+            # Outside the tolerances but still moving: the linearisation was off, so up
+            # to rescue_iter more SQP iterations (a converged miss is the QP's answer).
+            if (ok or converged or n_iter != limit or limit > o.max_iter
+                    or not o.rescue_iter or status_qp not in (0, 1) or not it.finite()):
                 break
-            step = self._apply_step(it)
-            if not np.isfinite(step):
-                break
-            if step < o.tol_step:
-                converged = True
-                break
-        t1 = time.perf_counter()
-        ok = status_qp in (0, 1) and it.finite()
-        defect = viol = math.inf
-        if ok:
-            chk = self._evaluate(it, full=False)
-            defect = float(np.max(np.abs(chk[:, 0:3] - it.X[1:])))
-            h = self._heights(it.X)[0][1:]
-            viol = float(self.desc.h_min - h.min())
-            ok = defect <= o.tol_dynamics and viol <= o.tol_height
-        t_eval += time.perf_counter() - t1
+            limit += o.rescue_iter
         self.timing = {'eval_s': t_eval, 'qp_s': t_qp, 'qp_iterations': qp_iters,
                        'sqp_iterations': n_iter, 'defect': defect, 'height_violation_m': viol}
         if not ok:

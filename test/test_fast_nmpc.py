@@ -364,6 +364,32 @@ def test_realtime_step_outside_the_tolerances_flies_the_iterate_without_ipopt():
     fast.close()
 
 
+def test_rescue_iterations_take_a_step_missing_the_tolerances_back_inside_them():
+    """One SQP iteration leaves a shooting defect above a 1e-9 rad tolerance; without
+    rescue iterations such steps fall back, with them they are iterated until inside."""
+    def run(rescue):
+        fast = FastEconomicNMPC(nominal_desc(), FastNMPCOptions(
+            max_iter=1, prepare_iter=0, tol_dynamics=1e-9, tol_step=1e-7, rescue_iter=rescue),
+            realtime=True)
+        sim = sinusoid_plant()
+        s = sim.reset()
+        fast.step(s.y)                       # cold start
+        out = []
+        for _ in range(6):
+            fast.prepare()
+            r = fast.step(s.y)
+            out.append((r, dict(fast.timing)))
+            s = sim.step(r.u).next
+        fast.close()
+        return out
+    plain = run(0)
+    assert all(r.fallback and t['sqp_iterations'] == 1 for r, t in plain)
+    assert all(t['defect'] > 1e-9 for _, t in plain)
+    rescued = run(6)
+    assert all(not r.fallback and r.success for r, _ in rescued)
+    assert all(1 < t['sqp_iterations'] <= 7 and t['defect'] <= 1e-9 for _, t in rescued)
+
+
 def test_a_plan_that_cannot_be_linearised_is_dropped_not_raised():
     """A non-finite iterate (a wild full SQP step) must not reach the eigen-decomposition:
     a step whose second linearisation is not finite falls back to IPOPT; a last plan that
@@ -412,6 +438,8 @@ def test_fast_options_name_the_field_and_the_allowed_values():
         FastNMPCOptions(prepare_solver='threads')
     with pytest.raises(SettingsError, match='solver.fast.background_lead'):
         FastNMPCOptions(background_lead=0)
+    with pytest.raises(SettingsError, match='solver.fast.rescue_iter'):
+        FastNMPCOptions(rescue_iter=-1)
 
 
 def test_collocation_shooting_map_solves_the_collocation_equations_with_exact_derivatives():
