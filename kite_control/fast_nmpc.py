@@ -149,9 +149,14 @@ class _Workspace:
     qp: TreeOcpQp
     f_edge: CompiledFunction
     f_check: CompiledFunction
+    f_roll: CompiledFunction
     edge_in: np.ndarray
     edge_out: np.ndarray
     check_out: np.ndarray
+    roll_x0: np.ndarray
+    roll_u: np.ndarray
+    roll_p: np.ndarray
+    roll_out: np.ndarray
 
 
 @dataclass
@@ -383,17 +388,24 @@ class FastEconomicNMPC:
         self._n_full = full.numel()
         E = self.E
         self._edge_map, self._check_map = edge.map(E), check.map(E)
+        # Every scenario's states simulated from the root with the plan's inputs along
+        # its path (the plan's own states may carry shooting defects).
+        step = ca.Function('kite_step', [x, us, p], [F])
+        self._roll_map = step.mapaccum('kite_rollout', self.N).map(self.paths.shape[0])
 
     def _workspace(self) -> '_Workspace':
         """The buffers of one thread's evaluations and QP solves (the compiled library
         is shared; its work arrays and the QP are not)."""
-        o, E = self.options, self.E
+        o, E, N, S = self.options, self.E, self.N, self.paths.shape[0]
         ws = _Workspace(
             qp=TreeOcpQp(self._structure, 3, 1, (0, 1), 1, o.qp, soft=self.soft),
             f_edge=CompiledFunction(self._edge_map, compile=o.compile),
             f_check=CompiledFunction(self._check_map, compile=o.compile),
+            f_roll=CompiledFunction(self._roll_map, compile=o.compile),
             edge_in=np.zeros((E, 11)), edge_out=np.zeros((E, self._n_full)),
-            check_out=np.zeros((E, 4)))
+            check_out=np.zeros((E, 4)), roll_x0=np.zeros((S, 3)), roll_u=np.zeros((S * N, 1)),
+            roll_p=self.edge_p[self.paths[:, 1:].ravel() - 1].copy(),
+            roll_out=np.zeros((S * N, 3)))
         ws.edge_in[:, 4:7] = self.edge_p
         ws.edge_in[:, 7] = self.edge_w
         self._init_qp_constants(ws.qp)
@@ -470,6 +482,16 @@ class FastEconomicNMPC:
             return ws.edge_out
         ws.f_check([ein], [ws.check_out])
         return ws.check_out
+
+    def _rollout_heights(self, it: _Iterate, x0: np.ndarray,
+                         ws: '_Workspace | None' = None) -> np.ndarray:
+        """Heights [m] of every scenario's samples 1..N simulated from ``x0`` with the
+        inputs of ``it`` along its path (shape (S * N,))."""
+        ws = ws or self._ws
+        ws.roll_x0[:] = x0
+        ws.roll_u[:, 0] = it.U[self.paths[:, :-1].ravel()]
+        ws.f_roll([ws.roll_x0, ws.roll_u, ws.roll_p], [ws.roll_out])
+        return self._heights(ws.roll_out)[0]
 
     def _heights(self, X: np.ndarray):
         L = self.desc.model.params.L
@@ -806,8 +828,10 @@ class FastEconomicNMPC:
             if ok:
                 chk = self._evaluate(it, full=False)
                 defect = float(np.max(np.abs(chk[:, 0:3] - it.X[1:])))
-                h = self._heights(it.X)[0][1:]
-                viol = float(self.desc.h_min - h.min())
+                # The height check on the plan as it would fly (simulated), not on its
+                # states: a defect of 0.005 rad per sample is 2 m of height at L = 400 m.
+                h = self._rollout_heights(it, x0)
+                viol = float(self.desc.h_min - h.min()) if np.isfinite(h).all() else math.inf
                 ok = defect <= o.tol_dynamics and viol <= o.tol_height
             t_eval += time.perf_counter() - t1
             # Outside the tolerances but still moving: the linearisation was off, so up
@@ -826,7 +850,7 @@ class FastEconomicNMPC:
             else:
                 reason = f"defect={defect:.1e},violation={viol:.2f}m"
             if self.realtime:
-                return self._realtime_fallback(it, status_qp, viol, t_start, reason)
+                return self._realtime_fallback(it, x0, status_qp, viol, t_start, reason)
             return self._ipopt_step(x0, t_start, reason)
         self._it = it
         u = float(np.clip(it.U[0] * self.u_max, -self.u_max, self.u_max))
@@ -836,8 +860,8 @@ class FastEconomicNMPC:
                           solve_time_s=elapsed, predicted_min_height_m=float(h.min()),
                           predicted_avg_thrust_kN=-float(chk[:, 3].sum()) * THRUST_SCALE / 1e3)
 
-    def _realtime_fallback(self, it: _Iterate, status_qp: int, viol: float, t_start: float,
-                           reason: str) -> StepResult:
+    def _realtime_fallback(self, it: _Iterate, x0: np.ndarray, status_qp: int, viol: float,
+                           t_start: float, reason: str) -> StepResult:
         """In real time a step outside the tolerances is not re-solved by IPOPT (that
         takes many samples): the iterate is flown when the QP solved and it is finite,
         reported infeasible when its prediction misses h_min by more than ``tol_height``;
@@ -851,7 +875,7 @@ class FastEconomicNMPC:
             u, plan = float(self._guess.U[0]), 'shifted_plan'
         u = float(np.clip(u * self.u_max if math.isfinite(u) else 0.0, -self.u_max, self.u_max))
         infeasible = not usable or viol > self.options.tol_height
-        h = self._heights(self._it.X)[0][1:]
+        h = self._rollout_heights(self._it, x0)
         return StepResult(u=u, status=f'realtime_fallback({reason}):{plan}', success=usable,
                           infeasible=infeasible, fallback=True,
                           iterations=self.timing.get('sqp_iterations', 0),

@@ -364,6 +364,31 @@ def test_realtime_step_outside_the_tolerances_flies_the_iterate_without_ipopt():
     fast.close()
 
 
+def test_height_check_simulates_the_plan_along_every_scenario():
+    """The step's height check flies the plan: every scenario simulated from the measured
+    state with the inputs along its path. On a converged plan that equals the plan's own
+    states (to 1e-6 m); on a plan with shooting defects it differs by them."""
+    fast = FastEconomicNMPC(tree_desc(), CONVERGED)
+    sim = sinusoid_plant()
+    s = sim.reset()
+    fast.step(s.y)
+    s = sim.step(fast._it.U[0] * 10.0).next
+    fast.prepare()
+    r = fast.step(s.y)
+    assert not r.fallback and fast.timing['defect'] < 1e-9
+    plan = fast._it
+    rolled = fast._rollout_heights(plan, s.y)
+    own = fast._heights(plan.X[fast.paths[:, 1:].ravel()])[0]
+    assert rolled.shape == (fast.paths.shape[0] * fast.N,)
+    assert np.max(np.abs(rolled - own)) < 1e-6
+    assert abs(r.predicted_min_height_m - rolled.min()) < 1e-9
+    # Inputs moved away from the plan's states: the simulation follows the inputs.
+    moved = plan.copy()
+    moved.U[fast.inner] = np.clip(moved.U[fast.inner] + 0.3, -1.0, 1.0)
+    assert np.max(np.abs(fast._rollout_heights(moved, s.y) - own)) > 1.0
+    fast.close()
+
+
 def test_rescue_iterations_take_a_step_missing_the_tolerances_back_inside_them():
     """One SQP iteration leaves a shooting defect above a 1e-9 rad tolerance; without
     rescue iterations such steps fall back, with them they are iterated until inside."""
