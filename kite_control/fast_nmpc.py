@@ -77,7 +77,8 @@ class FastNMPCOptions:
     ``max_iter``: SQP iterations per step (1 = pure
     real-time iteration). ``rescue_iter``: further SQP iterations for a step whose
     ``max_iter`` iterations end outside the tolerances below while still moving (not
-    converged), before it falls back. ``tol_step``: stop iterating when the largest change of the
+    converged), before it falls back; in real time only while the step has taken less
+    than ``rescue_budget`` x Ts. ``tol_step``: stop iterating when the largest change of the
     inputs [-] falls below it. ``hessian_floor``: smallest eigenvalue kept in each
     node's Hessian block (inputs scaled to [-1, 1]). ``convexify``: ``'clip'`` clips
     each node's block, ``'abs'`` mirrors its negative eigenvalues, ``'riccati'`` clips
@@ -105,6 +106,7 @@ class FastNMPCOptions:
     prepare_iter: int = 3
     max_iter: int = 2
     rescue_iter: int = 0
+    rescue_budget: float = 0.25
     tol_step: float = 1e-4
     hessian_floor: float = 1e-6
     convexify: Literal['riccati', 'clip', 'abs'] = 'clip'
@@ -129,6 +131,7 @@ class FastNMPCOptions:
                                 f"one of {list(INTEGRATORS)}")
         check_int('solver.fast.max_iter', self.max_iter, 1, 100)
         check_int('solver.fast.rescue_iter', self.rescue_iter, 0, 100)
+        check_real('solver.fast.rescue_budget', self.rescue_budget, 0.0, 1.0)
         check_int('solver.fast.prepare_iter', self.prepare_iter, 0, 100)
         check_int('solver.fast.polish_iter', self.polish_iter, 0, 100)
         check_real('solver.fast.tol_step', self.tol_step, 0.0, 1.0, low_open=True)
@@ -836,7 +839,10 @@ class FastEconomicNMPC:
             t_eval += time.perf_counter() - t1
             # Outside the tolerances but still moving: the linearisation was off, so up
             # to rescue_iter more SQP iterations (a converged miss is the QP's answer).
-            if (ok or converged or n_iter != limit or limit > o.max_iter
+            # In real time only while the step has used less than rescue_budget of Ts.
+            late = (self.realtime and
+                    time.perf_counter() - t_start > o.rescue_budget * self.desc.Ts)
+            if (ok or converged or n_iter != limit or limit > o.max_iter or late
                     or not o.rescue_iter or status_qp not in (0, 1) or not it.finite()):
                 break
             limit += o.rescue_iter

@@ -391,11 +391,12 @@ def test_height_check_simulates_the_plan_along_every_scenario():
 
 def test_rescue_iterations_take_a_step_missing_the_tolerances_back_inside_them():
     """One SQP iteration leaves a shooting defect above a 1e-9 rad tolerance; without
-    rescue iterations such steps fall back, with them they are iterated until inside."""
-    def run(rescue):
+    rescue iterations such steps fall back, with them they are iterated until inside;
+    in real time not once the step has used its budget (here none)."""
+    def run(rescue, budget=1.0):
         fast = FastEconomicNMPC(nominal_desc(), FastNMPCOptions(
-            max_iter=1, prepare_iter=0, tol_dynamics=1e-9, tol_step=1e-7, rescue_iter=rescue),
-            realtime=True)
+            max_iter=1, prepare_iter=0, tol_dynamics=1e-9, tol_step=1e-7, rescue_iter=rescue,
+            rescue_budget=budget), realtime=True)
         sim = sinusoid_plant()
         s = sim.reset()
         fast.step(s.y)                       # cold start
@@ -413,6 +414,8 @@ def test_rescue_iterations_take_a_step_missing_the_tolerances_back_inside_them()
     rescued = run(6)
     assert all(not r.fallback and r.success for r, _ in rescued)
     assert all(1 < t['sqp_iterations'] <= 7 and t['defect'] <= 1e-9 for _, t in rescued)
+    no_budget = run(6, budget=0.0)
+    assert all(r.fallback and t['sqp_iterations'] == 1 for r, t in no_budget)
 
 
 def test_a_plan_that_cannot_be_linearised_is_dropped_not_raised():
@@ -465,6 +468,8 @@ def test_fast_options_name_the_field_and_the_allowed_values():
         FastNMPCOptions(background_lead=0)
     with pytest.raises(SettingsError, match='solver.fast.rescue_iter'):
         FastNMPCOptions(rescue_iter=-1)
+    with pytest.raises(SettingsError, match='solver.fast.rescue_budget'):
+        FastNMPCOptions(rescue_budget=2.0)
 
 
 def test_collocation_shooting_map_solves_the_collocation_equations_with_exact_derivatives():

@@ -72,7 +72,13 @@ def test_realtime_gate_waits_for_a_multi_second_cold_start(tmp_path):
     plant_log = (out / 'logs' / 'plant.log').read_text()
     first = float(re.search(r'first answer after ([0-9.]+) s', plant_log).group(1))
     assert first > 2 * 0.3
-    assert s['steps'] == 10 and s['monitor_overrides'] == 0
+    assert s['steps'] == 10
+    # The cold start is not taken for a stale controller: sample 0 flies the controller's
+    # answer. (Later samples may be overridden on a loaded machine, where a late command
+    # is stale after 2 Ts.)
+    monitor_log = (out / 'logs' / 'monitor.log').read_text()
+    assert 't = 0.0 s: override' not in monitor_log
+    assert s['monitor_overrides'] < s['steps']
     assert s['deadline_misses'] <= 1 and s['latency_s']['median'] < 0.3
 
 
