@@ -371,8 +371,16 @@ def test_replay_options_topics_remap_start_offset_and_recorded_qos(tmp_path):
         deadline = time.monotonic() + 30
         while not listener.heard and proc.poll() is None and time.monotonic() < deadline:
             listener.executor.spin_once(timeout_sec=0.005)
-        pubs = {t: listener.node.get_publishers_info_by_topic(t)  # while it is playing
-                for t in (T.STATE, '/replayed/wind')}
+        def graph():   # while it is playing
+            return {t: listener.node.get_publishers_info_by_topic(t)
+                    for t in (T.STATE, '/replayed/wind')}
+        pubs = graph()
+        # The graph learns a participant's node name after its endpoints (on a loaded
+        # machine a while after): ask again while the replay runs.
+        while (any(i.node_name == '_NODE_NAME_UNKNOWN_' for v in pubs.values() for i in v)
+               and proc.poll() is None and time.monotonic() < deadline):
+            listener.executor.spin_once(timeout_sec=0.01)
+            pubs = graph()
         out, err = listener.spin_until(proc)
     finally:
         listener.close()
