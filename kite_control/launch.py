@@ -160,7 +160,10 @@ class NodeProcess:
                 pass
 
     def stop(self, timeout: float = 10.0) -> int:
-        """SIGINT, then SIGTERM, then SIGKILL; returns the exit status."""
+        """SIGINT, then SIGTERM, then SIGKILL; returns the exit status (0 if it
+        never started)."""
+        if self.proc is None:
+            return 0
         for sig, wait in ((signal.SIGINT, timeout), (signal.SIGTERM, 5.0),
                           (signal.SIGKILL, 5.0)):
             if self.returncode is not None:

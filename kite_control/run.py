@@ -224,8 +224,11 @@ class ClosedLoop:
         self._starts[name] = self._starts.get(name, 0) + 1
         n = self._starts[name]
         log = self.out / 'logs' / (f'{name}.log' if n == 1 else f'{name}.{n}.log')
-        proc = NodeProcess(name, argv, self.env, log, self._on_line).start()
+        proc = NodeProcess(name, argv, self.env, log, self._on_line)
+        # Registered before it starts: a stop signal arriving while it starts (a study
+        # stopped just then) still finds it, instead of leaving it running on its own.
         self.procs[name] = proc
+        proc.start()
         if exe == 'recorder_node' and not proc.wait_for_line('kite_recorder ready', 60.0):
             raise RuntimeError(f'the {name} did not start: see {proc.log_path}')
         return proc
