@@ -179,10 +179,7 @@ def test_a_study_stopped_by_sigterm_stops_every_run_and_node(tmp_path):
             proc.kill()
     assert proc.returncode == 130, output
     assert 'stopped' in output
-    # Every node exits (on a loaded machine a node can take a few seconds to finish).
-    gone = time.monotonic() + 20
-    while _processes_mentioning(str(out)) and time.monotonic() < gone:
-        time.sleep(0.5)
+    time.sleep(1.0)
     assert _processes_mentioning(str(out)) == []
     assert not (out / 'runs' / 'standard_1__E0-5_c_tilde-0.028' / 'summary.json').exists() or \
         not json.loads((out / 'runs' / 'standard_1__E0-5_c_tilde-0.028' /
