@@ -828,6 +828,7 @@ class FastEconomicNMPC:
             t1 = time.perf_counter()
             ok = status_qp in (0, 1) and it.finite()
             defect = viol = math.inf
+            h = None
             if ok:
                 chk = self._evaluate(it, full=False)
                 defect = float(np.max(np.abs(chk[:, 0:3] - it.X[1:])))
@@ -856,7 +857,7 @@ class FastEconomicNMPC:
             else:
                 reason = f"defect={defect:.1e},violation={viol:.2f}m"
             if self.realtime:
-                return self._realtime_fallback(it, x0, status_qp, viol, t_start, reason)
+                return self._realtime_fallback(it, x0, h, status_qp, viol, t_start, reason)
             return self._ipopt_step(x0, t_start, reason)
         self._it = it
         u = float(np.clip(it.U[0] * self.u_max, -self.u_max, self.u_max))
@@ -866,8 +867,9 @@ class FastEconomicNMPC:
                           solve_time_s=elapsed, predicted_min_height_m=float(h.min()),
                           predicted_avg_thrust_kN=-float(chk[:, 3].sum()) * THRUST_SCALE / 1e3)
 
-    def _realtime_fallback(self, it: _Iterate, x0: np.ndarray, status_qp: int, viol: float,
-                           t_start: float, reason: str) -> StepResult:
+    def _realtime_fallback(self, it: _Iterate, x0: np.ndarray, h: np.ndarray | None,
+                           status_qp: int, viol: float, t_start: float,
+                           reason: str) -> StepResult:
         """In real time a step outside the tolerances is not re-solved by IPOPT (that
         takes many samples): the iterate is flown when the QP solved and it is finite,
         reported infeasible when its prediction misses h_min by more than ``tol_height``;
@@ -881,7 +883,8 @@ class FastEconomicNMPC:
             u, plan = float(self._guess.U[0]), 'shifted_plan'
         u = float(np.clip(u * self.u_max if math.isfinite(u) else 0.0, -self.u_max, self.u_max))
         infeasible = not usable or viol > self.options.tol_height
-        h = self._rollout_heights(self._it, x0)
+        if not usable or h is None:   # the check's simulation is of the iterate
+            h = self._rollout_heights(self._it, x0)
         return StepResult(u=u, status=f'realtime_fallback({reason}):{plan}', success=usable,
                           infeasible=infeasible, fallback=True,
                           iterations=self.timing.get('sqp_iterations', 0),
