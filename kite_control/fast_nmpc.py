@@ -304,6 +304,10 @@ class FastEconomicNMPC:
     # ------------------------------------------------------------------ set-up
     def _build_tree(self) -> None:
         tree = self.desc.tree
+        if tree.shared_inputs != 1:
+            raise SettingsError('shared_inputs', tree.shared_inputs,
+                                "1 with solver.backend fast (its tree QP shares the first "
+                                "input only)")
         md = len(tree.branch_values)
         R = tree.robust_horizon if md > 1 else 0
         self._structure = ScenarioTreeQPStructure(md, R, tree.N)
@@ -638,30 +642,49 @@ class FastEconomicNMPC:
         if self._it is None:
             self._prepared = False
             return
-        it, out = self._advance(self._it)
-        if not self._assemble(it, out):
-            # The last plan cannot be linearised: start again from IPOPT (cold step).
-            self.close()
-            self._it = None
-            self._prepared = False
-            return
-        # SQP iterations with the root held at its prediction (the weighted mean of the
-        # scenarios' next states).
-        x_pred = it.X[0].copy()
-        for _ in range(self.options.prepare_iter):
-            status, _ = self._solve_qp(it, x_pred)
-            if status not in (0, 1):
-                break
-            cand = it.copy()
-            self._apply_step(cand)
-            if not (cand.finite() and self._assemble(cand, self._evaluate(cand))):
-                self._assemble(it, self._evaluate(it))
-                break
-            it = cand
-        if self.options.prepare_solver == 'ipopt':
-            it = self._advanced_step(it, x_pred)
-        elif self.options.prepare_solver == 'ipopt_background':
-            it = self._background(it)
+        o = self.options
+        # The shifted plan's root (the predicted state) needs no simulation.
+        it = self._shifted(self._it)
+        job = self._due_background() if o.prepare_solver == 'ipopt_background' else None
+        merged = None
+        if job is not None and not o.prepare_iter:
+            # The background plan replaces the shifted one: simulate and linearise only
+            # the plan kept.
+            merged = self._merge(job, it, self._k)
+            job = None
+        if merged is not None:
+            it = merged
+        else:
+            out = self._complete_shift(it)
+            if not self._assemble(it, out):
+                # The last plan cannot be linearised: start again from IPOPT (cold step).
+                self.close()
+                self._it = None
+                self._prepared = False
+                return
+            # SQP iterations with the root held at its prediction (the weighted mean of
+            # the scenarios' next states).
+            x_pred = it.X[0].copy()
+            for _ in range(o.prepare_iter):
+                status, _ = self._solve_qp(it, x_pred)
+                if status not in (0, 1):
+                    break
+                cand = it.copy()
+                self._apply_step(cand)
+                if not (cand.finite() and self._assemble(cand, self._evaluate(cand))):
+                    self._assemble(it, self._evaluate(it))
+                    break
+                it = cand
+            if o.prepare_solver == 'ipopt':
+                it = self._advanced_step(it, x_pred)
+            elif job is not None:
+                merged = self._merge(job, it, self._k)
+                if merged is not None:
+                    it = merged
+                else:
+                    self._assemble(it, self._evaluate(it))
+        if o.prepare_solver == 'ipopt_background' and self._job is None:
+            self._launch(it, self._k)
         self._guess = it
         self._prepared = True
         self.last_prepare_time_s = time.perf_counter() - t0
@@ -689,9 +712,9 @@ class FastEconomicNMPC:
         return new if self._assemble(new, self._evaluate(new)) else None
 
     # ------------------------------------------------------------------ background IPOPT
-    def _background(self, it: _Iterate) -> _Iterate:
-        """Merge a finished background solve due at this sample (or, in real time,
-        overdue) into the guess ``it``; start the next one when none is running."""
+    def _due_background(self) -> '_BackgroundSolve | None':
+        """The finished background solve due at this sample (or, in real time, overdue),
+        taken off the queue; in lock-step the solve due now is waited for."""
         j = self._k
         job = self._job
         if job is not None and job.target == j and not self.realtime:
@@ -700,12 +723,8 @@ class FastEconomicNMPC:
             self.last_wait_s = time.perf_counter() - t0
         if job is not None and job.done() and job.target <= j:
             self._job = None
-            merged = self._merge(job, it, j)
-            if merged is not None:
-                it = merged
-        if self._job is None:
-            self._launch(it, j)
-        return it
+            return job
+        return None
 
     def _launch(self, it: _Iterate, j: int) -> None:
         lead = self.options.background_lead
@@ -755,8 +774,8 @@ class FastEconomicNMPC:
         x_pred = it.X[0].copy()
         new = self._polished(new, x_pred, iterations=self.options.merge_iter)
         if not self._assemble(new, self._evaluate(new)):
+            # The caller linearises the plan it keeps instead.
             stats['discarded'] += 1
-            self._assemble(it, self._evaluate(it))
             return None
         stats['merged'] += 1
         stats['late'] += int(j > job.target)
@@ -767,9 +786,15 @@ class FastEconomicNMPC:
         shifted last states; and the evaluation at it (a shared buffer: use it before
         the next evaluation)."""
         it = self._shifted(old)
+        return it, self._complete_shift(it)
+
+    def _complete_shift(self, it: _Iterate) -> np.ndarray:
+        """Simulate a shifted iterate's new last samples from its shifted last states;
+        returns the evaluation at it (a shared buffer). (Leaves feed no edge, so the
+        evaluation stays valid once they are set.)"""
         out = self._evaluate(it)
         it.X[self.leaf] = out[self.leaf[1:], 0:3]
-        return it, out
+        return out
 
     def _shifted(self, old: _Iterate) -> _Iterate:
         dst, src, wt = self._shift
