@@ -16,7 +16,7 @@ def ocp_description(settings: ControllerSettings) -> OCPDescription:
     """The OCP a design describes: its model, scenario tree and collocation."""
     tree = ScenarioTree.build(settings.horizon, settings.scenario_values(),
                               robust_horizon=settings.robust_horizon if settings.multistage else 0,
-                              weights=settings.weights)
+                              weights=settings.weights, shared_inputs=settings.shared_inputs)
     return OCPDescription(model=KiteModel.create(settings.model), tree=tree, Ts=settings.Ts,
                           degree=settings.degree, elements=settings.elements,
                           scheme=settings.scheme, h_min=settings.model.h_min,

@@ -55,6 +55,7 @@ from kite_control.nmpc import INFEASIBLE_STATUSES, SUCCESS_STATUSES, IpoptOption
 from kite_control.settings import ControllerSettings
 from kite_control.transcription import THRUST_SCALE, CollocationNLP, OCPDescription
 from kite_plant.model import STATE_NAMES, UNCERTAIN_NAMES, kite_equations
+from kite_plant.params import SettingsError
 
 DOMPC_VERSION = str(getattr(do_mpc, '__version__', 'unknown'))
 #: h_min at stage 0 (the measured state): low enough never to bind.
@@ -133,6 +134,10 @@ class DompcNMPC:
 
     def _build(self) -> None:
         desc, tree = self.desc, self.desc.tree
+        if tree.shared_inputs != 1:
+            raise SettingsError('shared_inputs', tree.shared_inputs,
+                                "1 for the do-mpc peer (do-mpc's tree shares the first "
+                                "input only)")
         params = desc.model.params
         N = desc.N
 

@@ -13,6 +13,7 @@ A controller design file (``config/<design>.yaml``)::
       c_tilde: [0.005, 0.04]
       v0: [5.0, 15.0]
     robust_horizon: 1
+    shared_inputs: 1            # first inputs common to all scenarios (1: the first only)
     weights: null               # scenario weights (equal when null)
     solver: {backend: ipopt, tol: 1.0e-8, max_iter: 1000, first_max_iter: 3000}
     fallback: shifted_plan      # shifted_plan | last_iterate
@@ -124,6 +125,7 @@ class ControllerSettings:
     soft_retries: int = MAX_SOFT_RETRIES
     soft_retry_above_m: float = 0.0
     soft_retry_cooldown: int = 0
+    shared_inputs: int = 1
 
     @property
     def multistage(self) -> bool:
@@ -144,7 +146,7 @@ class ControllerSettings:
                             'elements': self.elements},
             'cost_sample': self.cost_sample, 'model': self.model.as_dict(),
             'uncertainty': self.uncertainty, 'robust_horizon': self.robust_horizon,
-            'weights': self.weights,
+            'shared_inputs': self.shared_inputs, 'weights': self.weights,
             'solver': {'backend': self.solver.backend, 'tol': self.solver.tol,
                        'max_iter': self.solver.max_iter,
                        'first_max_iter': self.solver.first_max_iter, **self.solver.options},
@@ -160,7 +162,7 @@ class ControllerSettings:
         known = {'name', 'horizon', 'Ts', 'collocation', 'cost_sample', 'model', 'uncertainty',
                  'robust_horizon', 'weights', 'solver', 'fallback', 'height_constraint',
                  'soft_height_weight', 'soft_retries', 'soft_retry_above_m',
-                 'soft_retry_cooldown', 'description'}
+                 'soft_retry_cooldown', 'shared_inputs', 'description'}
         for key in data:
             if key not in known:
                 raise SettingsError(key, data[key], f"one of the keys {sorted(known)}")
@@ -206,6 +208,10 @@ class ControllerSettings:
         if uncertainty and robust_horizon == 0:
             raise SettingsError('robust_horizon', 0, f"an integer in [1, {horizon}] when "
                                 "uncertainty is given")
+        shared_inputs = check_int('shared_inputs', data.get('shared_inputs', 1), 1, horizon)
+        if shared_inputs > 1 and not uncertainty:
+            raise SettingsError('shared_inputs', shared_inputs,
+                                "1 when no uncertainty is given (a single scenario)")
         weights = data.get('weights')
         if weights is not None:
             if not isinstance(weights, (list, tuple)):
@@ -232,7 +238,7 @@ class ControllerSettings:
                    uncertainty=uncertainty, robust_horizon=robust_horizon, weights=weights,
                    solver=solver, fallback=fallback, height_constraint=height,
                    soft_height_weight=soft, soft_retries=retries, soft_retry_above_m=above,
-                   soft_retry_cooldown=cooldown)
+                   soft_retry_cooldown=cooldown, shared_inputs=shared_inputs)
 
 
 def _solver_settings(data: Mapping[str, Any]) -> SolverSettings:

@@ -7,6 +7,10 @@ afterwards, so there are ``s**R`` scenarios for ``s`` combinations.
 
 Non-anticipativity: the input at stage ``k`` is shared by all scenarios with the same
 branch history over stages ``0 .. min(k, R) - 1``; the first input is common to all.
+``shared_inputs = M`` (default 1) delays what the controller learns by ``M - 1``
+samples: the input at stage ``k`` is shared by the scenarios with the same history over
+stages ``0 .. min(k - M + 1, R) - 1``, so the first ``M`` inputs are common to all. The
+parameters of each scenario are unchanged; only its freedom to react to them comes later.
 """
 
 from __future__ import annotations
@@ -18,7 +22,7 @@ from typing import Sequence
 import numpy as np
 
 from kite_plant.model import UNCERTAIN_NAMES
-from kite_plant.params import SettingsError
+from kite_plant.params import SettingsError, check_int
 
 
 @dataclass(frozen=True)
@@ -28,6 +32,7 @@ class ScenarioTree:
     ``branch_values``: (s, 3) array, one row ``[E0, c_tilde, v0]`` per branch.
     ``histories``: (S, R) int array, the branch taken at each robust stage per scenario.
     ``weights``: (S,) scenario weights summing to 1.
+    ``shared_inputs``: how many first inputs all scenarios share (1: only the first).
     """
 
     N: int
@@ -35,15 +40,19 @@ class ScenarioTree:
     branch_values: np.ndarray
     histories: np.ndarray
     weights: np.ndarray
+    shared_inputs: int = 1
 
     @classmethod
     def build(cls, N: int, values: dict[str, Sequence[float]], robust_horizon: int = 1,
-              weights: Sequence[float] | None = None) -> 'ScenarioTree':
+              weights: Sequence[float] | None = None,
+              shared_inputs: int = 1) -> 'ScenarioTree':
         """Build the tree from per-parameter value sets.
 
         ``values`` maps each of ``E0``, ``c_tilde``, ``v0`` to a non-empty list of values.
         With one value each the tree has a single scenario (the nominal problem).
+        ``shared_inputs``: the number of first inputs common to all scenarios, in [1, N].
         """
+        shared_inputs = check_int('shared_inputs', shared_inputs, 1, N)
         for name in values:
             if name not in UNCERTAIN_NAMES:
                 raise SettingsError(f"uncertainty.{name}", values[name],
@@ -78,7 +87,8 @@ class ScenarioTree:
             raise SettingsError('robust_horizon', robust_horizon,
                                 f"values giving at most 4096 scenarios (here {n_scen})")
         return cls(N=N, robust_horizon=R, branch_values=branch_values,
-                   histories=histories, weights=w)
+                   histories=histories, weights=w,
+                   shared_inputs=shared_inputs if R else 1)
 
     @classmethod
     def nominal(cls, N: int, p: Sequence[float]) -> 'ScenarioTree':
@@ -100,9 +110,11 @@ class ScenarioTree:
 
         Scenarios with equal keys share the input (non-anticipativity). For stages at
         or after the robust horizon the key is the whole history plus the stage, so
-        each scenario has its own input there.
+        each scenario has its own input there. With ``shared_inputs = M`` the history is
+        the one ``M - 1`` samples earlier.
         """
-        prefix = tuple(int(b) for b in self.histories[scenario, :min(stage, self.robust_horizon)])
+        known = min(max(stage - self.shared_inputs + 1, 0), self.robust_horizon)
+        prefix = tuple(int(b) for b in self.histories[scenario, :known])
         return (stage,) + prefix
 
     def input_nodes(self) -> list[tuple]:

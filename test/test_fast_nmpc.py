@@ -470,6 +470,11 @@ def test_fast_options_name_the_field_and_the_allowed_values():
         FastNMPCOptions(rescue_iter=-1)
     with pytest.raises(SettingsError, match='solver.fast.rescue_budget'):
         FastNMPCOptions(rescue_budget=2.0)
+    values = {'E0': [3.0, 7.0], 'c_tilde': [0.005, 0.04], 'v0': [5.0, 15.0]}
+    shared = OCPDescription(model=KiteModel.create(), tree=ScenarioTree.build(
+        12, values, robust_horizon=1, shared_inputs=3))
+    with pytest.raises(SettingsError, match='shared_inputs.*solver.backend fast'):
+        FastEconomicNMPC(shared, FastNMPCOptions(compile=False))
 
 
 def test_collocation_shooting_map_solves_the_collocation_equations_with_exact_derivatives():

@@ -89,3 +89,21 @@ def test_softened_step_is_retried_from_other_guesses_until_the_robust_plan_is_fe
     r = results[8]
     assert r.success and not r.infeasible and not r.fallback
     assert r.predicted_min_height_m >= desc.h_min - 1e-6
+
+
+def test_shared_inputs_make_the_first_inputs_common_to_every_scenario():
+    """shared_inputs = 3: the plan's first three inputs are one for all eight scenarios,
+    and the height constraint holds in each; later inputs differ."""
+    data = {'name': 'shared', 'horizon': 12, 'model': {'h_min': 100.0},
+            'uncertainty': {'E0': [3.0, 7.0], 'c_tilde': [0.005, 0.04], 'v0': [5.0, 15.0]},
+            'robust_horizon': 1, 'shared_inputs': 3}
+    ctrl = build_controller(ControllerSettings.from_mapping(data))
+    r = ctrl.step(X_INIT)
+    assert r.success
+    xs, us = trajectories(ctrl.nlp, ctrl._w)
+    assert us.shape == (8, 12)
+    for k in range(3):
+        np.testing.assert_allclose(us[:, k], us[0, k], atol=0)
+    assert np.ptp(us[:, 3:], axis=0).max() > 1e-3
+    h = 400.0 * np.sin(xs[:, 1:, 0]) * np.cos(xs[:, 1:, 1])
+    assert h.min() >= 100.0 - 1e-6

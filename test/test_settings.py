@@ -41,6 +41,8 @@ def test_shipped_designs_match_spec_section_3(name):
     ({'uncertainty': {'E0': [3.0, 70.0]}}, 'uncertainty.E0[1]', '[0.5, 30]'),
     ({'uncertainty': {'wind': [1.0]}}, 'uncertainty.wind', 'E0'),
     ({'uncertainty': {'E0': [3.0]}, 'robust_horizon': 0}, 'robust_horizon', '[1, 40]'),
+    ({'uncertainty': {'E0': [3.0]}, 'shared_inputs': 0}, 'shared_inputs', '[1, 40]'),
+    ({'shared_inputs': 3}, 'shared_inputs', 'no uncertainty'),
     ({'solver': {'backend': 'snopt'}}, 'solver.backend', 'ipopt'),
     ({'solver': {'tol': 0.0}}, 'solver.tol', '(0, 1]'),
     ({'fallback': 'pray'}, 'fallback', 'shifted_plan'),

@@ -44,6 +44,25 @@ def test_robust_horizon_2_branches_twice_and_shares_stage_1_inputs_per_parent():
     assert len(tree.input_nodes()) == 1 + 2 + 4 * 8
 
 
+def test_shared_inputs_delay_the_branching_of_the_inputs_not_of_the_parameters():
+    tree = ScenarioTree.build(40, CORNERS, robust_horizon=1, shared_inputs=3)
+    for k in range(3):
+        assert len({tree.input_node(s, k) for s in range(8)}) == 1
+    assert len({tree.input_node(s, 3) for s in range(8)}) == 8
+    assert len(tree.input_nodes()) == 3 + 8 * 37
+    # The scenarios keep their own parameters from the first stage on.
+    assert len({tuple(tree.parameters(s, 0)) for s in range(8)}) == 8
+    # R = 2 with 2 shared inputs: stage 2 is grouped by the first branch, stage 3 free.
+    values = {'E0': [3.0, 7.0], 'c_tilde': [0.028], 'v0': [10.0]}
+    tree2 = ScenarioTree.build(10, values, robust_horizon=2, shared_inputs=2)
+    assert [len({tree2.input_node(s, k) for s in range(4)}) for k in range(5)] == [1, 1, 2, 4, 4]
+    assert ScenarioTree.build(10, values, robust_horizon=2).input_nodes() == \
+        ScenarioTree.build(10, values, robust_horizon=2, shared_inputs=1).input_nodes()
+    for bad in (0, 41, 2.5):
+        with pytest.raises(SettingsError, match=r'shared_inputs.*\[1, 40\]'):
+            ScenarioTree.build(40, CORNERS, shared_inputs=bad)
+
+
 def test_single_values_give_the_nominal_one_scenario_tree():
     tree = ScenarioTree.build(40, {'E0': [5.0], 'c_tilde': [0.028], 'v0': [10.0]},
                               robust_horizon=1)
