@@ -21,7 +21,8 @@ def ocp_description(settings: ControllerSettings) -> OCPDescription:
                           degree=settings.degree, elements=settings.elements,
                           scheme=settings.scheme, h_min=settings.model.h_min,
                           u_max=settings.model.u_max, cost_sample=settings.cost_sample,
-                          nominal_p=tuple(KiteModel.uncertain_vector(settings.model)))
+                          nominal_p=tuple(KiteModel.uncertain_vector(settings.model)),
+                          min_glide_ratio=settings.min_glide_ratio)
 
 
 def build_controller(settings: ControllerSettings, realtime: bool = False):

@@ -134,6 +134,9 @@ class DompcNMPC:
 
     def _build(self) -> None:
         desc, tree = self.desc, self.desc.tree
+        if desc.min_glide_ratio is not None:
+            raise SettingsError('min_glide_ratio', desc.min_glide_ratio,
+                                "null for the do-mpc peer (its inputs are bounded by u_max)")
         if tree.shared_inputs != 1:
             raise SettingsError('shared_inputs', tree.shared_inputs,
                                 "1 for the do-mpc peer (do-mpc's tree shares the first "

@@ -304,6 +304,10 @@ class FastEconomicNMPC:
     # ------------------------------------------------------------------ set-up
     def _build_tree(self) -> None:
         tree = self.desc.tree
+        if self.desc.min_glide_ratio is not None:
+            raise SettingsError('min_glide_ratio', self.desc.min_glide_ratio,
+                                "null with solver.backend fast (its QP bounds every input "
+                                "by u_max)")
         if tree.shared_inputs != 1:
             raise SettingsError('shared_inputs', tree.shared_inputs,
                                 "1 with solver.backend fast (its tree QP shares the first "

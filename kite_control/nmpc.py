@@ -232,6 +232,14 @@ class EconomicNMPC:
     def u_max(self) -> float:
         return self.desc.u_max
 
+    @property
+    def u_first_max(self) -> float:
+        """Largest |u| of the first input: ``u_max``, or less under ``min_glide_ratio``."""
+        b = getattr(self, '_u_first_max', None)
+        if b is None:
+            b = self._u_first_max = self.desc.input_bounds()[self.desc.tree.input_node(0, 0)]
+        return b
+
     def reset(self) -> None:
         self._w = None
         self._plan = None
@@ -443,7 +451,8 @@ class EconomicNMPC:
             else:
                 u = 0.0
                 self._w = w if finite else None
-        u = float(np.clip(u if math.isfinite(u) else 0.0, -self.u_max, self.u_max))
+        b = self.u_first_max
+        u = float(np.clip(u if math.isfinite(u) else 0.0, -b, b))
         return StepResult(u=u, status=status, success=success, infeasible=infeasible,
                           fallback=fallback, iterations=iterations, solve_time_s=elapsed,
                           predicted_min_height_m=pred_min_h,

@@ -18,6 +18,7 @@ A controller design file (``config/<design>.yaml``)::
     solver: {backend: ipopt, tol: 1.0e-8, max_iter: 1000, first_max_iter: 3000}
     fallback: shifted_plan      # shifted_plan | last_iterate
     height_constraint: hard     # hard | soften_on_failure | soft (see below)
+    min_glide_ratio: null       # keep E = E0 - c_tilde u^2 >= this in every scenario
     soft_height_weight: 1.0     # L1 penalty per metre and sample when softened
                                 # (1 = 100 kN of average thrust)
     soft_retries: 8             # 'soft': other guesses tried when a step ends softened
@@ -126,6 +127,7 @@ class ControllerSettings:
     soft_retry_above_m: float = 0.0
     soft_retry_cooldown: int = 0
     shared_inputs: int = 1
+    min_glide_ratio: float | None = None
 
     @property
     def multistage(self) -> bool:
@@ -146,7 +148,8 @@ class ControllerSettings:
                             'elements': self.elements},
             'cost_sample': self.cost_sample, 'model': self.model.as_dict(),
             'uncertainty': self.uncertainty, 'robust_horizon': self.robust_horizon,
-            'shared_inputs': self.shared_inputs, 'weights': self.weights,
+            'shared_inputs': self.shared_inputs, 'min_glide_ratio': self.min_glide_ratio,
+            'weights': self.weights,
             'solver': {'backend': self.solver.backend, 'tol': self.solver.tol,
                        'max_iter': self.solver.max_iter,
                        'first_max_iter': self.solver.first_max_iter, **self.solver.options},
@@ -162,7 +165,7 @@ class ControllerSettings:
         known = {'name', 'horizon', 'Ts', 'collocation', 'cost_sample', 'model', 'uncertainty',
                  'robust_horizon', 'weights', 'solver', 'fallback', 'height_constraint',
                  'soft_height_weight', 'soft_retries', 'soft_retry_above_m',
-                 'soft_retry_cooldown', 'shared_inputs', 'description'}
+                 'soft_retry_cooldown', 'shared_inputs', 'min_glide_ratio', 'description'}
         for key in data:
             if key not in known:
                 raise SettingsError(key, data[key], f"one of the keys {sorted(known)}")
@@ -212,6 +215,10 @@ class ControllerSettings:
         if shared_inputs > 1 and not uncertainty:
             raise SettingsError('shared_inputs', shared_inputs,
                                 "1 when no uncertainty is given (a single scenario)")
+        glide = data.get('min_glide_ratio')
+        if glide is not None:
+            lowest = min([model.E0] + list((uncertainty or {}).get('E0', [])))
+            glide = check_real('min_glide_ratio', glide, 0.0, lowest, high_open=True)
         weights = data.get('weights')
         if weights is not None:
             if not isinstance(weights, (list, tuple)):
@@ -238,7 +245,8 @@ class ControllerSettings:
                    uncertainty=uncertainty, robust_horizon=robust_horizon, weights=weights,
                    solver=solver, fallback=fallback, height_constraint=height,
                    soft_height_weight=soft, soft_retries=retries, soft_retry_above_m=above,
-                   soft_retry_cooldown=cooldown, shared_inputs=shared_inputs)
+                   soft_retry_cooldown=cooldown, shared_inputs=shared_inputs,
+                   min_glide_ratio=glide)
 
 
 def _solver_settings(data: Mapping[str, Any]) -> SolverSettings:

@@ -14,6 +14,7 @@ end (``'end'``).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -51,10 +52,29 @@ class OCPDescription:
     periodic: bool = False
     nominal_p: tuple[float, float, float] | None = None
     soft_height_weight: float = 0.0
+    min_glide_ratio: float | None = None
 
     @property
     def N(self) -> int:
         return self.tree.N
+
+    def input_bounds(self) -> dict[tuple, float]:
+        """Largest |u| of every input node of the tree: ``u_max``, and with
+        ``min_glide_ratio`` also ``sqrt((E0 - min_glide_ratio) / c_tilde)`` of every
+        scenario through the node, so that ``E = E0 - c_tilde u^2`` stays at or above it
+        (the model has the kite fly backwards, climbing, where E < 0)."""
+        tree = self.tree
+        bounds = {key: float(self.u_max) for key in tree.input_nodes()}
+        if self.min_glide_ratio is None:
+            return bounds
+        for s in range(tree.n_scenarios):
+            for k in range(tree.N):
+                E0, c = float(tree.parameters(s, k)[0]), float(tree.parameters(s, k)[1])
+                if c > 0.0:
+                    key = tree.input_node(s, k)
+                    room = max(E0 - self.min_glide_ratio, 0.0)
+                    bounds[key] = min(bounds[key], math.sqrt(room / c))
+        return bounds
 
     def nominal_parameters(self) -> np.ndarray:
         """The design's nominal ``[E0, c_tilde, v0]`` (the mean of the branches if unset)."""
@@ -154,8 +174,9 @@ def build_collocation_nlp(desc: OCPDescription) -> CollocationNLP:
     layout.u_nodes = nodes
     u_vars: dict[tuple, ca.SX] = {}
     u_idx: dict[tuple, int] = {}
+    u_bound = desc.input_bounds()
     for key in nodes:
-        v, idx = new_var('u', 1, -desc.u_max, desc.u_max)
+        v, idx = new_var('u', 1, -u_bound[key], u_bound[key])
         u_vars[key] = v
         u_idx[key] = int(idx[0])
     layout.u_index = np.array([u_idx[k] for k in nodes])

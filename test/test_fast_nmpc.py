@@ -475,6 +475,9 @@ def test_fast_options_name_the_field_and_the_allowed_values():
         12, values, robust_horizon=1, shared_inputs=3))
     with pytest.raises(SettingsError, match='shared_inputs.*solver.backend fast'):
         FastEconomicNMPC(shared, FastNMPCOptions(compile=False))
+    glide = dataclasses.replace(tree_desc(), min_glide_ratio=1.0)
+    with pytest.raises(SettingsError, match='min_glide_ratio.*solver.backend fast'):
+        FastEconomicNMPC(glide, FastNMPCOptions(compile=False))
 
 
 def test_collocation_shooting_map_solves_the_collocation_equations_with_exact_derivatives():
