@@ -304,10 +304,6 @@ class FastEconomicNMPC:
     # ------------------------------------------------------------------ set-up
     def _build_tree(self) -> None:
         tree = self.desc.tree
-        if self.desc.min_glide_ratio is not None:
-            raise SettingsError('min_glide_ratio', self.desc.min_glide_ratio,
-                                "null with solver.backend fast (its QP bounds every input "
-                                "by u_max)")
         if tree.shared_inputs != 1:
             raise SettingsError('shared_inputs', tree.shared_inputs,
                                 "1 with solver.backend fast (its tree QP shares the first "
@@ -324,6 +320,15 @@ class FastEconomicNMPC:
             d = int(topo.dad[n])
             hist[n] = hist[d] + ((int(topo.idxkid[n]),) if topo.stage[n] <= R else ())
         node_of = {(int(topo.stage[n]), hist[n]): n for n in range(Nn)}
+        # Largest |u| per node, scaled (u_max, or less under min_glide_ratio); a node's
+        # input is the tree's input node of its stage and branch history.
+        bounds = self.desc.input_bounds()
+        self.u_bound = np.ones(Nn)
+        for n in range(Nn):
+            k = int(topo.stage[n])
+            if k < N:
+                self.u_bound[n] = bounds[(k,) + hist[n]] / self.desc.u_max
+        self.u_first_max = float(self.u_bound[0] * self.desc.u_max)
         S = tree.n_scenarios
         paths = np.zeros((S, N + 1), dtype=int)
         for s in range(S):
@@ -470,8 +475,8 @@ class FastEconomicNMPC:
         return out[0], out[1], out[2], out[3]
 
     def _init_qp_constants(self, qp: TreeOcpQp) -> None:
-        qp.lb[:, 0] = -1.0
-        qp.ub[:, 0] = 1.0
+        qp.lb[:, 0] = -self.u_bound
+        qp.ub[:, 0] = self.u_bound
         qp.ug[1:, 0] = _BIG
         if self.soft:
             # Slack in H_SCALE metres; the NLP charges soft_weight per metre per scenario.
@@ -552,9 +557,9 @@ class FastEconomicNMPC:
         qp.Q[:] = Hc[:, 1:, 1:]
         qp.r[:, 0] = g[:, 0]
         qp.q[:] = g[:, 1:]
-        # Bounds: inputs in [-1, 1] (scaled), theta in [0, pi/2], phi in [-pi/2, pi/2].
-        qp.lb[:, 0] = -1.0 - it.U
-        qp.ub[:, 0] = 1.0 - it.U
+        # Bounds: inputs within their node bound (scaled), theta in [0, pi/2], phi in [-pi/2, pi/2].
+        qp.lb[:, 0] = -self.u_bound - it.U
+        qp.ub[:, 0] = self.u_bound - it.U
         inner = np.arange(1, Nn)
         off = qp.nu_n[inner]
         qp.lb[inner, off] = -it.X[1:, 0]
@@ -889,7 +894,7 @@ class FastEconomicNMPC:
                 return self._realtime_fallback(it, x0, h, status_qp, viol, t_start, reason)
             return self._ipopt_step(x0, t_start, reason)
         self._it = it
-        u = float(np.clip(it.U[0] * self.u_max, -self.u_max, self.u_max))
+        u = float(np.clip(it.U[0] * self.u_max, -self.u_first_max, self.u_first_max))
         elapsed = time.perf_counter() - t_start
         return StepResult(u=u, status='fast_converged' if converged else 'fast_max_iter',
                           success=True, infeasible=False, fallback=False, iterations=n_iter,
@@ -910,7 +915,8 @@ class FastEconomicNMPC:
         else:
             self._it = self._guess
             u, plan = float(self._guess.U[0]), 'shifted_plan'
-        u = float(np.clip(u * self.u_max if math.isfinite(u) else 0.0, -self.u_max, self.u_max))
+        u = float(np.clip(u * self.u_max if math.isfinite(u) else 0.0,
+                          -self.u_first_max, self.u_first_max))
         infeasible = not usable or viol > self.options.tol_height
         if not usable or h is None:   # the check's simulation is of the iterate
             h = self._rollout_heights(self._it, x0)
@@ -1046,7 +1052,8 @@ class FastEconomicNMPC:
             u = r.u
         else:
             # Shifted plan: the prepared guess holds the previous plan moved one sample.
-            u = float(np.clip(self._guess.U[0] * self.u_max, -self.u_max, self.u_max))
+            u = float(np.clip(self._guess.U[0] * self.u_max, -self.u_first_max,
+                              self.u_first_max))
             self._it = self._guess
         return dataclasses.replace(r, u=u, status=f'ipopt_fallback({reason}):{r.status}',
                                    fallback=True, solve_time_s=time.perf_counter() - t_start)

@@ -165,18 +165,25 @@ def ipopt_first_input_from_fast_solution(fast, y):
     return float(np.asarray(sol['x']).ravel()[nlp.layout.u[0][0]])
 
 
-@pytest.mark.parametrize('desc_fn', [nominal_desc, tree_desc], ids=['nominal', 'tree'])
+def glide_desc():
+    """The tree with min_glide_ratio 2: the first input within sqrt(1 / 0.04) = 5."""
+    return dataclasses.replace(tree_desc(), min_glide_ratio=2.0)
+
+
+@pytest.mark.parametrize('desc_fn', [nominal_desc, tree_desc, glide_desc],
+                         ids=['nominal', 'tree', 'tree_min_glide_ratio'])
 def test_converged_fast_first_input_equals_ipopt_to_0_02(desc_fn):
     """States from a short fast closed loop; at each, IPOPT started at the fast solution
     converges to the same first input (the SQP solves the same OCP, RK4 vs Radau)."""
     desc = desc_fn()
     fast = FastEconomicNMPC(desc, CONVERGED)
+    bound = desc.input_bounds()[desc.tree.input_node(0, 0)]
     sim = sinusoid_plant()
     s = sim.reset()
     compared = 0
     for _ in range(6):
         r = fast.step(s.y)
-        assert r.success
+        assert r.success and abs(r.u) <= bound + 1e-9
         if r.status.startswith('fast'):
             assert r.u == pytest.approx(ipopt_first_input_from_fast_solution(fast, s.y),
                                         abs=0.02)
@@ -475,9 +482,6 @@ def test_fast_options_name_the_field_and_the_allowed_values():
         12, values, robust_horizon=1, shared_inputs=3))
     with pytest.raises(SettingsError, match='shared_inputs.*solver.backend fast'):
         FastEconomicNMPC(shared, FastNMPCOptions(compile=False))
-    glide = dataclasses.replace(tree_desc(), min_glide_ratio=1.0)
-    with pytest.raises(SettingsError, match='min_glide_ratio.*solver.backend fast'):
-        FastEconomicNMPC(glide, FastNMPCOptions(compile=False))
 
 
 def test_collocation_shooting_map_solves_the_collocation_equations_with_exact_derivatives():
