@@ -134,9 +134,6 @@ class DompcNMPC:
 
     def _build(self) -> None:
         desc, tree = self.desc, self.desc.tree
-        if desc.min_glide_ratio is not None:
-            raise SettingsError('min_glide_ratio', desc.min_glide_ratio,
-                                "null for the do-mpc peer (its inputs are bounded by u_max)")
         if tree.shared_inputs != 1:
             raise SettingsError('shared_inputs', tree.shared_inputs,
                                 "1 for the do-mpc peer (do-mpc's tree shares the first "
@@ -185,6 +182,11 @@ class DompcNMPC:
         mpc.bounds['lower', '_x', 'phi'] = -np.pi / 2
         mpc.bounds['upper', '_x', 'phi'] = np.pi / 2
         mpc.set_nl_cons('height', model.tvp['h_min'] - model.aux['h'], ub=0.0)
+        if desc.min_glide_ratio is not None:
+            # Our per-node input bound sqrt((E0 - E_min) / c), as do-mpc's per-scenario
+            # constraint E0 - c u^2 >= E_min on every stage's input.
+            glide = model.p['E0'] - model.p['c_tilde'] * model.u['u'] ** 2
+            mpc.set_nl_cons('glide', desc.min_glide_ratio - glide, ub=0.0)
 
         tvp = mpc.get_tvp_template()
         tvp['_tvp', :, 'h_min'] = desc.h_min

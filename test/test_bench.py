@@ -5,6 +5,7 @@ rest of the suite never imports it.
 """
 
 import contextlib
+import dataclasses
 import io
 import json
 import sys
@@ -167,10 +168,12 @@ def test_dompc_after_warm_up_reaches_our_optimum_at_x_init(standard_pair):
     assert r_peer.predicted_min_height_m >= 100.0 - 1e-5
 
 
-def test_dompc_multistage_tree_maps_onto_ours():
+@pytest.mark.parametrize('glide', [None, 2.0], ids=['u_max', 'min_glide_ratio'])
+def test_dompc_multistage_tree_maps_onto_ours(glide):
     pytest.importorskip('do_mpc')
     from kite_control.dompc_peer import DompcNMPC
-    settings = load_controller_settings('multistage_1')
+    settings = dataclasses.replace(load_controller_settings('multistage_1'),
+                                   min_glide_ratio=glide)
     ours, peer = build_controller(settings), DompcNMPC.from_settings(settings)
     r = ours.step(X_INIT)
     assert r.success
@@ -180,6 +183,17 @@ def test_dompc_multistage_tree_maps_onto_ours():
     assert peer.max_violation_at(opt_x, X_INIT) < 1e-8
     lbg = np.asarray(peer.mpc.nlp_cons_lb).ravel()
     assert np.count_nonzero(lbg == settings.model.h_min) == 8  # sample N of each scenario
+    if glide is not None:
+        # The first input at our bound sqrt((3 - 2) / 0.04) = 5; beyond it do-mpc's
+        # glide constraint of the E0 = 3, c_tilde = 0.04 scenario is violated.
+        assert abs(r.u) <= 5.0 + 1e-9
+        w = np.array(ours._w, dtype=float)
+        w[ours.nlp.layout.u_index[0]] = 6.0
+        beyond = peer.opt_x_from(ours.nlp, w)
+        g = np.asarray(peer._constraints(beyond, peer._parameters(X_INIT))).ravel()
+        # 2 - (3 - 0.04 * 36) = 0.44 above the row's bound of 0, in that scenario alone
+        # (E0 = 3, c_tilde = 0.04, for both wind values).
+        assert np.count_nonzero(np.abs(g - 0.44) < 1e-9) == 2
 
 
 def test_bench_with_dompc_reports_its_figures_and_the_ratio():
