@@ -76,9 +76,10 @@ def test_softened_step_is_retried_from_other_guesses_until_the_robust_plan_is_fe
     # A warm start from the mirror-image state turns the wrong way: from it alone IPOPT
     # ends in a local minimum of the penalised problem, 50 m under h_min, although a
     # plan keeping h_min in all 8 scenarios exists; the retries find it.
-    # (States found with h_min = 100 m, before the designs' 3 m back-off.)
+    # (States found with h_min = 100 m and |u| <= 10 in every scenario, before the
+    # designs' back-off and min_glide_ratio.)
     desc = dataclasses.replace(ocp_description(load_controller_settings('multistage_1')),
-                               h_min=100.0)
+                               h_min=100.0, min_glide_ratio=None)
     here, mirrored = np.radians([23.84, -10.04, 151.52]), np.radians([23.84, 10.04, -151.52])
     results = {}
     for retries in (0, 8):
