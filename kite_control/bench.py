@@ -11,9 +11,10 @@ its own closed loop against its own copy of the same plant:
   measurement needed) is timed apart from ``step()``. By default it runs as under
   ``kite-run --clock realtime`` (``--fast-clock realtime``): no step waits for IPOPT, a
   step outside the fast path's tolerances flies the fast iterate. With
-  ``--fast-clock lockstep`` such steps are re-solved by IPOPT, and the time a
+  ``--fast-clock lockstep`` such steps are re-solved by IPOPT, and the time a step or a
   preparation waits for the background solve (work done on another core, reported on
-  its own) is not counted as the controller's work per sample;
+  its own) is not counted as the controller's work per sample. As in the controller
+  node, the preparation for the next sample runs after the step's command is out;
 - **do-mpc** (when installed): :class:`kite_control.dompc_peer.DompcNMPC`, do-mpc's MPC
   built to the same formulation (model, horizon, Radau degree and elements, scenarios,
   stage cost, height constraint on samples 1..N, bounds, IPOPT tol and MUMPS).
@@ -110,24 +111,27 @@ class Contender:
     heights_m: list[float] = field(default_factory=list)
 
     def take_step(self) -> None:
-        """One timed step of the controller, then one plant sample."""
+        """One timed step of the controller, one plant sample, then (fast path) the
+        timed preparation for the next sample, in the order the controller node keeps:
+        the command goes out first, the preparation runs while the plant flies."""
         x = self.plant.current.y
-        t_prep = 0.0
+        t0 = time.perf_counter()
+        r = self.controller.step(x)
+        t_step = time.perf_counter() - t0
+        # In lock-step the step or the preparation may wait for the background IPOPT
+        # solve (another core's work, timed on its own): the foreground work excludes it.
+        wait_step = float(getattr(self.controller, 'last_wait_s', 0.0)) if self.prepare else 0.0
+        tr = self.plant.step(r.u)
+        t_prep = wait_prep = 0.0
         if self.prepare is not None:
             t0 = time.perf_counter()
             self.prepare()
             t_prep = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        r = self.controller.step(x)
-        t_step = time.perf_counter() - t0
-        tr = self.plant.step(r.u)
+            wait_prep = float(getattr(self.controller, 'last_wait_s', 0.0))
         self.results.append(r)
-        # A lock-step preparation may wait for the background IPOPT solve (another core's
-        # work, timed on its own): the foreground work excludes that wait.
-        wait = float(getattr(self.controller, 'last_wait_s', 0.0)) if self.prepare else 0.0
-        self.feedback_s.append(t_step)
-        self.wait_s.append(wait)
-        self.step_s.append(t_prep - wait + t_step)
+        self.feedback_s.append(t_step - wait_step)
+        self.wait_s.append(wait_step + wait_prep)
+        self.step_s.append(t_step - wait_step + t_prep - wait_prep)
         self.solver_s.append(float(self.solver_time(r)))
         self.thrust_N.append(tr.thrust)
         self.heights_m.append(tr.next.height)
@@ -230,9 +234,9 @@ def warm_up(c: Contender) -> None:
     x = c.plant.current.y
     t0 = time.perf_counter()
     try:
+        r = c.controller.step(x)
         if c.prepare is not None:
             c.prepare()
-        r = c.controller.step(x)
     except Exception as err:  # noqa: BLE001 (one contender failing must not end the run)
         c.error = f'warm-up: {_reason(err)}'
         c.warmup = {'error': c.error, 'traceback': traceback.format_exc(limit=3)}

@@ -59,6 +59,7 @@ H_SCALE = 100.0  # height constraint scaling [m]
 _BIG = 1e4       # "infinite" upper bound of the scaled height constraint
 SLACK_CURVATURE = 1e-4  # quadratic weight of the QP's height slacks (regularisation)
 PREPARE_SOLVERS = ('sqp', 'ipopt', 'ipopt_background')
+MERGE_POINTS = ('prepare', 'step')
 NOT_FINITE = -1   # step status: the iterate could not be linearised (not finite)
 INTEGRATORS = ('rk4', 'collocation')
 
@@ -95,7 +96,12 @@ class FastNMPCOptions:
     background thread for the state ``background_lead`` samples ahead (see
     :class:`FastEconomicNMPC`); ``polish_iter`` then runs in that thread, at the state
     solved for, and ``merge_iter`` SQP iterations in the preparation that merges the
-    plan, at the newest prediction of the sample's state. ``compile``: gcc-compile the
+    plan, at the newest prediction of the sample's state. ``merge_at``: where a
+    background plan joins: ``'prepare'`` (the preparation after the sample it was
+    solved for, polished there by ``merge_iter`` iterations to the next prediction) or
+    ``'step'`` (the start of the step of that sample: its feedback iterations start from
+    the plan solved for the predicted state, with no polish and no shifted plan
+    linearised in the preparation). ``compile``: gcc-compile the
     derivative functions (cached). ``qp``: HPIPM settings. ``ipopt``: settings of
     the IPOPT reference/fallback solver.
     """
@@ -116,6 +122,7 @@ class FastNMPCOptions:
     prepare_solver: Literal['sqp', 'ipopt', 'ipopt_background'] = 'sqp'
     background_lead: int = 4
     merge_iter: int = 1
+    merge_at: Literal['prepare', 'step'] = 'prepare'
     compile: bool = True
     # mu0 100: 13 instead of 18 IPM iterations on multistage_1's tree QP (11 instead of 12
     # on standard_1's), the solution as close to a 1e-10 solve.
@@ -140,6 +147,9 @@ class FastNMPCOptions:
         check_real('solver.fast.tol_height', self.tol_height, 0.0, 100.0)
         check_int('solver.fast.background_lead', self.background_lead, 1, 50)
         check_int('solver.fast.merge_iter', self.merge_iter, 0, 100)
+        if self.merge_at not in MERGE_POINTS:
+            raise SettingsError('solver.fast.merge_at', self.merge_at,
+                                f"one of {list(MERGE_POINTS)}")
         if self.prepare_solver not in PREPARE_SOLVERS:
             raise SettingsError('solver.fast.prepare_solver', self.prepare_solver,
                                 f"one of {list(PREPARE_SOLVERS)}")
@@ -247,7 +257,8 @@ class FastEconomicNMPC:
     (call it after applying a command; ``step`` calls it itself when it was not).
     ``fallback``: what to apply when also IPOPT fails, as in ``EconomicNMPC``.
     ``last_prepare_time_s``: wall time [s] of the last preparation, ``last_wait_s`` the
-    part of it spent waiting for a background solve.
+    time the last preparation or step (whichever ran last) spent waiting for a
+    background solve (lock-step only).
 
     With ``prepare_solver='ipopt_background'`` the preparation before sample j starts,
     when none is running, an IPOPT solve (the reference controller's step, with its
@@ -259,6 +270,8 @@ class FastEconomicNMPC:
     that preparation waits for it, so the closed loop does not depend on timing; with
     ``realtime=True`` nothing waits, and a solve that ends late is shifted to the
     current sample when it is merged (and discarded when N or more samples late).
+    With ``merge_at='step'`` the solve is for the state of its own sample and joins at
+    the start of that sample's step instead (waited for there in lock-step).
     ``background_stats`` counts merged, late and discarded (failed or too late) solves,
     with each solve's wall time.
     """
@@ -290,6 +303,7 @@ class FastEconomicNMPC:
         self._rows_h = None
         self._it: _Iterate | None = None      # last accepted solution
         self._guess: _Iterate | None = None   # prepared (shifted) guess
+        self._guess_linearised = True         # the QP holds the guess's linearisation
         self._prepared = False
         self.last_prepare_time_s = 0.0
         self.last_wait_s = 0.0   # of that, waiting for the background solve (lock-step)
@@ -632,6 +646,7 @@ class FastEconomicNMPC:
         self.reference.reset()
         self._it = None
         self._guess = None
+        self._guess_linearised = True
         self._prepared = False
         self._k = 0
         self.background_stats = _background_counts()
@@ -654,15 +669,25 @@ class FastEconomicNMPC:
         o = self.options
         # The shifted plan's root (the predicted state) needs no simulation.
         it = self._shifted(self._it)
-        job = self._due_background() if o.prepare_solver == 'ipopt_background' else None
+        background = o.prepare_solver == 'ipopt_background'
+        job = self._due_background() if background and o.merge_at == 'prepare' else None
         merged = None
         if job is not None and not o.prepare_iter:
             # The background plan replaces the shifted one: simulate and linearise only
             # the plan kept.
             merged = self._merge(job, it, self._k)
             job = None
+        lazy = background and o.merge_at == 'step' and not o.prepare_iter
         if merged is not None:
             it = merged
+        elif lazy:
+            # The step merges the background plan solved for its sample; the shifted plan
+            # is simulated and linearised there only where none has arrived.
+            self._launch(self._it, self._k, it)
+            self._guess, self._guess_linearised = it, False
+            self._prepared = True
+            self.last_prepare_time_s = time.perf_counter() - t0
+            return
         else:
             out = self._complete_shift(it)
             if not self._assemble(it, out):
@@ -692,9 +717,9 @@ class FastEconomicNMPC:
                     it = merged
                 else:
                     self._assemble(it, self._evaluate(it))
-        if o.prepare_solver == 'ipopt_background' and self._job is None:
-            self._launch(it, self._k)
-        self._guess = it
+        if background and self._job is None:
+            self._launch(it if o.merge_at == 'prepare' else self._it, self._k, it)
+        self._guess, self._guess_linearised = it, True
         self._prepared = True
         self.last_prepare_time_s = time.perf_counter() - t0
 
@@ -735,14 +760,21 @@ class FastEconomicNMPC:
             return job
         return None
 
-    def _launch(self, it: _Iterate, j: int) -> None:
+    def _launch(self, it: _Iterate, j: int, guess: _Iterate) -> None:
+        """Start the background solve due ``background_lead`` samples on, from ``it``
+        (the plan the preparation keeps; with ``merge_at='step'`` the last step's own
+        plan, one sample earlier, since that solve is merged a sample sooner). ``guess``
+        is the preparation's plan (not handed to the thread)."""
+        if self._job is not None:
+            return
         lead = self.options.background_lead
         plan = it
         for _ in range(lead - 1):
             plan = self._advance(plan)[0]
         x_target = self._shifted(plan).X[0].copy()   # the root: no simulation needed
         self._ensure_maps()
-        plan = plan.copy() if plan is it else plan   # the thread's own
+        if plan is it or plan is guess or plan is self._it:
+            plan = plan.copy()                         # the thread's own
         self._job = _BackgroundSolve(self._solve_ahead, (x_target, plan), j + lead)
 
     def _solve_ahead(self, x_target: np.ndarray, plan: _Iterate):
@@ -764,7 +796,8 @@ class FastEconomicNMPC:
                 solved = self._polished(solved, x_target, self._bg_ws)
         return r, solved
 
-    def _merge(self, job: '_BackgroundSolve', it: _Iterate, j: int) -> _Iterate | None:
+    def _merge(self, job: '_BackgroundSolve', it: _Iterate, j: int,
+               iterations: int | None = None) -> _Iterate | None:
         if job.error is not None:
             raise RuntimeError(f'background IPOPT solve failed: {job.error!r}') from job.error
         r, new = job.result
@@ -781,7 +814,8 @@ class FastEconomicNMPC:
         # ago); merge_iter SQP iterations take it to the newest prediction of this
         # sample's state.
         x_pred = it.X[0].copy()
-        new = self._polished(new, x_pred, iterations=self.options.merge_iter)
+        new = self._polished(new, x_pred, iterations=self.options.merge_iter
+                             if iterations is None else iterations)
         if not self._assemble(new, self._evaluate(new)):
             # The caller linearises the plan it keeps instead.
             stats['discarded'] += 1
@@ -826,6 +860,7 @@ class FastEconomicNMPC:
         if x0.shape != (3,) or not np.isfinite(x0).all():
             raise ValueError(f"state must be 3 finite numbers [theta, phi, psi], got {x0}")
         t_start = time.perf_counter()
+        self.last_wait_s = 0.0
         self._k += 1
         if self._it is None:
             return self._cold_step(x0, t_start)
@@ -834,6 +869,22 @@ class FastEconomicNMPC:
         self._prepared = False
         it = self._guess.copy()
         o = self.options
+        if o.merge_at == 'step' and o.prepare_solver == 'ipopt_background':
+            # The background plan solved for this sample's predicted state (shifted on
+            # if late) is the feedback's starting point, linearised there.
+            # A late plan (real time), shifted on, is polished by merge_iter iterations
+            # to this sample's prediction first.
+            job = self._due_background()
+            merged = None if job is None else self._merge(
+                job, it, self._k, iterations=0 if job.target == self._k else None)
+            if merged is not None:
+                it = merged
+            elif not self._guess_linearised or job is not None:
+                if not self._guess_linearised:
+                    self._complete_shift(it)
+                    self._guess, self._guess_linearised = it.copy(), True
+                if not self._assemble(it, self._evaluate(it)):
+                    return self._ipopt_step(x0, t_start, 'not_finite')
         t_eval = t_qp = 0.0
         status_qp, qp_iters, n_iter, converged = 0, 0, 0, False
         limit = o.max_iter

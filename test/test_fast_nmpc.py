@@ -290,16 +290,20 @@ def test_advanced_step_closed_loop_follows_the_ipopt_closed_loop():
 BACKGROUND = dict(prepare_iter=0, max_iter=2, prepare_solver='ipopt_background')
 
 
-def test_background_ipopt_in_lockstep_is_reproducible_and_follows_the_ipopt_closed_loop():
+@pytest.mark.parametrize('merge_at', ['prepare', 'step'])
+def test_background_ipopt_in_lockstep_is_reproducible_and_follows_the_ipopt_closed_loop(
+        merge_at):
     """prepare_solver='ipopt_background', lead 2: one IPOPT solve per 2 samples, each
     waited for at its sample (realtime=False), so two runs give the same inputs; the
-    closed loop stays with the converged IPOPT one."""
+    closed loop stays with the converged IPOPT one, whether the plan joins in the
+    preparation or at the start of its sample's step."""
     steps = 18
     T_ip, H_ip, r_ip, _ = closed_loop(EconomicNMPC(nominal_desc()), steps)
     runs = []
     for _ in range(2):
         fast = FastEconomicNMPC(nominal_desc(),
-                                FastNMPCOptions(**BACKGROUND, background_lead=2))
+                                FastNMPCOptions(**BACKGROUND, background_lead=2,
+                                                merge_at=merge_at))
         T_f, H_f, r_f, _ = closed_loop(fast, steps)
         fast.close()
         runs.append([r.u for r in r_f])
@@ -313,10 +317,12 @@ def test_background_ipopt_in_lockstep_is_reproducible_and_follows_the_ipopt_clos
     assert runs[0] == runs[1]
 
 
-def test_background_ipopt_in_realtime_never_waits_and_merges_late_solves():
+@pytest.mark.parametrize('merge_at', ['prepare', 'step'])
+def test_background_ipopt_in_realtime_never_waits_and_merges_late_solves(merge_at):
     """realtime=True: a background solve slower than the samples (held 1 s here) does not
     delay any step or preparation; it is merged, shifted, when it ends."""
-    fast = FastEconomicNMPC(nominal_desc(), FastNMPCOptions(**BACKGROUND, background_lead=1),
+    fast = FastEconomicNMPC(nominal_desc(), FastNMPCOptions(**BACKGROUND, background_lead=1,
+                                                            merge_at=merge_at),
                             realtime=True)
     solve = fast._solve_ahead
 
@@ -477,6 +483,8 @@ def test_fast_options_name_the_field_and_the_allowed_values():
         FastNMPCOptions(rescue_iter=-1)
     with pytest.raises(SettingsError, match='solver.fast.rescue_budget'):
         FastNMPCOptions(rescue_budget=2.0)
+    with pytest.raises(SettingsError, match="solver.fast.merge_at.*'step'"):
+        FastNMPCOptions(merge_at='feedback')
     values = {'E0': [3.0, 7.0], 'c_tilde': [0.005, 0.04], 'v0': [5.0, 15.0]}
     shared = OCPDescription(model=KiteModel.create(), tree=ScenarioTree.build(
         12, values, robust_horizon=1, shared_inputs=3))
