@@ -571,7 +571,8 @@ class FastEconomicNMPC:
         qp.Q[:] = Hc[:, 1:, 1:]
         qp.r[:, 0] = g[:, 0]
         qp.q[:] = g[:, 1:]
-        # Bounds: inputs within their node bound (scaled), theta in [0, pi/2], phi in [-pi/2, pi/2].
+        # Bounds: inputs within their node's bound (scaled), theta in [0, pi/2],
+        # phi in [-pi/2, pi/2].
         qp.lb[:, 0] = -self.u_bound - it.U
         qp.ub[:, 0] = self.u_bound - it.U
         inner = np.arange(1, Nn)

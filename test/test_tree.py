@@ -55,7 +55,8 @@ def test_shared_inputs_delay_the_branching_of_the_inputs_not_of_the_parameters()
     # R = 2 with 2 shared inputs: stage 2 is grouped by the first branch, stage 3 free.
     values = {'E0': [3.0, 7.0], 'c_tilde': [0.028], 'v0': [10.0]}
     tree2 = ScenarioTree.build(10, values, robust_horizon=2, shared_inputs=2)
-    assert [len({tree2.input_node(s, k) for s in range(4)}) for k in range(5)] == [1, 1, 2, 4, 4]
+    groups = [len({tree2.input_node(s, k) for s in range(4)}) for k in range(5)]
+    assert groups == [1, 1, 2, 4, 4]
     assert ScenarioTree.build(10, values, robust_horizon=2).input_nodes() == \
         ScenarioTree.build(10, values, robust_horizon=2, shared_inputs=1).input_nodes()
     for bad in (0, 41, 2.5):
