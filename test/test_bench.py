@@ -9,6 +9,7 @@ import dataclasses
 import io
 import json
 import sys
+import time
 
 import numpy as np
 import pytest
@@ -82,6 +83,47 @@ def test_fast_path_is_timed_or_its_absence_explained():
         assert fast['standard_1']['steps'] == 1
         assert r['ours']['standard_1']['path'] in ('ipopt', 'fast')
     assert r['config']['fast_clock'] == 'realtime'
+
+
+def test_fast_contender_prepares_after_its_step_and_waits_are_not_counted():
+    """As in the controller node: step (command out), plant sample, then the
+    preparation for the next sample; time spent waiting for the background solve in
+    either is left out of the controller's work per sample."""
+    from kite_control.nmpc import StepResult
+    calls, took = [], []
+
+    class Controller:
+        last_wait_s = 0.0
+
+        def step(self, x):
+            t0 = time.perf_counter()
+            calls.append('step')
+            time.sleep(0.02)
+            self.last_wait_s = 0.015
+            took.append(time.perf_counter() - t0)
+            return StepResult(u=0.0, status='fake', success=True, infeasible=False,
+                              fallback=False, iterations=1, solve_time_s=0.02,
+                              predicted_min_height_m=110.0, predicted_avg_thrust_kN=250.0)
+
+        def prepare(self):
+            t0 = time.perf_counter()
+            calls.append('prepare')
+            time.sleep(0.03)
+            self.last_wait_s = 0.02
+            took.append(time.perf_counter() - t0)
+
+    ctrl = Controller()
+    c = bench.Contender('ours_fast', 'fake', ctrl, bench.make_plant(0.3), 0.0,
+                        lambda r: r.solve_time_s, prepare=ctrl.prepare)
+    c.take_step()
+    c.take_step()
+    assert calls == ['step', 'prepare', 'step', 'prepare']
+    assert len(c.thrust_N) == 2 and c.plant.current.k == 2
+    for i, (fb, total, wait) in enumerate(zip(c.feedback_s, c.step_s, c.wait_s)):
+        t_step, t_prep = took[2 * i], took[2 * i + 1]
+        assert wait == pytest.approx(0.035)
+        assert fb == pytest.approx(t_step - 0.015, abs=2e-3)
+        assert total == pytest.approx(t_step - 0.015 + t_prep - 0.02, abs=4e-3)
 
 
 def test_bad_fast_clock_is_refused_by_name(capsys):
