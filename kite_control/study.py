@@ -97,6 +97,16 @@ class StudyRun:
         return cfg
 
 
+def expected_cost(run: StudyRun) -> float:
+    """A run's relative solve cost: scenarios x horizon of its design (a multi-stage
+    step of 8 scenarios costs roughly 8 nominal ones)."""
+    s = load_controller_settings(run.controller)
+    scenarios = 1
+    for values in (s.uncertainty or {}).values():
+        scenarios *= len(values)
+    return float(s.horizon * scenarios ** max(s.robust_horizon, 1) * run.duration)
+
+
 def kite_run_command() -> list[str]:
     script = Path(sys.executable).parent / 'kite-run'
     return [str(script)] if script.is_file() else [sys.executable, '-m', 'kite_control.run']
@@ -177,10 +187,15 @@ class Study:
         return [self._finished(r) or {'complete': False, 'pending': True} for r in runs]
 
     def run_all(self, runs: list[StudyRun]) -> list[dict]:
+        """Run what is not finished, the most expensive designs first (so that with
+        several jobs no long multi-stage run is left alone at the end); the summaries
+        come back in the order of ``runs``."""
         self.out.mkdir(parents=True, exist_ok=True)
+        order = sorted(range(len(runs)), key=lambda i: -expected_cost(runs[i]))
         pool = ThreadPoolExecutor(max_workers=self.jobs)
         try:
-            return list(pool.map(lambda r: self._execute(r, len(runs)), runs))
+            futures = {i: pool.submit(self._execute, runs[i], len(runs)) for i in order}
+            return [futures[i].result() for i in range(len(runs))]
         except KeyboardInterrupt:
             # Ctrl-C or SIGTERM: stop the running kite-run processes (each stops its
             # nodes); unfinished runs are run again on resume.

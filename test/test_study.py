@@ -6,6 +6,7 @@ import sys
 from pathlib import Path
 
 from kite_control.run import RunConfig
+from kite_control import study
 from kite_control.study import clean
 
 STUDY = [sys.executable, '-m', 'kite_control.study']
@@ -93,3 +94,22 @@ def test_table4_average_rows_follow_the_rule_and_the_published_cases(tmp_path):
     assert abs(published['a'] - sum(100 + E0 + 100 * c for E0, c in kept) / 7) < 1e-9
     md = (tmp_path / 't4.md').read_text()
     assert 'average over the published 7 cases' in md
+
+
+def test_runs_start_with_the_most_expensive_designs_and_report_in_grid_order(
+        tmp_path, monkeypatch):
+    """Longest first: the 8-scenario N = 60 design, then N = 40 multi-stage, then the
+    nominal N = 60, then the nominal N = 40 ones; summaries keep the grid's order."""
+    started = []
+
+    def execute(self, run, total):
+        started.append(run.controller)
+        return {'run_id': run.run_id}
+
+    monkeypatch.setattr(study.Study, '_execute', execute)
+    names = ['standard_1', 'standard_2', 'standard_3', 'multistage_1', 'multistage_2']
+    runs = study.grid_runs(names, [{'E0': 5.0, 'c_tilde': 0.028}], 150.0, dict(study.SINUSOID),
+                           'observe')
+    out = study.Study(tmp_path, jobs=1).run_all(runs)
+    assert [o['run_id'] for o in out] == [r.run_id for r in runs]
+    assert started == ['multistage_2', 'multistage_1', 'standard_3', 'standard_1', 'standard_2']
