@@ -957,21 +957,29 @@ class FastEconomicNMPC:
                            status_qp: int, viol: float, t_start: float,
                            reason: str) -> StepResult:
         """In real time a step outside the tolerances is not re-solved by IPOPT (that
-        takes many samples): the iterate is flown when the QP solved and it is finite,
-        reported infeasible when its prediction misses h_min by more than ``tol_height``;
-        otherwise the prepared (shifted) plan is flown. The background solve goes on."""
+        takes many samples): of the iterate (when the QP solved and it is finite) and the
+        prepared (shifted) plan, the iterate is flown unless the plan's inputs, simulated
+        from the measured state, keep the kite more than ``tol_height`` higher (on a
+        loaded machine an iterate predicting -270 m was flown for 271 steps); the step
+        is reported infeasible when the plan flown misses h_min by more than
+        ``tol_height`` (or the QP failed). The background solve goes on."""
         usable = status_qp in (0, 1) and it.finite()
-        if usable:
-            self._it = it
+        h_it = h if usable else None
+        if usable and h_it is None:
+            h_it = self._rollout_heights(it, x0)
+        h_guess = self._rollout_heights(self._guess, x0).copy()
+        low_it = float(h_it.min()) if h_it is not None and np.isfinite(h_it).all() else -math.inf
+        low_guess = float(h_guess.min()) if np.isfinite(h_guess).all() else -math.inf
+        if usable and low_guess <= low_it + self.options.tol_height:
+            self._it, h = it, h_it
             u, plan = float(it.U[0]), 'iterate'
         else:
-            self._it = self._guess
+            self._it, h = self._guess, h_guess
             u, plan = float(self._guess.U[0]), 'shifted_plan'
         u = float(np.clip(u * self.u_max if math.isfinite(u) else 0.0,
                           -self.u_first_max, self.u_first_max))
+        viol = self.desc.h_min - float(h.min()) if np.isfinite(h).all() else math.inf
         infeasible = not usable or viol > self.options.tol_height
-        if not usable or h is None:   # the check's simulation is of the iterate
-            h = self._rollout_heights(self._it, x0)
         return StepResult(u=u, status=f'realtime_fallback({reason}):{plan}', success=usable,
                           infeasible=infeasible, fallback=True,
                           iterations=self.timing.get('sqp_iterations', 0),

@@ -354,7 +354,8 @@ def test_background_ipopt_in_realtime_never_waits_and_merges_late_solves(merge_a
 def test_realtime_step_outside_the_tolerances_flies_the_iterate_without_ipopt():
     """realtime=True: a step whose prediction misses h_min by more than tol_height (here
     every step: tol_height 0 on a design whose h_min is above the kite's reach) is not
-    re-solved by IPOPT; it flies the fast iterate, flagged fallback and infeasible."""
+    re-solved by IPOPT; it flies the fast iterate (or, with tol_height 0, the shifted plan
+    where that flies any higher), flagged fallback and infeasible."""
     desc = OCPDescription(model=KiteModel.create(), tree=nominal_desc().tree, h_min=400.0)
     fast = FastEconomicNMPC(desc, FastNMPCOptions(tol_height=0.0), realtime=True,
                             height='soft', soft_weight=1.0, retries=0)
@@ -371,9 +372,40 @@ def test_realtime_step_outside_the_tolerances_flies_the_iterate_without_ipopt():
         r = fast.step(s.y)
         s = sim.step(r.u).next
         assert r.fallback and r.infeasible
-        assert r.status.startswith('realtime_fallback(') and r.status.endswith(':iterate')
+        assert r.status.startswith('realtime_fallback(')
+        assert r.status.endswith((':iterate', ':shifted_plan'))
         assert -10.0 <= r.u <= 10.0 and r.predicted_min_height_m < 400.0
         assert r.solve_time_s < 0.5
+    fast.close()
+
+
+def test_realtime_fallback_flies_the_shifted_plan_when_the_iterate_would_fly_lower():
+    """Of the iterate and the prepared plan, real time flies the one whose inputs keep
+    the kite higher (by more than tol_height) when simulated from the measured state:
+    an iterate holding u = -5 for the whole horizon (down to far below h_min) loses to
+    the shifted plan; an iterate as good as the plan is flown."""
+    fast = FastEconomicNMPC(nominal_desc(), FastNMPCOptions(), realtime=True)
+    sim = sinusoid_plant()
+    s = sim.reset()
+    for _ in range(3):
+        r = fast.step(s.y)
+        s = sim.step(r.u).next
+        fast.prepare()
+    bad = fast._guess.copy()
+    bad.U[:] = -0.5
+    h_bad = fast._rollout_heights(bad, s.y).copy()
+    h_plan = fast._rollout_heights(fast._guess, s.y).copy()
+    assert h_bad.min() < H_MIN - 20.0 and h_plan.min() > h_bad.min() + 20.0
+    r = fast._realtime_fallback(bad, s.y, h_bad, 0, H_MIN - h_bad.min(), time.perf_counter(),
+                                'test')
+    assert r.status.endswith(':shifted_plan') and r.fallback and r.success
+    assert r.u == pytest.approx(float(fast._guess.U[0]) * 10.0, abs=1e-12)
+    assert r.predicted_min_height_m == pytest.approx(h_plan.min(), abs=1e-9)
+    assert r.infeasible == (H_MIN - h_plan.min() > fast.options.tol_height)
+    same = fast._guess.copy()
+    r = fast._realtime_fallback(same, s.y, h_plan, 0, H_MIN - h_plan.min(),
+                                time.perf_counter(), 'test')
+    assert r.status.endswith(':iterate')
     fast.close()
 
 
