@@ -342,7 +342,7 @@ class FastEconomicNMPC:
             k = int(topo.stage[n])
             if k < N:
                 self.u_bound[n] = bounds[(k,) + hist[n]] / self.desc.u_max
-        self.u_first_max = float(self.u_bound[0] * self.desc.u_max)
+        self.u_first_max = self.desc.first_input_bound()
         S = tree.n_scenarios
         paths = np.zeros((S, N + 1), dtype=int)
         for s in range(S):
@@ -678,17 +678,13 @@ class FastEconomicNMPC:
             # the plan kept.
             merged = self._merge(job, it, self._k)
             job = None
-        lazy = background and o.merge_at == 'step' and not o.prepare_iter
+        linearised = True
         if merged is not None:
             it = merged
-        elif lazy:
+        elif background and o.merge_at == 'step' and not o.prepare_iter:
             # The step merges the background plan solved for its sample; the shifted plan
             # is simulated and linearised there only where none has arrived.
-            self._launch(self._it, self._k, it)
-            self._guess, self._guess_linearised = it, False
-            self._prepared = True
-            self.last_prepare_time_s = time.perf_counter() - t0
-            return
+            linearised = False
         else:
             out = self._complete_shift(it)
             if not self._assemble(it, out):
@@ -719,8 +715,8 @@ class FastEconomicNMPC:
                 else:
                     self._assemble(it, self._evaluate(it))
         if background and self._job is None:
-            self._launch(it if o.merge_at == 'prepare' else self._it, self._k, it)
-        self._guess, self._guess_linearised = it, True
+            self._launch(it if o.merge_at == 'prepare' else self._it, self._k)
+        self._guess, self._guess_linearised = it, linearised
         self._prepared = True
         self.last_prepare_time_s = time.perf_counter() - t0
 
@@ -761,21 +757,17 @@ class FastEconomicNMPC:
             return job
         return None
 
-    def _launch(self, it: _Iterate, j: int, guess: _Iterate) -> None:
+    def _launch(self, it: _Iterate, j: int) -> None:
         """Start the background solve due ``background_lead`` samples on, from ``it``
         (the plan the preparation keeps; with ``merge_at='step'`` the last step's own
-        plan, one sample earlier, since that solve is merged a sample sooner). ``guess``
-        is the preparation's plan (not handed to the thread)."""
-        if self._job is not None:
-            return
+        plan, one sample earlier, since that solve is merged a sample sooner)."""
         lead = self.options.background_lead
         plan = it
         for _ in range(lead - 1):
             plan = self._advance(plan)[0]
         x_target = self._shifted(plan).X[0].copy()   # the root: no simulation needed
         self._ensure_maps()
-        if plan is it or plan is guess or plan is self._it:
-            plan = plan.copy()                         # the thread's own
+        plan = plan.copy() if plan is it else plan   # the thread's own
         self._job = _BackgroundSolve(self._solve_ahead, (x_target, plan), j + lead)
 
     def _solve_ahead(self, x_target: np.ndarray, plan: _Iterate):
@@ -943,7 +935,7 @@ class FastEconomicNMPC:
             else:
                 reason = f"defect={defect:.1e},violation={viol:.2f}m"
             if self.realtime:
-                return self._realtime_fallback(it, x0, h, status_qp, viol, t_start, reason)
+                return self._realtime_fallback(it, x0, h, status_qp, t_start, reason)
             return self._ipopt_step(x0, t_start, reason)
         self._it = it
         u = float(np.clip(it.U[0] * self.u_max, -self.u_first_max, self.u_first_max))
@@ -954,8 +946,7 @@ class FastEconomicNMPC:
                           predicted_avg_thrust_kN=-float(chk[:, 3].sum()) * THRUST_SCALE / 1e3)
 
     def _realtime_fallback(self, it: _Iterate, x0: np.ndarray, h: np.ndarray | None,
-                           status_qp: int, viol: float, t_start: float,
-                           reason: str) -> StepResult:
+                           status_qp: int, t_start: float, reason: str) -> StepResult:
         """In real time a step outside the tolerances is not re-solved by IPOPT (that
         takes many samples): of the iterate (when the QP solved and it is finite) and the
         prepared (shifted) plan, the iterate is flown unless the plan's inputs, simulated
@@ -967,7 +958,7 @@ class FastEconomicNMPC:
         h_it = h if usable else None
         if usable and h_it is None:
             h_it = self._rollout_heights(it, x0)
-        h_guess = self._rollout_heights(self._guess, x0).copy()
+        h_guess = self._rollout_heights(self._guess, x0)
         low_it = float(h_it.min()) if h_it is not None and np.isfinite(h_it).all() else -math.inf
         low_guess = float(h_guess.min()) if np.isfinite(h_guess).all() else -math.inf
         if usable and low_guess <= low_it + self.options.tol_height:

@@ -208,6 +208,8 @@ class EconomicNMPC:
         if height != 'hard' and not soft_weight > 0:
             raise ValueError(f"height {height!r} needs soft_weight > 0, got {soft_weight}")
         self.desc = desc
+        #: Largest |u| of the first input: ``u_max``, or less under ``min_glide_ratio``.
+        self.u_first_max = desc.first_input_bound()
         self.height = height
         self.retries = retries
         self.retry_above_m = retry_above_m
@@ -231,14 +233,6 @@ class EconomicNMPC:
     @property
     def u_max(self) -> float:
         return self.desc.u_max
-
-    @property
-    def u_first_max(self) -> float:
-        """Largest |u| of the first input: ``u_max``, or less under ``min_glide_ratio``."""
-        b = getattr(self, '_u_first_max', None)
-        if b is None:
-            b = self._u_first_max = self.desc.input_bounds()[self.desc.tree.input_node(0, 0)]
-        return b
 
     def reset(self) -> None:
         self._w = None

@@ -76,6 +76,10 @@ class OCPDescription:
                     bounds[key] = min(bounds[key], math.sqrt(room / c))
         return bounds
 
+    def first_input_bound(self) -> float:
+        """Largest |u| of the first input (common to all scenarios)."""
+        return self.input_bounds()[self.tree.input_node(0, 0)]
+
     def nominal_parameters(self) -> np.ndarray:
         """The design's nominal ``[E0, c_tilde, v0]`` (the mean of the branches if unset)."""
         if self.nominal_p is not None:

@@ -396,15 +396,13 @@ def test_realtime_fallback_flies_the_shifted_plan_when_the_iterate_would_fly_low
     h_bad = fast._rollout_heights(bad, s.y).copy()
     h_plan = fast._rollout_heights(fast._guess, s.y).copy()
     assert h_bad.min() < H_MIN - 20.0 and h_plan.min() > h_bad.min() + 20.0
-    r = fast._realtime_fallback(bad, s.y, h_bad, 0, H_MIN - h_bad.min(), time.perf_counter(),
-                                'test')
+    r = fast._realtime_fallback(bad, s.y, h_bad, 0, time.perf_counter(), 'test')
     assert r.status.endswith(':shifted_plan') and r.fallback and r.success
     assert r.u == pytest.approx(float(fast._guess.U[0]) * 10.0, abs=1e-12)
     assert r.predicted_min_height_m == pytest.approx(h_plan.min(), abs=1e-9)
     assert r.infeasible == (H_MIN - h_plan.min() > fast.options.tol_height)
     same = fast._guess.copy()
-    r = fast._realtime_fallback(same, s.y, h_plan, 0, H_MIN - h_plan.min(),
-                                time.perf_counter(), 'test')
+    r = fast._realtime_fallback(same, s.y, h_plan, 0, time.perf_counter(), 'test')
     assert r.status.endswith(':iterate')
     fast.close()
 
