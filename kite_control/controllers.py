@@ -12,11 +12,16 @@ from kite_plant.model import KiteModel
 from kite_plant.params import SettingsError
 
 
-def ocp_description(settings: ControllerSettings) -> OCPDescription:
-    """The OCP a design describes: its model, scenario tree and collocation."""
-    tree = ScenarioTree.build(settings.horizon, settings.scenario_values(),
+def scenario_tree(settings: ControllerSettings) -> ScenarioTree:
+    """The scenario tree a design describes (one scenario for a nominal design)."""
+    return ScenarioTree.build(settings.horizon, settings.scenario_values(),
                               robust_horizon=settings.robust_horizon if settings.multistage else 0,
                               weights=settings.weights, shared_inputs=settings.shared_inputs)
+
+
+def ocp_description(settings: ControllerSettings) -> OCPDescription:
+    """The OCP a design describes: its model, scenario tree and collocation."""
+    tree = scenario_tree(settings)
     return OCPDescription(model=KiteModel.create(settings.model), tree=tree, Ts=settings.Ts,
                           degree=settings.degree, elements=settings.elements,
                           scheme=settings.scheme, h_min=settings.model.h_min,

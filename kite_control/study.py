@@ -28,6 +28,7 @@ from pathlib import Path
 import numpy as np
 import yaml
 
+from kite_control.controllers import scenario_tree
 from kite_control.launch import stop_signals_as_interrupt
 from kite_control.settings import load_controller_settings, load_yaml, resolve_design
 from kite_plant.params import KiteParameters, SettingsError, check_int, check_real
@@ -101,10 +102,7 @@ def expected_cost(run: StudyRun) -> float:
     """A run's relative solve cost: scenarios x horizon of its design (a multi-stage
     step of 8 scenarios costs roughly 8 nominal ones)."""
     s = load_controller_settings(run.controller)
-    scenarios = 1
-    for values in (s.uncertainty or {}).values():
-        scenarios *= len(values)
-    return float(s.horizon * scenarios ** max(s.robust_horizon, 1) * run.duration)
+    return float(s.horizon * scenario_tree(s).n_scenarios * run.duration)
 
 
 def kite_run_command() -> list[str]:
