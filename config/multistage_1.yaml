@@ -18,14 +18,17 @@ uncertainty:
   c_tilde: [0.005, 0.04]
   v0: [5.0, 15.0]
 robust_horizon: 1
-# E = E0 - c_tilde u^2 >= 1 in every scenario, i.e. |u| <= sqrt((E0 - 1) / c_tilde): only
-# the E0 = 3, c_tilde = 0.04 corner is held (to 7.07, and with it the shared first input).
+# E = E0 - c_tilde u^2 >= 1 in every scenario: every input of every scenario within the
+# smallest sqrt((E0 - 1) / c_tilde) of the tree, 7.07 (the E0 = 3, c_tilde = 0.04 corner).
 # At u = 10 that corner has E = -1, where the model flies the kite backwards and upwards;
 # plans leaned on it while the true kite, at E0 = 5, c_tilde = 0.04 (E = 1) or E0 = 3,
 # c_tilde = 0.028 (E = 0.2), neither turned nor climbed: multistage_1 with u = -10 for 25
 # samples down to 95.97 m on (5, 0.04), multistage_2 with u = 10 for 24 samples down to
 # 89.83 m on (3, 0.028). The fastest turn of a true kite is at u = sqrt(E0 / (3 c)), 6.45
-# and 5.98 there.
+# and 5.98 there. The bound is on every input, not only on that corner's: each later
+# input of a plan is some step's shared first input in the closed loop, held to 7.07.
+# (Bounding only that corner's inputs, multistage_2 on E0 = 7, c_tilde = 0.005 dived
+# with its first input at -7.07 and went down to 98.97 m at t = 103 s.)
 min_glide_ratio: 1.0
 weights: null
 solver: {backend: ipopt, tol: 1.0e-8, max_iter: 1000, first_max_iter: 3000}

@@ -175,18 +175,16 @@ class DompcNMPC:
         # After setup the model's own symbols (model.aux, model.tvp) carry the expressions.
         mpc.set_objective(mterm=ca.SX(0.0), lterm=-model.aux['T_F'] / (THRUST_SCALE * N))
         mpc.set_rterm(u=0.0)  # no input-move penalty (and no 2 s warning sleep)
-        mpc.bounds['lower', '_u', 'u'] = -desc.u_max
-        mpc.bounds['upper', '_u', 'u'] = desc.u_max
+        # u_max, or under min_glide_ratio our common bound: the smallest
+        # sqrt((E0 - E_min) / c) of the scenarios, on every input of every scenario.
+        u_bound = desc.first_input_bound()
+        mpc.bounds['lower', '_u', 'u'] = -u_bound
+        mpc.bounds['upper', '_u', 'u'] = u_bound
         mpc.bounds['lower', '_x', 'theta'] = 0.0
         mpc.bounds['upper', '_x', 'theta'] = np.pi / 2
         mpc.bounds['lower', '_x', 'phi'] = -np.pi / 2
         mpc.bounds['upper', '_x', 'phi'] = np.pi / 2
         mpc.set_nl_cons('height', model.tvp['h_min'] - model.aux['h'], ub=0.0)
-        if desc.min_glide_ratio is not None:
-            # Our per-node input bound sqrt((E0 - E_min) / c), as do-mpc's per-scenario
-            # constraint E0 - c u^2 >= E_min on every stage's input.
-            glide = model.p['E0'] - model.p['c_tilde'] * model.u['u'] ** 2
-            mpc.set_nl_cons('glide', desc.min_glide_ratio - glide, ub=0.0)
 
         tvp = mpc.get_tvp_template()
         tvp['_tvp', :, 'h_min'] = desc.h_min

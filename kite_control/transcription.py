@@ -60,21 +60,24 @@ class OCPDescription:
 
     def input_bounds(self) -> dict[tuple, float]:
         """Largest |u| of every input node of the tree: ``u_max``, and with
-        ``min_glide_ratio`` also ``sqrt((E0 - min_glide_ratio) / c_tilde)`` of every
-        scenario through the node, so that ``E = E0 - c_tilde u^2`` stays at or above it
-        (the model has the kite fly backwards, climbing, where E < 0)."""
+        ``min_glide_ratio`` the smallest ``sqrt((E0 - min_glide_ratio) / c_tilde)`` of the
+        tree's scenarios, at every node: ``E = E0 - c_tilde u^2`` stays at or above it in
+        every scenario (the model has the kite fly backwards, climbing, where E < 0).
+        Every node has that bound, not only those of the scenarios that need it: in the
+        closed loop each later input of a scenario is some step's first input, which is
+        common to all scenarios and so held to the smallest bound. (With the bound on
+        that corner's inputs alone, multistage_2 on E0 = 7, c_tilde = 0.005 dived with
+        its first input at the bound and went down to 98.97 m.)"""
         tree = self.tree
-        bounds = {key: float(self.u_max) for key in tree.input_nodes()}
-        if self.min_glide_ratio is None:
-            return bounds
-        for s in range(tree.n_scenarios):
-            for k in range(tree.N):
-                E0, c = float(tree.parameters(s, k)[0]), float(tree.parameters(s, k)[1])
-                if c > 0.0:
-                    key = tree.input_node(s, k)
-                    room = max(E0 - self.min_glide_ratio, 0.0)
-                    bounds[key] = min(bounds[key], math.sqrt(room / c))
-        return bounds
+        bound = float(self.u_max)
+        if self.min_glide_ratio is not None:
+            for s in range(tree.n_scenarios):
+                for k in range(tree.N):
+                    E0, c = float(tree.parameters(s, k)[0]), float(tree.parameters(s, k)[1])
+                    if c > 0.0:
+                        room = max(E0 - self.min_glide_ratio, 0.0)
+                        bound = min(bound, math.sqrt(room / c))
+        return {key: bound for key in tree.input_nodes()}
 
     def first_input_bound(self) -> float:
         """Largest |u| of the first input (common to all scenarios)."""

@@ -110,27 +110,30 @@ def test_shared_inputs_make_the_first_inputs_common_to_every_scenario():
     assert h.min() >= 100.0 - 1e-6
 
 
-def test_min_glide_ratio_bounds_each_input_by_the_scenarios_through_it():
-    """min_glide_ratio = 1: |u| <= sqrt((E0 - 1) / c_tilde) for every scenario through a
-    node, so the shared first input is held by the E0 = 3, c_tilde = 0.04 corner to
-    sqrt(50) = 7.07, and each scenario's own inputs by its own corner (at most u_max)."""
+def test_min_glide_ratio_bounds_every_input_by_the_smallest_scenario_bound():
+    """min_glide_ratio = 1: |u| <= sqrt((E0 - 1) / c_tilde) of the E0 = 3, c_tilde = 0.04
+    corner, sqrt(50) = 7.07, on every input of every scenario (each later input is some
+    step's shared first input in the closed loop), and E >= 1 in every scenario."""
     data = {'name': 'glide', 'horizon': 12, 'model': {'h_min': 100.0},
             'uncertainty': {'E0': [3.0, 7.0], 'c_tilde': [0.005, 0.04], 'v0': [5.0, 15.0]},
             'robust_horizon': 1, 'min_glide_ratio': 1.0}
     ctrl = build_controller(ControllerSettings.from_mapping(data))
     desc, lay = ctrl.desc, ctrl.nlp.layout
     assert ctrl.u_first_max == pytest.approx(np.sqrt(50.0), abs=1e-12)
+    np.testing.assert_allclose(list(desc.input_bounds().values()), np.sqrt(50.0), atol=1e-12)
     ub = np.asarray(ctrl.nlp.ubw)
     lb = np.asarray(ctrl.nlp.lbw)
     for s in range(8):
-        E0, c, _ = desc.tree.parameters(s, 5)
-        own = min(10.0, np.sqrt((E0 - 1.0) / c))
-        assert ub[lay.u[s][0]] == pytest.approx(np.sqrt(50.0), abs=1e-12)
-        assert ub[lay.u[s][5]] == pytest.approx(own, abs=1e-12)
-        assert lb[lay.u[s][5]] == pytest.approx(-own, abs=1e-12)
+        np.testing.assert_allclose(ub[lay.u[s]], np.sqrt(50.0), atol=1e-12)
+        np.testing.assert_allclose(lb[lay.u[s]], -np.sqrt(50.0), atol=1e-12)
     r = ctrl.step(X_INIT)
     assert r.success and abs(r.u) <= np.sqrt(50.0) + 1e-9
     xs, us = trajectories(ctrl.nlp, ctrl._w)
+    assert np.abs(us).max() <= np.sqrt(50.0) + 1e-9
     for s in range(8):
         E0, c, _ = desc.tree.parameters(s, 0)
         assert (E0 - c * us[s] ** 2).min() >= 1.0 - 1e-6
+    # Without min_glide_ratio every input is held to u_max only.
+    plain = build_controller(ControllerSettings.from_mapping(
+        {**data, 'min_glide_ratio': None}))
+    assert set(plain.desc.input_bounds().values()) == {10.0}
