@@ -30,7 +30,17 @@ robust_horizon: 1
 # (Bounding only that corner's inputs, multistage_2 on E0 = 7, c_tilde = 0.005 dived
 # with its first input at -7.07 and went down to 98.97 m at t = 103 s.)
 min_glide_ratio: 1.0
-weights: null
+# Scenario weights 9 for v0 = 5 m/s and 1 for v0 = 15 m/s (in the tree's order, v0
+# varying fastest), i.e. proportional to 1 / v0^2: thrust scales with v0^2, so with equal
+# weights the four v0 = 15 scenarios carry 90 % of the objective and the shared first
+# input is chosen for a kite in 15 m/s. ROS-free lock-step loops of multistage_1 (every
+# input within 7.07) against equal weights with the bound on the (3, 0.04) corner's
+# inputs only (the design before both changes): E0 = 5, c_tilde = 0.028, 500 samples,
+# 266.51 kN, min 106.92 m, 0 infeasible, against 234.35 kN, 103.36 m, 11 (the study's
+# run, its initial state moved by 1.7e-6 rad); E0 = 7, c_tilde = 0.005, first 404
+# samples, 638.26 against 638.81 kN; E0 = 3, c_tilde = 0.04, first 366 samples, 73.79
+# against 78.92 kN (-6.5 %), min 105.96 m both, 6 against 12 infeasible steps.
+weights: [9, 1, 9, 1, 9, 1, 9, 1]
 solver: {backend: ipopt, tol: 1.0e-8, max_iter: 1000, first_max_iter: 3000}
 fallback: shifted_plan
 # The height constraint is an exact L1 penalty (1 m of violation below h_min costs like

@@ -22,7 +22,8 @@ Imported only when do-mpc is installed (``pip install .[bench]`` or
   do-mpc's ``set_nl_cons`` does not reach, gets one row per scenario through do-mpc's
   low-level ``prepare_nlp`` / ``nlp_cons`` / ``create_nlp`` API;
 - multi-stage: the design's scenario tree (the same branch values in the same order,
-  equal weights, robust horizon R) through ``get_p_template`` / ``set_p_fun``;
+  robust horizon R; unequal scenario weights as a per-branch parameter scaling the
+  stage cost, for R = 1) through ``get_p_template`` / ``set_p_fun``;
 - IPOPT with MUMPS, the design's tol, ``max_iter`` per step and ``first_max_iter`` for
   the cold first solve.
 
@@ -95,8 +96,11 @@ class DompcNMPC:
         if desc.soft_height_weight > 0:
             raise UnsupportedByDompc('the soft height constraint is not built for do-mpc')
         tree = desc.tree
-        if not np.allclose(tree.weights, tree.weights[0]):
-            raise UnsupportedByDompc("do-mpc's scenario tree weighs scenarios equally")
+        self.weighted = not np.allclose(tree.weights, tree.weights[0])
+        if self.weighted and tree.robust_horizon != 1:
+            raise UnsupportedByDompc(
+                "do-mpc's tree weighs scenarios equally; unequal weights are built as a "
+                "per-branch parameter, which needs robust horizon 1")
         self.desc = desc
         self.ipopt = ipopt or IpoptOptions()
         t0 = time.perf_counter()
@@ -145,6 +149,10 @@ class DompcNMPC:
         x = ca.vertcat(*[model.set_variable('_x', name) for name in STATE_NAMES])
         u = model.set_variable('_u', 'u')
         p = ca.vertcat(*[model.set_variable('_p', name) for name in UNCERTAIN_NAMES])
+        if self.weighted:
+            # do-mpc averages the scenarios' costs; each branch's cost is scaled by its
+            # weight times the number of branches (robust horizon 1: scenario = branch).
+            model.set_variable('_p', 'weight')
         model.set_variable('_tvp', 'h_min')
         xdot, T_F, h = kite_equations(x, u, p, params)
         for i, name in enumerate(STATE_NAMES):
@@ -173,7 +181,10 @@ class DompcNMPC:
         st.nlpsol_opts = self._ipopt_options(first_max_iter)
 
         # After setup the model's own symbols (model.aux, model.tvp) carry the expressions.
-        mpc.set_objective(mterm=ca.SX(0.0), lterm=-model.aux['T_F'] / (THRUST_SCALE * N))
+        lterm = -model.aux['T_F'] / (THRUST_SCALE * N)
+        if self.weighted:
+            lterm = lterm * model.p['weight']
+        mpc.set_objective(mterm=ca.SX(0.0), lterm=lterm)
         mpc.set_rterm(u=0.0)  # no input-move penalty (and no 2 s warning sleep)
         # u_max, or under min_glide_ratio our common bound: the smallest
         # sqrt((E0 - E_min) / c) of the scenarios, on every input of every scenario.
@@ -194,6 +205,8 @@ class DompcNMPC:
         n_comb = len(tree.branch_values)
         p_template = mpc.get_p_template(n_comb)
         for i, values in enumerate(tree.branch_values):
+            if self.weighted:
+                values = np.append(values, n_comb * float(tree.weights[i]))
             p_template['_p', i] = values
         mpc.set_p_fun(lambda t_now: p_template)
 

@@ -217,6 +217,7 @@ def test_dompc_multistage_tree_maps_onto_ours(glide):
     settings = dataclasses.replace(load_controller_settings('multistage_1'),
                                    min_glide_ratio=glide)
     ours, peer = build_controller(settings), DompcNMPC.from_settings(settings)
+    assert peer.weighted   # multistage_1 weighs its v0 = 5 and v0 = 15 scenarios 9 : 1
     r = ours.step(X_INIT)
     assert r.success
     opt_x = peer.opt_x_from(ours.nlp, ours._w)
@@ -237,6 +238,15 @@ def test_dompc_multistage_tree_maps_onto_ours(glide):
         w[ours.nlp.layout.u[s7][5]] = 6.0
         beyond = peer.opt_x_from(ours.nlp, w)
         assert peer.max_violation_at(beyond, X_INIT) == pytest.approx(1.0, abs=1e-9)
+
+
+def test_dompc_refuses_unequal_weights_beyond_robust_horizon_1():
+    pytest.importorskip('do_mpc')
+    from kite_control.dompc_peer import DompcNMPC, UnsupportedByDompc
+    settings = dataclasses.replace(load_controller_settings('multistage_1'), horizon=4,
+                                   robust_horizon=2, weights=list(range(1, 65)))
+    with pytest.raises(UnsupportedByDompc, match='robust horizon 1'):
+        DompcNMPC.from_settings(settings)
 
 
 def test_bench_with_dompc_reports_its_figures_and_the_ratio():
