@@ -224,7 +224,7 @@ def test_dompc_multistage_tree_maps_onto_ours(glide):
     assert -peer.objective_at(opt_x, X_INIT) * 100.0 == pytest.approx(
         r.predicted_avg_thrust_kN, abs=1e-9)
     # Our converged point in do-mpc's NLP: IPOPT's tol 1e-8 is on its scaled problem;
-    # with every input held to 5 a height row ends 6e-7 m inside h_min.
+    # with every input held to 5 (min_glide_ratio 2) a height ends 6e-7 m below h_min.
     assert peer.max_violation_at(opt_x, X_INIT) < 1e-6
     lbg = np.asarray(peer.mpc.nlp_cons_lb).ravel()
     assert np.count_nonzero(lbg == settings.model.h_min) == 8  # sample N of each scenario
