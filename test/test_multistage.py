@@ -63,13 +63,16 @@ def test_multistage_1_keeps_h_min_in_every_scenario_and_shares_the_first_input()
     # scenarios' second inputs, or ('urgent') the second input of the scenario whose
     # height constraint comes within 0.5 m first.
     _, us_mean = trajectories(ctrl.nlp, shift_solution(ctrl.nlp, ctrl._w))
-    assert us_mean[0, 0] == pytest.approx(np.mean(us[:, 1]), abs=1e-12)
+    weights = ctrl.desc.tree.weights   # 9 : 1 for v0 = 5 : 15
+    assert np.ptp(weights) > 0
+    assert us_mean[0, 0] == pytest.approx(np.average(us[:, 1], weights=weights), abs=1e-12)
     _, us_urgent = trajectories(ctrl.nlp, shift_solution(ctrl.nlp, ctrl._w, shared='urgent'))
     near = h[:, 1:] <= h_min + 0.5
     first = np.where(near.any(axis=1), near.argmax(axis=1), 99)
     assert first.min() < 39
     assert us_urgent[0, 0] == pytest.approx(us[int(np.argmin(first)), 1], abs=1e-12)
-    np.testing.assert_array_equal(us_urgent[:, 1:-1], us[:, 2:])
+    # (to rounding: a node's shifted input is its weighted mean divided by its weight)
+    np.testing.assert_allclose(us_urgent[:, 1:-1], us[:, 2:], rtol=0, atol=1e-12)
 
 
 def test_softened_step_is_retried_from_other_guesses_until_the_robust_plan_is_feasible():
