@@ -186,9 +186,9 @@ class DompcNMPC:
             lterm = lterm * model.p['weight']
         mpc.set_objective(mterm=ca.SX(0.0), lterm=lterm)
         mpc.set_rterm(u=0.0)  # no input-move penalty (and no 2 s warning sleep)
-        # u_max, or under min_glide_ratio our common bound: the smallest
-        # sqrt((E0 - E_min) / c) of the scenarios, on every input of every scenario.
-        u_bound = desc.first_input_bound()
+        # u_max, or under min_glide_ratio our bound of every input (the smallest
+        # sqrt((E0 - E_min) / c) of the scenarios).
+        u_bound = desc.input_bound()
         mpc.bounds['lower', '_u', 'u'] = -u_bound
         mpc.bounds['upper', '_u', 'u'] = u_bound
         mpc.bounds['lower', '_x', 'theta'] = 0.0

@@ -334,15 +334,11 @@ class FastEconomicNMPC:
             d = int(topo.dad[n])
             hist[n] = hist[d] + ((int(topo.idxkid[n]),) if topo.stage[n] <= R else ())
         node_of = {(int(topo.stage[n]), hist[n]): n for n in range(Nn)}
-        # Largest |u| per node, scaled (u_max, or less under min_glide_ratio); a node's
-        # input is the tree's input node of its stage and branch history.
-        bounds = self.desc.input_bounds()
-        self.u_bound = np.ones(Nn)
-        for n in range(Nn):
-            k = int(topo.stage[n])
-            if k < N:
-                self.u_bound[n] = bounds[(k,) + hist[n]] / self.desc.u_max
-        self.u_first_max = self.desc.first_input_bound()
+        # Largest |u| per node, scaled: the design's bound on every input (u_max, or less
+        # under min_glide_ratio) at the nodes of stages 0..N-1; the leaves keep u_max.
+        self.u_first_max = self.desc.input_bound()
+        self.u_bound = np.where(np.asarray(topo.stage) < N, self.u_first_max / self.desc.u_max,
+                                1.0)
         S = tree.n_scenarios
         paths = np.zeros((S, N + 1), dtype=int)
         for s in range(S):

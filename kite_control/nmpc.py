@@ -209,7 +209,7 @@ class EconomicNMPC:
             raise ValueError(f"height {height!r} needs soft_weight > 0, got {soft_weight}")
         self.desc = desc
         #: Largest |u| of the first input: ``u_max``, or less under ``min_glide_ratio``.
-        self.u_first_max = desc.first_input_bound()
+        self.u_first_max = desc.input_bound()
         self.height = height
         self.retries = retries
         self.retry_above_m = retry_above_m

@@ -58,16 +58,16 @@ class OCPDescription:
     def N(self) -> int:
         return self.tree.N
 
-    def input_bounds(self) -> dict[tuple, float]:
-        """Largest |u| of every input node of the tree: ``u_max``, and with
+    def input_bound(self) -> float:
+        """Largest |u| of every input of every scenario: ``u_max``, and with
         ``min_glide_ratio`` the smallest ``sqrt((E0 - min_glide_ratio) / c_tilde)`` of the
-        tree's scenarios, at every node: ``E = E0 - c_tilde u^2`` stays at or above it in
-        every scenario (the model has the kite fly backwards, climbing, where E < 0).
-        Every node has that bound, not only those of the scenarios that need it: in the
-        closed loop each later input of a scenario is some step's first input, which is
-        common to all scenarios and so held to the smallest bound. (With the bound on
-        that corner's inputs alone, multistage_2 on E0 = 7, c_tilde = 0.005 dived with
-        its first input at the bound and went down to 98.97 m.)"""
+        tree's scenarios: ``E = E0 - c_tilde u^2`` stays at or above it in every scenario
+        (the model has the kite fly backwards, climbing, where E < 0). One bound for all
+        inputs, not only those of the scenarios that need it: in the closed loop each
+        later input of a scenario is some step's first input, which is common to all
+        scenarios and so held to the smallest bound. (With the bound on that corner's
+        inputs alone, multistage_2 on E0 = 7, c_tilde = 0.005 dived with its first input
+        at the bound and went down to 98.97 m.)"""
         tree = self.tree
         bound = float(self.u_max)
         if self.min_glide_ratio is not None:
@@ -77,11 +77,7 @@ class OCPDescription:
                     if c > 0.0:
                         room = max(E0 - self.min_glide_ratio, 0.0)
                         bound = min(bound, math.sqrt(room / c))
-        return {key: bound for key in tree.input_nodes()}
-
-    def first_input_bound(self) -> float:
-        """Largest |u| of the first input (common to all scenarios)."""
-        return self.input_bounds()[self.tree.input_node(0, 0)]
+        return bound
 
     def nominal_parameters(self) -> np.ndarray:
         """The design's nominal ``[E0, c_tilde, v0]`` (the mean of the branches if unset)."""
@@ -181,9 +177,9 @@ def build_collocation_nlp(desc: OCPDescription) -> CollocationNLP:
     layout.u_nodes = nodes
     u_vars: dict[tuple, ca.SX] = {}
     u_idx: dict[tuple, int] = {}
-    u_bound = desc.input_bounds()
+    u_bound = desc.input_bound()
     for key in nodes:
-        v, idx = new_var('u', 1, -u_bound[key], u_bound[key])
+        v, idx = new_var('u', 1, -u_bound, u_bound)
         u_vars[key] = v
         u_idx[key] = int(idx[0])
     layout.u_index = np.array([u_idx[k] for k in nodes])

@@ -177,7 +177,7 @@ def test_converged_fast_first_input_equals_ipopt_to_0_02(desc_fn):
     converges to the same first input (the SQP solves the same OCP, RK4 vs Radau)."""
     desc = desc_fn()
     fast = FastEconomicNMPC(desc, CONVERGED)
-    bound = desc.input_bounds()[desc.tree.input_node(0, 0)]
+    bound = desc.input_bound()
     sim = sinusoid_plant()
     s = sim.reset()
     compared = 0

@@ -123,7 +123,7 @@ def test_min_glide_ratio_bounds_every_input_by_the_smallest_scenario_bound():
     ctrl = build_controller(ControllerSettings.from_mapping(data))
     desc, lay = ctrl.desc, ctrl.nlp.layout
     assert ctrl.u_first_max == pytest.approx(np.sqrt(50.0), abs=1e-12)
-    np.testing.assert_allclose(list(desc.input_bounds().values()), np.sqrt(50.0), atol=1e-12)
+    assert desc.input_bound() == pytest.approx(np.sqrt(50.0), abs=1e-12)
     ub = np.asarray(ctrl.nlp.ubw)
     lb = np.asarray(ctrl.nlp.lbw)
     for s in range(8):
@@ -139,4 +139,5 @@ def test_min_glide_ratio_bounds_every_input_by_the_smallest_scenario_bound():
     # Without min_glide_ratio every input is held to u_max only.
     plain = build_controller(ControllerSettings.from_mapping(
         {**data, 'min_glide_ratio': None}))
-    assert set(plain.desc.input_bounds().values()) == {10.0}
+    assert plain.desc.input_bound() == 10.0
+    np.testing.assert_array_equal(np.asarray(plain.nlp.ubw)[plain.nlp.layout.u_index], 10.0)
