@@ -150,13 +150,18 @@ class TreeOcpQp:
     has all its states bounded (that is how the measured initial state enters), and
     every inner node its inputs. ``ng``: general constraints per non-root node
     (``C x`` only, ``D = 0``), none at the root. ``soft``: every general constraint is
-    soft, its slack weights in ``Zl``, ``Zu`` (quadratic) and ``zl``, ``zu`` (linear),
-    the slacks of the solution in ``sl_sol``, ``su_sol``.
+    soft. ``soft_states``: the state bounds of the non-root nodes are soft too (a QP
+    linearised far from the solution, e.g. at a stale plan, can have no point within
+    them). Slacks per non-root node: the soft state bounds first (in ``idxbx_inner``
+    order), then the general constraints from column ``g_slack``; their weights in
+    ``Zl``, ``Zu`` (quadratic) and ``zl``, ``zu`` (linear), the slacks of the solution
+    in ``sl_sol``, ``su_sol``.
     """
 
     def __init__(self, structure: ScenarioTreeQPStructure, nx: int, nu: int,
                  idxbx_inner: tuple[int, ...], ng: int,
-                 options: HpipmOptions | None = None, soft: bool = False) -> None:
+                 options: HpipmOptions | None = None, soft: bool = False,
+                 soft_states: bool = False) -> None:
         lib = _lib()
         self.options = options or HpipmOptions()
         self.structure = structure
@@ -172,8 +177,11 @@ class TreeOcpQp:
         nbu = self.nu_n.copy()
         ng_n = np.full(Nn, ng, dtype=np.int32)
         ng_n[0] = 0
-        ns = ng_n.copy() if soft else np.zeros(Nn, dtype=np.int32)
-        self.soft = bool(soft)
+        nsx = np.full(Nn, len(idxbx_inner) if soft_states else 0, dtype=np.int32)
+        nsx[0] = 0
+        ns = nsx + (ng_n if soft else 0)
+        self.soft, self.soft_states = bool(soft), bool(soft_states)
+        self.g_slack = len(idxbx_inner) if soft_states else 0
         self.nb_n = nbx + nbu
         nbM = int(self.nb_n.max())
         # Dimensions.
@@ -234,16 +242,19 @@ class TreeOcpQp:
                 off = self.nu_n[n]
                 self.idxb[n, :off] = np.arange(off)
                 self.idxb[n, off:off + len(idxbx_inner)] = off + np.asarray(idxbx_inner)
-        # Slacks (soft general constraints): slack j softens constraint nb_n + j of node n.
-        ngs = max(ng, 1)
+        # Slacks: the first nsx[n] soften the state bounds of node n (box rows nbu[n]
+        # onwards), the rest its general constraints (rows nb_n[n] onwards).
+        ngs = max(int(ns.max()), 1)
         self.Zl, self.Zu, self.zl, self.zu = (z((Nn, ngs)) for _ in range(4))
         self._ls0 = z((Nn, ngs))   # slack lower bounds: 0
         self._idxs = z((Nn, ngs), dtype=np.int32)
-        self._idxs_rev = np.full((Nn, nbM + ngs), -1, dtype=np.int32)
+        self._idxs_rev = np.full((Nn, nbM + max(ng, 1)), -1, dtype=np.int32)
         for n in range(Nn):
-            for j in range(int(ns[n])):
-                self._idxs[n, j] = self.nb_n[n] + j
-                self._idxs_rev[n, self.nb_n[n] + j] = j
+            rows = [int(nbu[n]) + j for j in range(int(nsx[n]))]
+            rows += [int(self.nb_n[n]) + j for j in range(int(ns[n] - nsx[n]))]
+            for j, row in enumerate(rows):
+                self._idxs[n, j] = row
+                self._idxs_rev[n, row] = j
         # Solution buffers.
         self.u_sol = z((Nn, max(nu, 1)))
         self.x_sol = z((Nn, nx))

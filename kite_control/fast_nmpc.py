@@ -57,7 +57,12 @@ from kite_plant.params import SettingsError, check_int, check_real
 
 H_SCALE = 100.0  # height constraint scaling [m]
 _BIG = 1e4       # "infinite" upper bound of the scaled height constraint
-SLACK_CURVATURE = 1e-4  # quadratic weight of the QP's height slacks (regularisation)
+SLACK_CURVATURE = 1e-4  # quadratic weight of the QP's slacks (regularisation)
+STATE_SLACK_WEIGHT = 1e4  # L1 weight per rad and scenario of the QP's theta / phi slacks
+# The QP's floor under theta [rad] (20 m of height at L = 400 m): the NLP's is 0, where
+# the model's 1 / sin(theta) makes a linearisation worthless (at a real-time plan whose
+# pessimistic scenario went down to theta = 2e-15 the QP's dynamics offsets reached 1e12).
+THETA_FLOOR = 0.05
 PREPARE_SOLVERS = ('sqp', 'ipopt', 'ipopt_background')
 MERGE_POINTS = ('prepare', 'step')
 NOT_FINITE = -1   # step status: the iterate could not be linearised (not finite)
@@ -424,7 +429,8 @@ class FastEconomicNMPC:
         is shared; its work arrays and the QP are not)."""
         o, E, N, S = self.options, self.E, self.N, self.paths.shape[0]
         ws = _Workspace(
-            qp=TreeOcpQp(self._structure, 3, 1, (0, 1), 1, o.qp, soft=self.soft),
+            qp=TreeOcpQp(self._structure, 3, 1, (0, 1), 1, o.qp, soft=self.soft,
+                          soft_states=True),
             f_edge=CompiledFunction(self._edge_map, compile=o.compile),
             f_check=CompiledFunction(self._check_map, compile=o.compile),
             f_roll=CompiledFunction(self._roll_map, compile=o.compile),
@@ -488,11 +494,17 @@ class FastEconomicNMPC:
         qp.lb[:, 0] = -self.u_bound
         qp.ub[:, 0] = self.u_bound
         qp.ug[1:, 0] = _BIG
+        # theta and phi bounds: soft in the QP (an exact penalty, far above any
+        # multiplier of these bounds, which a kite in flight never touches), so a QP
+        # linearised at a stale plan still has a solution.
+        qp.zl[1:, :2] = qp.zu[1:, :2] = STATE_SLACK_WEIGHT * self.node_scenarios[1:, None]
+        qp.Zl[1:, :2] = qp.Zu[1:, :2] = SLACK_CURVATURE
         if self.soft:
             # Slack in H_SCALE metres; the NLP charges soft_weight per metre per scenario.
-            qp.zl[1:, 0] = qp.zu[1:, 0] = (H_SCALE * self.reference.soft_weight
+            g = qp.g_slack
+            qp.zl[1:, g] = qp.zu[1:, g] = (H_SCALE * self.reference.soft_weight
                                            * self.node_scenarios[1:])
-            qp.Zl[1:, 0] = qp.Zu[1:, 0] = SLACK_CURVATURE
+            qp.Zl[1:, g] = qp.Zu[1:, g] = SLACK_CURVATURE
 
     # ------------------------------------------------------------------ evaluation
     def _evaluate(self, it: _Iterate, full: bool = True,
@@ -518,6 +530,23 @@ class FastEconomicNMPC:
         ws.roll_u[:, 0] = it.U[self.paths[:, :-1].ravel()]
         ws.f_roll([ws.roll_x0, ws.roll_u, ws.roll_p], [ws.roll_out])
         return self._heights(ws.roll_out)[0]
+
+    def _anchored(self, it: _Iterate, x0: np.ndarray) -> _Iterate:
+        """A copy of ``it`` with its root at ``x0`` and its states replaced by its inputs
+        simulated from ``x0`` along every scenario, up to where a scenario's simulation
+        leaves theta in [THETA_FLOOR, pi/2], phi in [-pi/2, pi/2] (a crash: the plan's
+        own states are kept from there, a linearisation there being worthless)."""
+        ws = self._ws
+        self._rollout_heights(it, x0, ws)
+        roll = ws.roll_out.reshape(self.paths.shape[0], self.N, 3)
+        with np.errstate(invalid='ignore'):
+            inside = ((roll[:, :, 0] >= THETA_FLOOR) & (roll[:, :, 0] <= math.pi / 2)
+                      & (np.abs(roll[:, :, 1]) <= math.pi / 2) & np.isfinite(roll).all(axis=2))
+        valid = np.logical_and.accumulate(inside, axis=1)
+        new = it.copy()
+        new.X[0] = x0
+        new.X[self.paths[:, 1:][valid]] = roll[valid]
+        return new
 
     def _heights(self, X: np.ndarray):
         L = self.desc.model.params.L
@@ -567,13 +596,13 @@ class FastEconomicNMPC:
         qp.Q[:] = Hc[:, 1:, 1:]
         qp.r[:, 0] = g[:, 0]
         qp.q[:] = g[:, 1:]
-        # Bounds: inputs within their node's bound (scaled), theta in [0, pi/2],
-        # phi in [-pi/2, pi/2].
+        # Bounds: inputs within their node's bound (scaled), theta in
+        # [THETA_FLOOR, pi/2], phi in [-pi/2, pi/2] (the state bounds soft).
         qp.lb[:, 0] = -self.u_bound - it.U
         qp.ub[:, 0] = self.u_bound - it.U
         inner = np.arange(1, Nn)
         off = qp.nu_n[inner]
-        qp.lb[inner, off] = -it.X[1:, 0]
+        qp.lb[inner, off] = THETA_FLOOR - it.X[1:, 0]
         qp.ub[inner, off] = math.pi / 2 - it.X[1:, 0]
         qp.lb[inner, off + 1] = -math.pi / 2 - it.X[1:, 1]
         qp.ub[inner, off + 1] = math.pi / 2 - it.X[1:, 1]
@@ -958,11 +987,15 @@ class FastEconomicNMPC:
         low_it = float(h_it.min()) if h_it is not None and np.isfinite(h_it).all() else -math.inf
         low_guess = float(h_guess.min()) if np.isfinite(h_guess).all() else -math.inf
         if usable and low_guess <= low_it + self.options.tol_height:
-            self._it, h = it, h_it
-            u, plan = float(it.U[0]), 'iterate'
+            kept, h, plan = it, h_it, 'iterate'
         else:
-            self._it, h = self._guess, h_guess
-            u, plan = float(self._guess.U[0]), 'shifted_plan'
+            kept, h, plan = self._guess, h_guess, 'shifted_plan'
+        u = float(kept.U[0])
+        # The plan kept is re-anchored at the measurement: its states become its inputs
+        # simulated from x0, so the next prediction is of the input flown, and a run of
+        # fallbacks does not drift away from the kite (in a real-time run the root of
+        # such a plan was 0.19 rad off after a few samples).
+        self._it = self._anchored(kept, x0)
         u = float(np.clip(u * self.u_max if math.isfinite(u) else 0.0,
                           -self.u_first_max, self.u_first_max))
         viol = self.desc.h_min - float(h.min()) if np.isfinite(h).all() else math.inf

@@ -14,7 +14,8 @@ import pytest
 
 from kite_control.fast_codegen import CompiledFunction
 from kite_control.fast_hpipm import HpipmOptions, ScenarioTreeQPStructure, TreeOcpQp
-from kite_control.fast_nmpc import FastEconomicNMPC, FastNMPCOptions
+from kite_control import fast_nmpc
+from kite_control.fast_nmpc import THETA_FLOOR, FastEconomicNMPC, FastNMPCOptions
 from kite_control.nmpc import EconomicNMPC
 from kite_control.transcription import OCPDescription
 from kite_control.tree import ScenarioTree
@@ -61,14 +62,21 @@ def closed_loop(ctrl, steps):
     return np.array(thrust), np.array(height), results, states
 
 
-@pytest.mark.parametrize('soft', [False, True], ids=['hard', 'soft'])
-def test_hpipm_tree_qp_matches_a_dense_qp_solve_to_1e8(soft):
+@pytest.mark.parametrize('soft,soft_states', [(False, False), (True, False), (True, True)],
+                         ids=['hard', 'soft', 'soft_states'])
+def test_hpipm_tree_qp_matches_a_dense_qp_solve_to_1e8(soft, soft_states):
     """The tree QP against qpOASES on the same QP written out densely; soft: the
-    general constraints' lower bounds are out of reach, so the slacks are active."""
+    general constraints' lower bounds are out of reach, so the slacks are active;
+    soft_states: the state bounds of the non-root nodes too (the first state's lower
+    bound out of reach, its slacks active)."""
     st = ScenarioTreeQPStructure(3, 1, 4)
     assert st.topology.Nn == 13
-    qp = TreeOcpQp(st, 3, 1, (0, 1), 1, HpipmOptions(mode='robust'), soft=soft)
+    qp = TreeOcpQp(st, 3, 1, (0, 1), 1, HpipmOptions(mode='robust'), soft=soft,
+                   soft_states=soft_states)
+    assert qp.g_slack == (2 if soft_states else 0)
     lg, Zl, zl = (3.0, 0.1, 1.0) if soft else (-0.5, 0.0, 0.0)
+    xlb = np.array([4.0, -1.0]) if soft_states else np.array([-1.0, -1.0])
+    Zx, zx = 0.2, 0.5   # the state slacks' weights
     rng = np.random.default_rng(0)
     t, nx = st.topology, 3
     offs = np.cumsum([0] + [qp.nu_n[n] + nx for n in range(t.Nn)])
@@ -76,6 +84,7 @@ def test_hpipm_tree_qp_matches_a_dense_qp_solve_to_1e8(soft):
     H, g = np.zeros((nv, nv)), np.zeros(nv)
     lbx, ubx = np.full(nv, -np.inf), np.full(nv, np.inf)
     rows, lba, uba = [], [], []
+    box_rows, box_lb = [], []
     x0 = 0.3 * rng.standard_normal(nx)
     for n in range(t.Nn):
         nu = qp.nu_n[n]
@@ -93,12 +102,21 @@ def test_hpipm_tree_qp_matches_a_dense_qp_solve_to_1e8(soft):
             lbx[1:4] = ubx[1:4] = x0
             qp.lb[0, 1:4] = qp.ub[0, 1:4] = x0
         else:
-            lbx[offs[n] + nu:offs[n] + nu + 2] = -1.0
-            ubx[offs[n] + nu:offs[n] + nu + 2] = 1.0
-            qp.lb[n, nu:nu + 2], qp.ub[n, nu:nu + 2] = -1.0, 1.0
+            if soft_states:   # soft: rows of the dense QP, their slacks below
+                for j in range(2):
+                    row = np.zeros(nv)
+                    row[offs[n] + nu + j] = 1.0
+                    box_rows.append(row)
+                    box_lb.append(xlb[j])
+            else:
+                lbx[offs[n] + nu:offs[n] + nu + 2] = xlb
+                ubx[offs[n] + nu:offs[n] + nu + 2] = 1.0
+            qp.lb[n, nu:nu + 2], qp.ub[n, nu:nu + 2] = xlb, 1.0
             c = rng.standard_normal(nx)
             qp.C_T[n, :, 0], qp.lg[n], qp.ug[n] = c, lg, 1e4
-            qp.Zl[n], qp.Zu[n], qp.zl[n], qp.zu[n] = Zl, Zl, zl, zl
+            g0 = qp.g_slack
+            qp.Zl[n, g0], qp.Zu[n, g0], qp.zl[n, g0], qp.zu[n, g0] = Zl, Zl, zl, zl
+            qp.Zl[n, :g0], qp.Zu[n, :g0], qp.zl[n, :g0], qp.zu[n, :g0] = Zx, Zx, zx, zx
             row = np.zeros(nv)
             row[offs[n] + nu:offs[n + 1]] = c
             rows.append(row)
@@ -122,26 +140,38 @@ def test_hpipm_tree_qp_matches_a_dense_qp_solve_to_1e8(soft):
     lba, uba = np.array(lba), np.array(uba)
     ns = t.Nn - 1 if soft else 0
     if soft:
-        # Slacks sl (lower) and su (upper) of the general rows, after the tree variables:
-        # c x + sl >= lg and c x - su <= ug.
-        G = Aall[:ns]
-        eye = np.eye(ns)
-        Aall = np.block([[G, eye, 0 * eye], [G, 0 * eye, -eye],
-                         [Aall[ns:], np.zeros((len(Aall) - ns, 2 * ns))]])
-        lba = np.r_[lba[:ns], np.full(ns, -np.inf), lba[ns:]]
-        uba = np.r_[np.full(ns, np.inf), uba[:ns], uba[ns:]]
-        H = np.block([[H, np.zeros((nv, 2 * ns))],
-                      [np.zeros((2 * ns, nv)), Zl * np.eye(2 * ns)]])
-        g = np.r_[g, np.full(2 * ns, zl)]
-        lbx, ubx = np.r_[lbx, np.zeros(2 * ns)], np.r_[ubx, np.full(2 * ns, np.inf)]
+        # Slacks sl (lower) and su (upper) of the soft rows, after the tree variables:
+        # c x + sl >= lg and c x - su <= ug; the state rows (bounds xlb, 1) first.
+        nb = len(box_rows)
+        soft_rows = np.array(box_rows + list(Aall[:ns])) if nb else Aall[:ns]
+        lo = np.r_[box_lb, lba[:ns]]
+        up = np.r_[np.ones(nb), uba[:ns]]
+        m = nb + ns
+        eye = np.eye(m)
+        Aall = np.block([[soft_rows, eye, 0 * eye], [soft_rows, 0 * eye, -eye],
+                         [Aall[ns:], np.zeros((len(Aall) - ns, 2 * m))]])
+        lba = np.r_[lo, np.full(m, -np.inf), lba[ns:]]
+        uba = np.r_[np.full(m, np.inf), up, uba[ns:]]
+        w2 = np.r_[np.full(nb, Zx), np.full(ns, Zl)]
+        w1 = np.r_[np.full(nb, zx), np.full(ns, zl)]
+        H = np.block([[H, np.zeros((nv, 2 * m))],
+                      [np.zeros((2 * m, nv)), np.diag(np.r_[w2, w2])]])
+        g = np.r_[g, w1, w1]
+        lbx, ubx = np.r_[lbx, np.zeros(2 * m)], np.r_[ubx, np.full(2 * m, np.inf)]
     ref = ca.conic('ref', 'qpoases', {'h': ca.DM(H).sparsity(), 'a': ca.DM(Aall).sparsity()},
                    {'printLevel': 'none'})(h=H, g=g, a=Aall, lba=lba, uba=uba, lbx=lbx, ubx=ubx)
     z = np.concatenate([np.r_[qp.u_sol[n, :qp.nu_n[n]], qp.x_sol[n]] for n in range(t.Nn)])
     z_ref = np.asarray(ref['x']).ravel()
     assert np.abs(z - z_ref[:nv]).max() < 1e-8
     if soft:
-        assert np.abs(qp.sl_sol[1:, 0] - z_ref[nv:nv + ns]).max() < 1e-8
-        assert qp.sl_sol[1:, 0].max() > 0.1   # the soft rows are violated
+        g0 = qp.g_slack
+        assert np.abs(qp.sl_sol[1:, g0] - z_ref[nv + nb:nv + nb + ns]).max() < 1e-8
+        assert qp.sl_sol[1:, g0].max() > 0.1   # the soft rows are violated
+    if soft_states:
+        # The dense slacks of (theta, phi) node by node, against HPIPM's.
+        ref_sx = z_ref[nv:nv + nb].reshape(-1, 2)
+        assert np.abs(qp.sl_sol[1:, :2] - ref_sx).max() < 1e-8
+        assert qp.sl_sol[1:, 0].min() > 0.1   # every node is held below xlb[0] = 4
 
 
 def test_compiled_derivatives_equal_casadi_evaluation_to_1e12():
@@ -401,9 +431,48 @@ def test_realtime_fallback_flies_the_shifted_plan_when_the_iterate_would_fly_low
     assert r.u == pytest.approx(float(fast._guess.U[0]) * 10.0, abs=1e-12)
     assert r.predicted_min_height_m == pytest.approx(h_plan.min(), abs=1e-9)
     assert r.infeasible == (H_MIN - h_plan.min() > fast.options.tol_height)
+    # The plan kept is re-anchored at the measurement: its root is the measured state
+    # and its states are its inputs simulated from there (no shooting defect), so the
+    # next prediction is of the input flown.
+    kept = fast._it
+    assert kept is not fast._guess and np.array_equal(kept.U, fast._guess.U)
+    assert np.array_equal(kept.X[0], s.y) and not np.array_equal(fast._guess.X[0], s.y)
+    chk = fast._evaluate(kept, full=False)
+    assert np.max(np.abs(chk[:, 0:3] - kept.X[1:])) < 1e-12
+    assert np.max(np.abs(fast._heights(kept.X[fast.paths[:, 1:].ravel()])[0]
+                         - h_plan)) < 1e-9
     same = fast._guess.copy()
     r = fast._realtime_fallback(same, s.y, h_plan, 0, time.perf_counter(), 'test')
     assert r.status.endswith(':iterate')
+    fast.close()
+
+
+def test_anchoring_stops_where_the_simulated_plan_leaves_the_state_box(monkeypatch):
+    """A plan is anchored (states = its inputs simulated from the measurement) only up
+    to the sample before its simulation leaves the state box; later states stay the
+    plan's. The floor is raised here so that u = -10 held over the horizon crosses it
+    (THETA_FLOOR itself is reached only in a crash)."""
+    fast = FastEconomicNMPC(nominal_desc(), FastNMPCOptions(), realtime=True)
+    sim = sinusoid_plant()
+    s = sim.reset()
+    for _ in range(3):
+        r = fast.step(s.y)
+        s = sim.step(r.u).next
+        fast.prepare()
+    plan = fast._guess.copy()
+    plan.U[fast.inner] = -1.0
+    fast._rollout_heights(plan, s.y)
+    roll = fast._ws.roll_out.reshape(fast.paths.shape[0], fast.N, 3).copy()
+    floor = float(roll[0, fast.N - 3, 0]) + 1e-9
+    assert roll[0, 0, 0] > floor > THETA_FLOOR
+    monkeypatch.setattr(fast_nmpc, 'THETA_FLOOR', floor)
+    out = int(np.flatnonzero(roll[0, :, 0] < floor)[0])
+    assert 0 < out < fast.N - 1
+    low = fast._anchored(plan, s.y)
+    nodes = fast.paths[0, 1:]
+    assert np.array_equal(low.X[0], s.y)
+    assert np.array_equal(low.X[nodes[:out]], roll[0, :out])
+    assert np.array_equal(low.X[nodes[out:]], plan.X[nodes[out:]])
     fast.close()
 
 
