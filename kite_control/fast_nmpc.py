@@ -58,7 +58,10 @@ from kite_plant.params import SettingsError, check_int, check_real
 H_SCALE = 100.0  # height constraint scaling [m]
 _BIG = 1e4       # "infinite" upper bound of the scaled height constraint
 SLACK_CURVATURE = 1e-4  # quadratic weight of the QP's slacks (regularisation)
-STATE_SLACK_WEIGHT = 1e4  # L1 weight per rad and scenario of the QP's theta / phi slacks
+# L1 weight per rad and scenario of the QP's theta / phi slacks (the height slack's is
+# 1 per metre: a rad of theta is some 300 m). On multistage_1's QP 1e4 took HPIPM to its
+# 60-iteration limit (35.6 ms); 1e2 takes 16 iterations, 9.5 ms (8.8 ms with hard bounds).
+STATE_SLACK_WEIGHT = 1e2
 # The QP's floor under theta [rad] (20 m of height at L = 400 m): the NLP's is 0, where
 # the model's 1 / sin(theta) makes a linearisation worthless (at a real-time plan whose
 # pessimistic scenario went down to theta = 2e-15 the QP's dynamics offsets reached 1e12).
@@ -494,9 +497,8 @@ class FastEconomicNMPC:
         qp.lb[:, 0] = -self.u_bound
         qp.ub[:, 0] = self.u_bound
         qp.ug[1:, 0] = _BIG
-        # theta and phi bounds: soft in the QP (an exact penalty, far above any
-        # multiplier of these bounds, which a kite in flight never touches), so a QP
-        # linearised at a stale plan still has a solution.
+        # theta and phi bounds: soft in the QP (bounds a kite in flight never touches),
+        # so a QP linearised at a stale plan still has a solution.
         qp.zl[1:, :2] = qp.zu[1:, :2] = STATE_SLACK_WEIGHT * self.node_scenarios[1:, None]
         qp.Zl[1:, :2] = qp.Zu[1:, :2] = SLACK_CURVATURE
         if self.soft:
