@@ -228,8 +228,8 @@ class _BackgroundSolve:
     def done(self) -> bool:
         return self._done.is_set()
 
-    def wait(self) -> None:
-        self._done.wait()
+    def wait(self, timeout: float | None = None) -> bool:
+        return self._done.wait(timeout)
 
 
 def _rk4(ode, x, u, p, h: float, steps: int):
@@ -679,12 +679,16 @@ class FastEconomicNMPC:
         self._k = 0
         self.background_stats = _background_counts()
 
-    def close(self) -> None:
+    def close(self, timeout: float | None = None) -> bool:
         """Wait for a background solve still running (so the solver is not torn down
-        under it)."""
+        under it), at most ``timeout`` seconds (None: until it ends). False when it is
+        still running then (a multi-stage IPOPT solve with its retries can take tens of
+        seconds; a node shutting down does not wait for it)."""
         if self._job is not None:
-            self._job.wait()
+            if not self._job.wait(timeout):
+                return False
             self._job = None
+        return True
 
     def prepare(self) -> None:
         """Shift the last solution one sample, iterate towards the solution for the

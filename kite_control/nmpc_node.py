@@ -11,6 +11,7 @@ controller's answers will reach everyone.
 
 from __future__ import annotations
 
+import os
 import sys
 
 from diagnostic_msgs.msg import DiagnosticArray
@@ -29,11 +30,13 @@ QOS = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
 # A short queue: a stray message must not evict the state the plant waits for, and a
 # controller slower than Ts still answers the newest state soon.
 STATE_QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+BACKGROUND_WAIT_S = 5.0   # how long close() waits for a running background solve
 
 
 class NMPCNode(Node):
     def __init__(self, **node_kwargs) -> None:
         super().__init__('kite_nmpc', **node_kwargs)
+        self.background_running = False   # set by close() when it left a solve running
         design = declare_string(self, 'design', 'standard_1',
                                 'controller design: name in config/ or YAML path')
         self.command_subscribers = declare_int(
@@ -110,8 +113,15 @@ class NMPCNode(Node):
 
     def close(self) -> None:
         close = getattr(self.controller, 'close', None)
-        if close is not None:
-            close()
+        if close is not None and close(timeout=BACKGROUND_WAIT_S) is False:
+            # kite-run stops a node with SIGINT and waits 10 s before SIGTERM / SIGKILL;
+            # a background IPOPT solve with its retries can outlast that. The process
+            # then ends without waiting for it (main exits without finalisation, so
+            # nothing is torn down under the solver's thread).
+            self.background_running = True
+            self.get_logger().warn(
+                f"a background IPOPT solve is still running after {BACKGROUND_WAIT_S:g} s; "
+                "exiting without it")
         if self.context.ok():
             for pub in (self.pub_cmd, self.pub_status):
                 pub.wait_for_all_acked(Duration(seconds=2.0))
@@ -122,7 +132,18 @@ class NMPCNode(Node):
 
 
 def main(args: list[str] | None = None) -> None:
-    sys.exit(run_node(NMPCNode, 'kite_nmpc', args))
+    nodes: list[NMPCNode] = []
+
+    def make() -> NMPCNode:
+        nodes.append(NMPCNode())
+        return nodes[-1]
+
+    code = run_node(make, 'kite_nmpc', args)
+    if nodes and nodes[0].background_running:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
+    sys.exit(code)
 
 
 if __name__ == '__main__':

@@ -381,6 +381,30 @@ def test_background_ipopt_in_realtime_never_waits_and_merges_late_solves(merge_a
     assert all(t >= 1.0 for t in stats['solve_s'])
 
 
+def test_close_waits_for_a_running_background_solve_at_most_its_timeout():
+    """A node shutting down does not wait for a long background solve: close(timeout)
+    returns False after the timeout while the solve (held 1.5 s here) runs, and close()
+    waits for it to end."""
+    fast = FastEconomicNMPC(nominal_desc(), FastNMPCOptions(**BACKGROUND, background_lead=1),
+                            realtime=True)
+    solve = fast._solve_ahead
+
+    def slow(x, w):
+        time.sleep(1.5)
+        return solve(x, w)
+
+    fast._solve_ahead = slow
+    s = sinusoid_plant().reset()
+    fast.step(s.y)
+    fast.prepare()            # launches the held background solve
+    t0 = time.perf_counter()
+    assert fast.close(timeout=0.2) is False
+    assert 0.2 <= time.perf_counter() - t0 < 1.0
+    assert fast.close() is True and fast._job is None
+    assert time.perf_counter() - t0 >= 1.2
+    assert fast.close(timeout=0.0) is True
+
+
 def test_realtime_step_outside_the_tolerances_flies_the_iterate_without_ipopt():
     """realtime=True: a step whose prediction misses h_min by more than tol_height (here
     every step: tol_height 0 on a design whose h_min is above the kite's reach) is not
