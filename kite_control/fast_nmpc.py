@@ -499,8 +499,9 @@ class FastEconomicNMPC:
         qp.ug[1:, 0] = _BIG
         # theta and phi bounds: soft in the QP (bounds a kite in flight never touches),
         # so a QP linearised at a stale plan still has a solution.
-        qp.zl[1:, :2] = qp.zu[1:, :2] = STATE_SLACK_WEIGHT * self.node_scenarios[1:, None]
-        qp.Zl[1:, :2] = qp.Zu[1:, :2] = SLACK_CURVATURE
+        sx = slice(0, qp.g_slack)
+        qp.zl[1:, sx] = qp.zu[1:, sx] = STATE_SLACK_WEIGHT * self.node_scenarios[1:, None]
+        qp.Zl[1:, sx] = qp.Zu[1:, sx] = SLACK_CURVATURE
         if self.soft:
             # Slack in H_SCALE metres; the NLP charges soft_weight per metre per scenario.
             g = qp.g_slack
