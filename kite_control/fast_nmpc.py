@@ -306,6 +306,14 @@ class FastEconomicNMPC:
         # weight per metre and scenario through the node, so the QP has a solution where
         # the tree cannot keep h_min.
         self.soft = self.reference.height == 'soft'
+        self.realtime = bool(realtime)
+        # In real time the QP's theta / phi bounds are soft and theta has a floor (a
+        # real-time fallback can leave a plan the QP cannot keep within hard bounds). In
+        # lock-step they stay hard, at the NLP's [0, pi/2]: there the soft bounds changed
+        # the closed loop, and on E0 = 5, c_tilde = 0.005 (ROS-free, as in the study)
+        # the loop with them dived into the water at t = 34 s where the one with hard
+        # bounds kept 106.84 m over the same 135 samples.
+        self._theta_low = THETA_FLOOR if self.realtime else 0.0
         self._ws = self._workspace()   # the caller's; the background thread has its own
         self.compiled = self._ws.f_edge.compiled
         self._rows_h = None
@@ -317,7 +325,6 @@ class FastEconomicNMPC:
         self.last_wait_s = 0.0   # of that, waiting for the background solve (lock-step)
         self.advanced_step_status = ''
         self.timing: dict[str, float] = {}
-        self.realtime = bool(realtime)
         self._k = 0                              # samples answered since the reset
         self._job: _BackgroundSolve | None = None
         self._bg_ws: _Workspace | None = None    # the background thread's, made there
@@ -433,7 +440,7 @@ class FastEconomicNMPC:
         o, E, N, S = self.options, self.E, self.N, self.paths.shape[0]
         ws = _Workspace(
             qp=TreeOcpQp(self._structure, 3, 1, (0, 1), 1, o.qp, soft=self.soft,
-                          soft_states=True),
+                          soft_states=self.realtime),
             f_edge=CompiledFunction(self._edge_map, compile=o.compile),
             f_check=CompiledFunction(self._check_map, compile=o.compile),
             f_roll=CompiledFunction(self._roll_map, compile=o.compile),
@@ -497,8 +504,8 @@ class FastEconomicNMPC:
         qp.lb[:, 0] = -self.u_bound
         qp.ub[:, 0] = self.u_bound
         qp.ug[1:, 0] = _BIG
-        # theta and phi bounds: soft in the QP (bounds a kite in flight never touches),
-        # so a QP linearised at a stale plan still has a solution.
+        # theta and phi bounds: soft in the real-time QP (bounds a kite in flight never
+        # touches), so a QP linearised at a stale plan still has a solution.
         sx = slice(0, qp.g_slack)
         qp.zl[1:, sx] = qp.zu[1:, sx] = STATE_SLACK_WEIGHT * self.node_scenarios[1:, None]
         qp.Zl[1:, sx] = qp.Zu[1:, sx] = SLACK_CURVATURE
@@ -599,13 +606,13 @@ class FastEconomicNMPC:
         qp.Q[:] = Hc[:, 1:, 1:]
         qp.r[:, 0] = g[:, 0]
         qp.q[:] = g[:, 1:]
-        # Bounds: inputs within their node's bound (scaled), theta in
-        # [THETA_FLOOR, pi/2], phi in [-pi/2, pi/2] (the state bounds soft).
+        # Bounds: inputs within their node's bound (scaled), theta in [0, pi/2] (in
+        # real time [THETA_FLOOR, pi/2]), phi in [-pi/2, pi/2] (soft in real time).
         qp.lb[:, 0] = -self.u_bound - it.U
         qp.ub[:, 0] = self.u_bound - it.U
         inner = np.arange(1, Nn)
         off = qp.nu_n[inner]
-        qp.lb[inner, off] = THETA_FLOOR - it.X[1:, 0]
+        qp.lb[inner, off] = self._theta_low - it.X[1:, 0]
         qp.ub[inner, off] = math.pi / 2 - it.X[1:, 0]
         qp.lb[inner, off + 1] = -math.pi / 2 - it.X[1:, 1]
         qp.ub[inner, off + 1] = math.pi / 2 - it.X[1:, 1]
