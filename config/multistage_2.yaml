@@ -34,8 +34,8 @@ min_glide_ratio: 1.0
 # input is chosen for a kite in 15 m/s. ROS-free lock-step loops of multistage_1 (every
 # input within 7.07) against equal weights with the bound on the (3, 0.04) corner's
 # inputs only (the design before both changes): E0 = 5, c_tilde = 0.028, 500 samples,
-# 266.51 kN, min 106.92 m, 0 infeasible, against 234.35 kN, 103.36 m, 11 (the study's
-# run, its initial state moved by 1.7e-6 rad); E0 = 7, c_tilde = 0.005, first 404
+# multistage_1 258.92 kN, min 106.95 m, 0 infeasible (the study's run over ROS), against
+# 234.35 kN, 103.36 m, 11 (the study's run, its initial state moved by 1.7e-6 rad); E0 = 7, c_tilde = 0.005, first 404
 # samples, 638.26 against 638.81 kN; E0 = 3, c_tilde = 0.04, first 366 samples, 73.79
 # against 78.92 kN (-6.5 %), min 105.96 m both, 6 against 12 infeasible steps.
 weights: [9, 1, 9, 1, 9, 1, 9, 1]
