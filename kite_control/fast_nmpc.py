@@ -312,7 +312,8 @@ class FastEconomicNMPC:
         # lock-step they stay hard, at the NLP's [0, pi/2]: there the soft bounds changed
         # the closed loop, and on E0 = 5, c_tilde = 0.005 (ROS-free, as in the study)
         # the loop with them dived into the water at t = 34 s where the one with hard
-        # bounds kept 106.84 m over the same 135 samples.
+        # bounds kept 106.84 m over the same 135 samples (and the hard-bound loop went
+        # down to 57 m at t = 95 s in the study: neither is safe on that case yet).
         self._theta_low = THETA_FLOOR if self.realtime else 0.0
         self._ws = self._workspace()   # the caller's; the background thread has its own
         self.compiled = self._ws.f_edge.compiled
