@@ -347,6 +347,30 @@ def test_background_ipopt_in_lockstep_is_reproducible_and_follows_the_ipopt_clos
     assert runs[0] == runs[1]
 
 
+def hold_background(fast, seconds):
+    """Every background solve of ``fast`` takes at least ``seconds`` longer."""
+    solve = fast._solve_ahead
+
+    def slow(x, w):
+        time.sleep(seconds)
+        return solve(x, w)
+
+    fast._solve_ahead = slow
+
+
+def realtime_after_three_samples():
+    """A real-time fast controller on the nominal design after 3 samples of the
+    sinusoid plant, prepared for the 4th; and the state of that sample."""
+    fast = FastEconomicNMPC(nominal_desc(), FastNMPCOptions(), realtime=True)
+    sim = sinusoid_plant()
+    s = sim.reset()
+    for _ in range(3):
+        r = fast.step(s.y)
+        s = sim.step(r.u).next
+        fast.prepare()
+    return fast, s
+
+
 @pytest.mark.parametrize('merge_at', ['prepare', 'step'])
 def test_background_ipopt_in_realtime_never_waits_and_merges_late_solves(merge_at):
     """realtime=True: a background solve slower than the samples (held 1 s here) does not
@@ -354,13 +378,7 @@ def test_background_ipopt_in_realtime_never_waits_and_merges_late_solves(merge_a
     fast = FastEconomicNMPC(nominal_desc(), FastNMPCOptions(**BACKGROUND, background_lead=1,
                                                             merge_at=merge_at),
                             realtime=True)
-    solve = fast._solve_ahead
-
-    def slow(x, w):
-        time.sleep(1.0)
-        return solve(x, w)
-
-    fast._solve_ahead = slow
+    hold_background(fast, 1.0)
     sim = sinusoid_plant()
     s = sim.reset()
     fast.step(s.y)            # cold start: IPOPT in the foreground
@@ -387,13 +405,7 @@ def test_close_waits_for_a_running_background_solve_at_most_its_timeout():
     waits for it to end."""
     fast = FastEconomicNMPC(nominal_desc(), FastNMPCOptions(**BACKGROUND, background_lead=1),
                             realtime=True)
-    solve = fast._solve_ahead
-
-    def slow(x, w):
-        time.sleep(1.5)
-        return solve(x, w)
-
-    fast._solve_ahead = slow
+    hold_background(fast, 1.5)
     s = sinusoid_plant().reset()
     fast.step(s.y)
     fast.prepare()            # launches the held background solve
@@ -438,13 +450,7 @@ def test_realtime_fallback_flies_the_shifted_plan_when_the_iterate_would_fly_low
     the kite higher (by more than tol_height) when simulated from the measured state:
     an iterate holding u = -5 for the whole horizon (down to far below h_min) loses to
     the shifted plan; an iterate as good as the plan is flown."""
-    fast = FastEconomicNMPC(nominal_desc(), FastNMPCOptions(), realtime=True)
-    sim = sinusoid_plant()
-    s = sim.reset()
-    for _ in range(3):
-        r = fast.step(s.y)
-        s = sim.step(r.u).next
-        fast.prepare()
+    fast, s = realtime_after_three_samples()
     bad = fast._guess.copy()
     bad.U[:] = -0.5
     h_bad = fast._rollout_heights(bad, s.y).copy()
@@ -476,13 +482,7 @@ def test_anchoring_stops_where_the_simulated_plan_leaves_the_state_box(monkeypat
     to the sample before its simulation leaves the state box; later states stay the
     plan's. The floor is raised here so that u = -10 held over the horizon crosses it
     (THETA_FLOOR itself is reached only in a crash)."""
-    fast = FastEconomicNMPC(nominal_desc(), FastNMPCOptions(), realtime=True)
-    sim = sinusoid_plant()
-    s = sim.reset()
-    for _ in range(3):
-        r = fast.step(s.y)
-        s = sim.step(r.u).next
-        fast.prepare()
+    fast, s = realtime_after_three_samples()
     plan = fast._guess.copy()
     plan.U[fast.inner] = -1.0
     fast._rollout_heights(plan, s.y)
