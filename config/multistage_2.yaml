@@ -4,13 +4,17 @@ horizon: 60
 Ts: 0.3
 collocation: {scheme: radau, degree: 3, elements: 1}
 cost_sample: start
-# h_min 106 m in the controller (the plant's is 100 m): a 6 m back-off. The scenarios
-# hold v0 constant over the horizon, the true wind is not, and with robust horizon 1
-# each scenario is assumed known after the first sample (see multistage_1). With 3 m,
-# multistage_2 on E0=3, c=0.028 flew down to 94.84 m (24 infeasible steps, 4.8 s below
-# h_min in 150 s); with 6 m its first 75 samples (the dip) kept 106.56 m, 0 infeasible
-# (ROS-free loop).
-model: {E0: 5.0, c_tilde: 0.028, v0: 10.0, h_min: 106.0}
+# h_min 100 m, the plant's own (no back-off). The scenarios hold v0 constant over the
+# horizon and the true wind is not, so a back-off was tried: with 6 m (h_min 106) the nine
+# study runs of multistage_1 (runs/table4_v4, lock-step over ROS) held 105.96 to 107.39 m,
+# the E0 = 3 runs within 4 to 54 mm of 106 m, the E0 >= 5 runs about 1 m above it. The
+# back-off cost the whole average-row margin: standard_1 with h_min 106 instead of 100
+# flies 454.95 instead of 460.86 kN over the five cases where no design goes infeasible
+# (ROS-free lock-step loops, the same plant), and multistage_1 with 6 m flew 454.44.
+# (Earlier designs did need one: before the common input bound below and the 9 : 1
+# weights, multistage_1 with 3 m flew down to 94.63 m on E0 = 5, c_tilde = 0.04, and
+# without a back-off to 94 m on E0 = 3, c_tilde = 0.028.)
+model: {E0: 5.0, c_tilde: 0.028, v0: 10.0, h_min: 100.0}
 uncertainty:
   E0: [3.0, 7.0]
   c_tilde: [0.005, 0.04]

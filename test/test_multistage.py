@@ -51,8 +51,8 @@ def test_multistage_1_keeps_h_min_in_every_scenario_and_shares_the_first_input()
     xs, us = trajectories(ctrl.nlp, ctrl._w)
     assert xs.shape == (8, 41, 3)
     h = 400.0 * np.sin(xs[:, 1:, 0]) * np.cos(xs[:, 1:, 1])
-    h_min = ctrl.desc.h_min   # the design's (backed-off) h_min
-    assert h_min == 106.0 and h.min() >= h_min - 1e-6
+    h_min = ctrl.desc.h_min
+    assert h_min == 100.0 and h.min() >= h_min - 1e-6
     np.testing.assert_allclose(us[:, 0], r.u, atol=0)
     # Later inputs differ between scenarios (each reacts to its own parameters).
     assert np.ptp(us[:, 10]) > 1e-3
