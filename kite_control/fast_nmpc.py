@@ -66,6 +66,8 @@ STATE_SLACK_WEIGHT = 1e2
 # the model's 1 / sin(theta) makes a linearisation worthless (at a real-time plan whose
 # pessimistic scenario went down to theta = 2e-15 the QP's dynamics offsets reached 1e12).
 THETA_FLOOR = 0.05
+# The state box of the QP and of anchoring: theta <= pi/2 (overhead), |phi| <= pi/2.
+THETA_MAX = PHI_MAX = math.pi / 2
 PREPARE_SOLVERS = ('sqp', 'ipopt', 'ipopt_background')
 MERGE_POINTS = ('prepare', 'step')
 NOT_FINITE = -1   # step status: the iterate could not be linearised (not finite)
@@ -532,27 +534,28 @@ class FastEconomicNMPC:
         ws.f_check([ein], [ws.check_out])
         return ws.check_out
 
-    def _rollout_heights(self, it: _Iterate, x0: np.ndarray,
-                         ws: '_Workspace | None' = None) -> np.ndarray:
-        """Heights [m] of every scenario's samples 1..N simulated from ``x0`` with the
-        inputs of ``it`` along its path (shape (S * N,))."""
-        ws = ws or self._ws
+    def _rollout(self, it: _Iterate, x0: np.ndarray):
+        """(heights (S * N,), states (S, N, 3), a copy) of every scenario's samples 1..N
+        simulated from ``x0`` with the inputs of ``it`` along its path."""
+        ws = self._ws
         ws.roll_x0[:] = x0
         ws.roll_u[:, 0] = it.U[self.paths[:, :-1].ravel()]
         ws.f_roll([ws.roll_x0, ws.roll_u, ws.roll_p], [ws.roll_out])
-        return self._heights(ws.roll_out)[0]
+        return (self._heights(ws.roll_out)[0],
+                ws.roll_out.reshape(self.paths.shape[0], self.N, 3).copy())
 
-    def _anchored(self, it: _Iterate, x0: np.ndarray) -> _Iterate:
+    def _anchored(self, it: _Iterate, x0: np.ndarray,
+                  roll: np.ndarray | None = None) -> _Iterate:
         """A copy of ``it`` with its root at ``x0`` and its states replaced by its inputs
-        simulated from ``x0`` along every scenario, up to where a scenario's simulation
-        leaves theta in [THETA_FLOOR, pi/2], phi in [-pi/2, pi/2] (a crash: the plan's
-        own states are kept from there, a linearisation there being worthless)."""
-        ws = self._ws
-        self._rollout_heights(it, x0, ws)
-        roll = ws.roll_out.reshape(self.paths.shape[0], self.N, 3)
+        simulated from ``x0`` along every scenario (``roll``, from ``_rollout``, when
+        already simulated), up to where a scenario's simulation leaves theta in
+        [THETA_FLOOR, THETA_MAX], |phi| <= PHI_MAX (a crash: the plan's own states are
+        kept from there, a linearisation there being worthless)."""
+        if roll is None:
+            roll = self._rollout(it, x0)[1]
         with np.errstate(invalid='ignore'):
-            inside = ((roll[:, :, 0] >= THETA_FLOOR) & (roll[:, :, 0] <= math.pi / 2)
-                      & (np.abs(roll[:, :, 1]) <= math.pi / 2) & np.isfinite(roll).all(axis=2))
+            inside = ((roll[:, :, 0] >= THETA_FLOOR) & (roll[:, :, 0] <= THETA_MAX)
+                      & (np.abs(roll[:, :, 1]) <= PHI_MAX) & np.isfinite(roll).all(axis=2))
         valid = np.logical_and.accumulate(inside, axis=1)
         new = it.copy()
         new.X[0] = x0
@@ -607,16 +610,16 @@ class FastEconomicNMPC:
         qp.Q[:] = Hc[:, 1:, 1:]
         qp.r[:, 0] = g[:, 0]
         qp.q[:] = g[:, 1:]
-        # Bounds: inputs within their node's bound (scaled), theta in [0, pi/2] (in
-        # real time [THETA_FLOOR, pi/2]), phi in [-pi/2, pi/2] (soft in real time).
+        # Bounds: inputs within their node's bound (scaled), theta in [0, THETA_MAX] (in
+        # real time [THETA_FLOOR, THETA_MAX], soft), |phi| <= PHI_MAX (soft in real time).
         qp.lb[:, 0] = -self.u_bound - it.U
         qp.ub[:, 0] = self.u_bound - it.U
         inner = np.arange(1, Nn)
         off = qp.nu_n[inner]
         qp.lb[inner, off] = self._theta_low - it.X[1:, 0]
-        qp.ub[inner, off] = math.pi / 2 - it.X[1:, 0]
-        qp.lb[inner, off + 1] = -math.pi / 2 - it.X[1:, 1]
-        qp.ub[inner, off + 1] = math.pi / 2 - it.X[1:, 1]
+        qp.ub[inner, off] = THETA_MAX - it.X[1:, 0]
+        qp.lb[inner, off + 1] = -PHI_MAX - it.X[1:, 1]
+        qp.ub[inner, off + 1] = PHI_MAX - it.X[1:, 1]
         qp.C_T[1:, :, 0] = dh[1:] / H_SCALE
         qp.lg[1:, 0] = (self.desc.h_min - h[1:]) / H_SCALE
         return True
@@ -946,13 +949,13 @@ class FastEconomicNMPC:
             t1 = time.perf_counter()
             ok = status_qp in (0, 1) and it.finite()
             defect = viol = math.inf
-            h = None
+            h = roll = None
             if ok:
                 chk = self._evaluate(it, full=False)
                 defect = float(np.max(np.abs(chk[:, 0:3] - it.X[1:])))
                 # The height check on the plan as it would fly (simulated), not on its
                 # states: a defect of 0.005 rad per sample is 2 m of height at L = 400 m.
-                h = self._rollout_heights(it, x0)
+                h, roll = self._rollout(it, x0)
                 viol = float(self.desc.h_min - h.min()) if np.isfinite(h).all() else math.inf
                 ok = defect <= o.tol_dynamics and viol <= o.tol_height
             t_eval += time.perf_counter() - t1
@@ -975,7 +978,7 @@ class FastEconomicNMPC:
             else:
                 reason = f"defect={defect:.1e},violation={viol:.2f}m"
             if self.realtime:
-                return self._realtime_fallback(it, x0, h, status_qp, t_start, reason)
+                return self._realtime_fallback(it, x0, h, roll, status_qp, t_start, reason)
             return self._ipopt_step(x0, t_start, reason)
         self._it = it
         u = float(np.clip(it.U[0] * self.u_max, -self.u_first_max, self.u_first_max))
@@ -986,7 +989,8 @@ class FastEconomicNMPC:
                           predicted_avg_thrust_kN=-float(chk[:, 3].sum()) * THRUST_SCALE / 1e3)
 
     def _realtime_fallback(self, it: _Iterate, x0: np.ndarray, h: np.ndarray | None,
-                           status_qp: int, t_start: float, reason: str) -> StepResult:
+                           roll: np.ndarray | None, status_qp: int, t_start: float,
+                           reason: str) -> StepResult:
         """In real time a step outside the tolerances is not re-solved by IPOPT (that
         takes many samples): of the iterate (when the QP solved and it is finite) and the
         prepared (shifted) plan, the iterate is flown unless the plan's inputs, simulated
@@ -995,22 +999,22 @@ class FastEconomicNMPC:
         is reported infeasible when the plan flown misses h_min by more than
         ``tol_height`` (or the QP failed). The background solve goes on."""
         usable = status_qp in (0, 1) and it.finite()
-        h_it = h if usable else None
+        h_it, roll_it = (h, roll) if usable else (None, None)
         if usable and h_it is None:
-            h_it = self._rollout_heights(it, x0)
-        h_guess = self._rollout_heights(self._guess, x0)
+            h_it, roll_it = self._rollout(it, x0)
+        h_guess, roll_guess = self._rollout(self._guess, x0)
         low_it = float(h_it.min()) if h_it is not None and np.isfinite(h_it).all() else -math.inf
         low_guess = float(h_guess.min()) if np.isfinite(h_guess).all() else -math.inf
         if usable and low_guess <= low_it + self.options.tol_height:
-            kept, h, plan = it, h_it, 'iterate'
+            kept, h, roll, plan = it, h_it, roll_it, 'iterate'
         else:
-            kept, h, plan = self._guess, h_guess, 'shifted_plan'
+            kept, h, roll, plan = self._guess, h_guess, roll_guess, 'shifted_plan'
         u = float(kept.U[0])
         # The plan kept is re-anchored at the measurement: its states become its inputs
         # simulated from x0, so the next prediction is of the input flown, and a run of
         # fallbacks does not drift away from the kite (in a real-time run the root of
         # such a plan was 0.19 rad off after a few samples).
-        self._it = self._anchored(kept, x0)
+        self._it = self._anchored(kept, x0, roll)
         u = float(np.clip(u * self.u_max if math.isfinite(u) else 0.0,
                           -self.u_first_max, self.u_first_max))
         viol = self.desc.h_min - float(h.min()) if np.isfinite(h).all() else math.inf

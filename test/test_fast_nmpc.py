@@ -453,10 +453,10 @@ def test_realtime_fallback_flies_the_shifted_plan_when_the_iterate_would_fly_low
     fast, s = realtime_after_three_samples()
     bad = fast._guess.copy()
     bad.U[:] = -0.5
-    h_bad = fast._rollout_heights(bad, s.y).copy()
-    h_plan = fast._rollout_heights(fast._guess, s.y).copy()
+    h_bad, roll_bad = fast._rollout(bad, s.y)
+    h_plan, roll_plan = fast._rollout(fast._guess, s.y)
     assert h_bad.min() < H_MIN - 20.0 and h_plan.min() > h_bad.min() + 20.0
-    r = fast._realtime_fallback(bad, s.y, h_bad, 0, time.perf_counter(), 'test')
+    r = fast._realtime_fallback(bad, s.y, h_bad, roll_bad, 0, time.perf_counter(), 'test')
     assert r.status.endswith(':shifted_plan') and r.fallback and r.success
     assert r.u == pytest.approx(float(fast._guess.U[0]) * 10.0, abs=1e-12)
     assert r.predicted_min_height_m == pytest.approx(h_plan.min(), abs=1e-9)
@@ -472,7 +472,7 @@ def test_realtime_fallback_flies_the_shifted_plan_when_the_iterate_would_fly_low
     assert np.max(np.abs(fast._heights(kept.X[fast.paths[:, 1:].ravel()])[0]
                          - h_plan)) < 1e-9
     same = fast._guess.copy()
-    r = fast._realtime_fallback(same, s.y, h_plan, 0, time.perf_counter(), 'test')
+    r = fast._realtime_fallback(same, s.y, h_plan, roll_plan, 0, time.perf_counter(), 'test')
     assert r.status.endswith(':iterate')
     fast.close()
 
@@ -485,8 +485,7 @@ def test_anchoring_stops_where_the_simulated_plan_leaves_the_state_box(monkeypat
     fast, s = realtime_after_three_samples()
     plan = fast._guess.copy()
     plan.U[fast.inner] = -1.0
-    fast._rollout_heights(plan, s.y)
-    roll = fast._ws.roll_out.reshape(fast.paths.shape[0], fast.N, 3).copy()
+    roll = fast._rollout(plan, s.y)[1]
     floor = float(roll[0, fast.N - 3, 0]) + 1e-9
     assert roll[0, 0, 0] > floor > THETA_FLOOR
     monkeypatch.setattr(fast_nmpc, 'THETA_FLOOR', floor)
@@ -513,7 +512,7 @@ def test_height_check_simulates_the_plan_along_every_scenario():
     r = fast.step(s.y)
     assert not r.fallback and fast.timing['defect'] < 1e-9
     plan = fast._it
-    rolled = fast._rollout_heights(plan, s.y)
+    rolled = fast._rollout(plan, s.y)[0]
     own = fast._heights(plan.X[fast.paths[:, 1:].ravel()])[0]
     assert rolled.shape == (fast.paths.shape[0] * fast.N,)
     assert np.max(np.abs(rolled - own)) < 1e-6
@@ -521,7 +520,7 @@ def test_height_check_simulates_the_plan_along_every_scenario():
     # Inputs moved away from the plan's states: the simulation follows the inputs.
     moved = plan.copy()
     moved.U[fast.inner] = np.clip(moved.U[fast.inner] + 0.3, -1.0, 1.0)
-    assert np.max(np.abs(fast._rollout_heights(moved, s.y) - own)) > 1.0
+    assert np.max(np.abs(fast._rollout(moved, s.y)[0] - own)) > 1.0
     fast.close()
 
 
