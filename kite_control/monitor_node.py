@@ -13,6 +13,10 @@ the first answer), then ``answer_timeout_s`` (20 s) in lock-step and
 ``stale_command_s`` (default 2 Ts) in real time. Publishes /diagnostics
 (DiagnosticArray, 1 Hz and on every level change) and /kite/monitor/status (one
 DiagnosticArray per decision).
+Observing a lock-step loop, the plant hears the controller's command when the monitor
+does, so the next state can reach the monitor before that command: such a state waits
+until the pending one is answered (or timed out), and every state is judged with its
+own command.
 The checks and the recovery law live in :mod:`kite_control.monitor`.
 """
 
@@ -89,6 +93,9 @@ class MonitorNode(Node):
         self.pub_diag = self.create_publisher(DiagnosticArray, DIAGNOSTICS, QOS)
         self.input_topic = input_topic
         self.pending = None   # (stamp msg, stamp [s], wall time of arrival) of the latest state
+        # Lock-step observe: states that came before the pending one's command.
+        self.deferred: list[JointState] = []
+        self.defer_states = self.mode == 'observe' and self.clock_mode == 'lockstep'
         self.decided_t: float | None = None    # stamp of the last state decided
         self.published_t: float | None = None  # stamp of the last state answered
         self.seen_command = False
@@ -112,6 +119,9 @@ class MonitorNode(Node):
 
     # --- inputs -----------------------------------------------------------------------
     def on_state(self, msg: JointState) -> None:
+        if self.defer_states and self.pending is not None and not self._decided():
+            self.deferred.append(msg)
+            return
         now = time.monotonic()
         t = messages.stamp_seconds(msg.header.stamp)
         try:
@@ -210,6 +220,8 @@ class MonitorNode(Node):
         if decision.level != self.level:
             self.level = decision.level
             self.publish_diagnostics()
+        while self.deferred and self._decided():
+            self.on_state(self.deferred.pop(0))
 
     def publish_diagnostics(self, message: str | None = None) -> None:
         d = self.last

@@ -1,0 +1,66 @@
+"""The monitor node's bookkeeping of states and commands (callbacks called directly)."""
+
+import math
+
+import pytest
+import rclpy
+from rclpy.parameter import Parameter
+
+from kite_control.monitor_node import MonitorNode
+from kite_plant import messages
+
+# 257 m high, flying up: safe under every parameter of the box.
+SAFE = [math.radians(40.0), 0.0, 0.0]
+
+
+@pytest.fixture
+def observer():
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx, domain_id=231)
+    node = MonitorNode(context=ctx, parameter_overrides=[
+        Parameter('mode', value='observe'), Parameter('clock_mode', value='lockstep')])
+    yield node
+    node.destroy_node()
+    rclpy.shutdown(context=ctx)
+
+
+def test_lockstep_observer_judges_each_state_with_its_own_command_when_the_next_state_comes_first(
+        observer):
+    """Observing, the monitor hears the command when the plant does: the plant's next
+    state can arrive before that command. That state waits; the pending one is judged
+    with its command (healthy, no override) and then the next is taken up."""
+    decided = []
+    observer.answer = (lambda orig: lambda u, healthy, certified=False: (
+        decided.append((observer.pending[1], u, healthy)), orig(u, healthy, certified)))(
+        observer.answer)
+    s0, s1, s2 = (messages.state_msg(0.3 * k, SAFE) for k in range(3))
+    observer.on_state(s0)
+    observer.on_state(s1)          # before the command for t = 0
+    assert decided == [] and observer.deferred == [s1]
+    observer.on_command(messages.steering_msg(s0.header.stamp, 1.5))
+    assert decided == [(0.0, 1.5, True)]
+    assert observer.deferred == [] and observer.pending[1] == pytest.approx(0.3)
+    observer.on_command(messages.steering_msg(s1.header.stamp, -2.0))
+    observer.on_state(s2)
+    observer.on_command(messages.steering_msg(s2.header.stamp, 0.5))
+    assert [(round(t, 6), u, ok) for t, u, ok in decided] == [
+        (0.0, 1.5, True), (0.3, -2.0, True), (0.6, 0.5, True)]
+    assert observer.monitor.overrides == 0
+
+
+def test_gating_monitor_does_not_hold_states_back():
+    """In the loop (gate) the plant cannot step before the monitor answers: a state
+    arriving with one pending means the controller did not answer; it is judged
+    unhealthy at once, not held back."""
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx, domain_id=232)
+    node = MonitorNode(context=ctx, parameter_overrides=[Parameter('mode', value='gate')])
+    try:
+        s0, s1 = (messages.state_msg(0.3 * k, SAFE) for k in range(2))
+        node.on_state(s0)
+        node.on_state(s1)
+        assert node.deferred == [] and node.pending[1] == pytest.approx(0.3)
+        assert node.last is not None and node.last.values['controller_healthy'] is False
+    finally:
+        node.destroy_node()
+        rclpy.shutdown(context=ctx)
