@@ -11,6 +11,8 @@ cost_sample: start
 # back-off cost the whole average-row margin: standard_1 with h_min 106 instead of 100
 # flies 454.95 instead of 460.86 kN over the five cases where no design goes infeasible
 # (ROS-free lock-step loops, the same plant), and multistage_1 with 6 m flew 454.44.
+# Without it (runs/table4_v5) multistage_1 flew 460.75 kN there, its lowest point in the
+# nine runs 99.98 m (E0 = 3, c_tilde = 0.04: 0.6 s below h_min, 6 infeasible steps).
 # (Earlier designs did need one: before the common input bound below and the 9 : 1
 # weights, multistage_1 with 3 m flew down to 94.63 m on E0 = 5, c_tilde = 0.04, and
 # without a back-off to 94 m on E0 = 3, c_tilde = 0.028.)
