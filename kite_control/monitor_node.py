@@ -15,8 +15,8 @@ the first answer), then ``answer_timeout_s`` (20 s) in lock-step and
 DiagnosticArray per decision).
 Observing a lock-step loop, the plant hears the controller's command when the monitor
 does, so the next state can reach the monitor before that command: such a state waits
-until the pending one is answered (or timed out), and every state is judged with its
-own command.
+until the pending one is answered (or timed out), a command for it that comes while it
+waits is kept for it, and every state is judged with its own command.
 The checks and the recovery law live in :mod:`kite_control.monitor`.
 """
 
@@ -93,8 +93,10 @@ class MonitorNode(Node):
         self.pub_diag = self.create_publisher(DiagnosticArray, DIAGNOSTICS, QOS)
         self.input_topic = input_topic
         self.pending = None   # (stamp msg, stamp [s], wall time of arrival) of the latest state
-        # Lock-step observe: states that came before the pending one's command.
+        # Lock-step observe: states that came before the pending one's command, and
+        # commands for those states that came before they were taken up.
         self.deferred: list[JointState] = []
+        self.early: dict[float, JointState] = {}
         self.defer_states = self.mode == 'observe' and self.clock_mode == 'lockstep'
         self.decided_t: float | None = None    # stamp of the last state decided
         self.published_t: float | None = None  # stamp of the last state answered
@@ -135,6 +137,10 @@ class MonitorNode(Node):
         if self.pending is not None and not self._decided():
             self.answer(None, healthy=False)  # a new state came before the old one's answer
         self.pending = (msg.header.stamp, t, now)
+        early = self.early.pop(round(t, 6), None)
+        if early is not None:
+            self.on_command(early)
+            return
         if self.clock_mode == 'realtime' and self.monitor.overriding and self.monitor.x is not None:
             # While the recovery law flies, do not wait for the controller.
             self.publish_command(self.monitor.recovery_input(self.monitor.x))
@@ -161,6 +167,9 @@ class MonitorNode(Node):
         first = not self.seen_command
         self.seen_command = True
         t = messages.stamp_seconds(msg.header.stamp)
+        if any(abs(t - messages.stamp_seconds(d.header.stamp)) < 1e-6 for d in self.deferred):
+            self.early[round(t, 6)] = msg   # for a state still waiting its turn
+            return
         if self.pending is None or abs(t - self.pending[1]) > 1e-6 or self._decided():
             return  # the answer to an older state: stale
         # The first answer ends the cold start; the real-time plant's clock starts with it.

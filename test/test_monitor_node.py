@@ -45,6 +45,16 @@ def test_lockstep_observer_judges_each_state_with_its_own_command_when_the_next_
     observer.on_command(messages.steering_msg(s2.header.stamp, 0.5))
     assert [(round(t, 6), u, ok) for t, u, ok in decided] == [
         (0.0, 1.5, True), (0.3, -2.0, True), (0.6, 0.5, True)]
+    # A command for a state still waiting its turn is kept for it, not dropped.
+    s3, s4 = (messages.state_msg(0.3 * k, SAFE) for k in (3, 4))
+    observer.on_state(s3)
+    observer.on_state(s4)
+    observer.on_command(messages.steering_msg(s4.header.stamp, -1.0))
+    assert len(decided) == 3
+    observer.on_command(messages.steering_msg(s3.header.stamp, 1.0))
+    assert [(round(t, 6), u, ok) for t, u, ok in decided[3:]] == [(0.9, 1.0, True),
+                                                                 (1.2, -1.0, True)]
+    assert observer.deferred == [] and observer.early == {}
     assert observer.monitor.overrides == 0
 
 
