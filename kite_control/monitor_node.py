@@ -96,7 +96,7 @@ class MonitorNode(Node):
         # Lock-step observe: states that came before the pending one's command, and
         # commands for those states that came before they were taken up.
         self.deferred: list[JointState] = []
-        self.early: dict[float, JointState] = {}
+        self.early: dict[float, float] = {}   # state stamp -> checked command u
         self.defer_states = self.mode == 'observe' and self.clock_mode == 'lockstep'
         self.decided_t: float | None = None    # stamp of the last state decided
         self.published_t: float | None = None  # stamp of the last state answered
@@ -139,7 +139,7 @@ class MonitorNode(Node):
         self.pending = (msg.header.stamp, t, now)
         early = self.early.pop(round(t, 6), None)
         if early is not None:
-            self.on_command(early)
+            self._judge(early, t, first=False, now=now)
             return
         if self.clock_mode == 'realtime' and self.monitor.overriding and self.monitor.x is not None:
             # While the recovery law flies, do not wait for the controller.
@@ -168,8 +168,12 @@ class MonitorNode(Node):
         self.seen_command = True
         t = messages.stamp_seconds(msg.header.stamp)
         if any(abs(t - messages.stamp_seconds(d.header.stamp)) < 1e-6 for d in self.deferred):
-            self.early[round(t, 6)] = msg   # for a state still waiting its turn
+            self.early[round(t, 6)] = u   # for a state still waiting its turn
             return
+        self._judge(u, t, first, now)
+
+    def _judge(self, u: float, t: float, first: bool, now: float) -> None:
+        """Decide the pending state with the command ``u`` answering stamp ``t``."""
         if self.pending is None or abs(t - self.pending[1]) > 1e-6 or self._decided():
             return  # the answer to an older state: stale
         # The first answer ends the cold start; the real-time plant's clock starts with it.
