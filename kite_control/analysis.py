@@ -113,14 +113,26 @@ def summarize(record: RunRecord) -> dict[str, Any]:
 
 def bag_figures(record: RunRecord) -> dict[str, Any]:
     """The figures of kite-run's summary.json that the recording holds: :func:`summarize`,
-    ``messages`` ({state, command} counts), when the monitor status topic was recorded
-    ``monitor_overrides`` (status messages with ``override`` true), ``crashed`` (the
-    plant's last command source is ``crashed``: the kite hit the water) and then
+    ``messages`` ({state, command} counts), ``fallback_steps`` (steps flagged
+    ``fallback``), for the fast path's background solves ``background`` ({merged,
+    discarded, late} at the last step, ``lead_median`` [samples]), when the monitor
+    status topic was recorded ``monitor_overrides`` (status messages with ``override``
+    true), ``crashed`` (the plant's last command source is ``crashed``: the kite hit
+    the water) and then
     ``crash_time_s`` (the stamp of that last plant status [s]). The other keys of
     summary.json describe the run's configuration and processes (controller, true,
     clock, monitor, wall_time_s, complete, errors)."""
     figures = summarize(record)
     figures['messages'] = {'state': len(record.state.t), 'command': len(record.steering.t)}
+    cs = record.controller_status
+    figures['fallback_steps'] = int(np.count_nonzero(_flag_is(cs.get('fallback'), True, len(cs))))
+    if cs.get('background_merged') is not None and len(cs):
+        # the fast path's background IPOPT solves, counted up to the last step
+        last = {k: cs.get(f'background_{k}')[-1] for k in ('merged', 'discarded', 'late')}
+        leads = np.asarray(cs.get('background_lead'), dtype=float)
+        figures['background'] = {k: int(v) if np.isfinite(v) else None for k, v in last.items()}
+        figures['background']['lead_median'] = (float(np.median(leads[leads > 0]))
+                                                if np.any(leads > 0) else None)
     monitor = getattr(record, 'monitor_status', None)  # read_run of bags with the monitor
     if monitor is not None and MONITOR_STATUS_TOPIC in record.counts:
         override = monitor.get('override')

@@ -76,7 +76,7 @@ TRUE_C_TILDE = 0.028
 WIND = SinusoidWind(mean=10.0, amplitude=5.0, frequency=0.1)
 PATHS = ('ipopt', 'fast')
 #: How the fast path runs: as in real time (a step outside its tolerances flies the fast
-#: iterate, a late background solve is merged when it ends) or in lock-step (such a step
+#: iterate, a late background solve is dropped) or in lock-step (such a step
 #: is re-solved by IPOPT, the preparation waits for the background solve).
 FAST_CLOCKS = ('realtime', 'lockstep')
 PROGRESS_EVERY_S = 30.0  # a progress line at least this often [s]
@@ -355,7 +355,8 @@ def summarize(c: Contender, h_min: float, Ts: float) -> dict[str, Any]:
             'solve_median_s': solve['median'], 'solve_p95_s': solve['p95'],
             'solve_max_s': solve['max'], 'wait_median_s': wait['median'],
             'wait_max_s': wait['max'],
-            'lead_s': c.controller.options.background_lead * Ts}
+            'lead_s': float(np.median(bg['leads'])) * Ts if bg.get('leads')
+            else c.controller.options.background_lead * Ts}
     if c.error:
         out['error'] = c.error
     return out
@@ -496,9 +497,10 @@ def format_report(report: dict[str, Any]) -> str:
         b = s.get('background')
         if b:
             text = (f"  {name} {s['implementation']}: background IPOPT solves {b['merged']} "
-                    f"merged ({b['late']} late), {b['discarded']} discarded; solve median "
+                    f"merged, {b['discarded']} discarded ({b['late']} ended late); solve median "
                     f"{_fmt(b['solve_median_s'], '.3f')} s, p95 "
-                    f"{_fmt(b['solve_p95_s'], '.3f')} s against a lead of {b['lead_s']:.2f} s")
+                    f"{_fmt(b['solve_p95_s'], '.3f')} s against a lead of "
+                    f"{b['lead_s']:.2f} s (median)")
             if cfg.get('fast_clock') == 'lockstep':
                 text += (f"; lock-step wait for it (not counted above) median "
                          f"{_fmt(b['wait_median_s'], '.3f')} s, max "

@@ -25,7 +25,7 @@ solved fast:
   background thread for the state predicted ``background_lead`` samples ahead, so it may
   take that many samples, while every sample gets its real-time iterations from the
   latest plan; the solution is merged into the plan at the sample it was solved for
-  (in real time: when it ends, shifted to the current sample).
+  (in real time only when it ends in time, with the lead adapted to the solve times).
 - **IPOPT as reference and fallback.** The first step (cold start) and every step whose
   fast solve fails (QP failure, non-finite values, constraint violation above the
   tolerances) are solved by the reference :class:`EconomicNMPC` on the collocation NLP
@@ -104,7 +104,10 @@ class FastNMPCOptions:
     iterations alone stay in the shifted plan's basin, and the economic optimum jumps
     between basins as the horizon moves); ``'ipopt_background'`` solves it in a
     background thread for the state ``background_lead`` samples ahead (see
-    :class:`FastEconomicNMPC`); ``polish_iter`` then runs in that thread, at the state
+    :class:`FastEconomicNMPC`; in real time with ``adaptive_lead`` at least
+    ``lead_margin`` x the recent solve times ahead, and a solve ending more than
+    ``late_merge_max`` samples after its sample is dropped); ``polish_iter`` then runs
+    in that thread, at the state
     solved for, and ``merge_iter`` SQP iterations in the preparation that merges the
     plan, at the newest prediction of the sample's state. ``merge_at``: where a
     background plan joins: ``'prepare'`` (the preparation after the sample it was
@@ -131,6 +134,9 @@ class FastNMPCOptions:
     polish_iter: int = 5
     prepare_solver: Literal['sqp', 'ipopt', 'ipopt_background'] = 'sqp'
     background_lead: int = 4
+    adaptive_lead: bool = True
+    lead_margin: float = 1.25
+    late_merge_max: int = 0
     merge_iter: int = 1
     merge_at: Literal['prepare', 'step'] = 'prepare'
     compile: bool = True
@@ -156,6 +162,10 @@ class FastNMPCOptions:
         check_real('solver.fast.tol_dynamics', self.tol_dynamics, 0.0, 1.0, low_open=True)
         check_real('solver.fast.tol_height', self.tol_height, 0.0, 100.0)
         check_int('solver.fast.background_lead', self.background_lead, 1, 50)
+        if not isinstance(self.adaptive_lead, bool):
+            raise SettingsError('solver.fast.adaptive_lead', self.adaptive_lead, 'true or false')
+        check_real('solver.fast.lead_margin', self.lead_margin, 1.0, 10.0)
+        check_int('solver.fast.late_merge_max', self.late_merge_max, 0, 50)
         check_int('solver.fast.merge_iter', self.merge_iter, 0, 100)
         if self.merge_at not in MERGE_POINTS:
             raise SettingsError('solver.fast.merge_at', self.merge_at,
@@ -201,7 +211,9 @@ class _Iterate:
 
 
 def _background_counts() -> dict:
-    return {'merged': 0, 'late': 0, 'discarded': 0, 'solve_s': []}
+    # late: solves that ended after their sample (merged or not); leads: samples ahead
+    # of each solve launched
+    return {'merged': 0, 'late': 0, 'discarded': 0, 'solve_s': [], 'leads': []}
 
 
 class _BackgroundSolve:
@@ -278,11 +290,12 @@ class FastEconomicNMPC:
     SQP iterations, still in the thread (with its own QP and evaluation buffers). The
     plan replaces the guess in the preparation before its sample: with ``realtime=False``
     that preparation waits for it, so the closed loop does not depend on timing; with
-    ``realtime=True`` nothing waits, and a solve that ends late is shifted to the
-    current sample when it is merged (and discarded when N or more samples late).
+    ``realtime=True`` nothing waits: a solve that ends more than ``late_merge_max``
+    samples late is dropped, and the lead adapts to the solve times (:meth:`lead`).
     With ``merge_at='step'`` the solve is for the state of its own sample and joins at
     the start of that sample's step instead (waited for there in lock-step).
-    ``background_stats`` counts merged, late and discarded (failed or too late) solves,
+    ``background_stats`` counts merged, discarded (failed or too late) and late
+    (ended after their sample) solves, the lead of each solve launched,
     with each solve's wall time.
     """
 
@@ -804,7 +817,8 @@ class FastEconomicNMPC:
         """Start the background solve due ``background_lead`` samples on, from ``it``
         (the plan the preparation keeps; with ``merge_at='step'`` the last step's own
         plan, one sample earlier, since that solve is merged a sample sooner)."""
-        lead = self.options.background_lead
+        lead = self.lead()
+        self.background_stats['leads'].append(lead)
         plan = it
         for _ in range(lead - 1):
             plan = self._advance(plan)[0]
@@ -812,6 +826,18 @@ class FastEconomicNMPC:
         self._ensure_maps()
         plan = plan.copy() if plan is it else plan   # the thread's own
         self._job = _BackgroundSolve(self._solve_ahead, (x_target, plan), j + lead)
+
+    def lead(self) -> int:
+        """Samples ahead the next background solve is for: ``background_lead``; in real
+        time with ``adaptive_lead`` at least ``lead_margin`` x the median wall time of the
+        last 5 background solves, in samples, plus one (the preparation of its sample),
+        and at most N / 2 (a plan predicted further ahead is mostly stale)."""
+        o = self.options
+        recent = self.background_stats['solve_s'][-5:]
+        if not (self.realtime and o.adaptive_lead and recent):
+            return o.background_lead
+        need = math.ceil(o.lead_margin * float(np.median(recent)) / self.desc.Ts) + 1
+        return int(max(o.background_lead, min(need, self.N // 2)))
 
     def _solve_ahead(self, x_target: np.ndarray, plan: _Iterate):
         """(In the background thread.) The reference controller's step at the
@@ -840,11 +866,19 @@ class FastEconomicNMPC:
         stats = self.background_stats
         stats['solve_s'].append(job.elapsed_s)
         self.advanced_step_status = r.status
-        if new is None or j - job.target >= self.N:
-            # Failed, or so late that nothing of its plan is left.
+        late = j - job.target
+        stats['late'] += int(late > 0)
+        max_late = self.options.late_merge_max if self.realtime else self.N - 1
+        if new is None or late > min(max_late, self.N - 1):
+            # Failed, or later than late_merge_max samples: shifting a tree plan moves
+            # its root to the scenarios' weighted mean while every branch goes on from
+            # its own states, so the shooting defects grow with the branches' spread
+            # (multistage_1, ROS-free lock-step loop with every merge forced 2 samples
+            # late: 0.64 rad median before the polish, 243.54 against 259.42 kN over 60
+            # samples; the same loop discarding those plans: 258.91 kN).
             stats['discarded'] += 1
             return None
-        for _ in range(j - job.target):
+        for _ in range(late):
             new = self._advance(new)[0]
         # Polished in the thread at the state it was solved for (predicted lead samples
         # ago); merge_iter SQP iterations take it to the newest prediction of this
@@ -857,7 +891,6 @@ class FastEconomicNMPC:
             stats['discarded'] += 1
             return None
         stats['merged'] += 1
-        stats['late'] += int(j > job.target)
         return new
 
     def _advance(self, old: _Iterate) -> tuple[_Iterate, np.ndarray]:

@@ -96,6 +96,11 @@ class NMPCNode(Node):
         level = 'OK' if result.success else ('ERROR' if result.infeasible else 'WARN')
         # The status goes out before the command, so a monitor that acts on the command
         # usually has the plan's certificate (success, predicted height, box) already.
+        bg = getattr(self.controller, 'background_stats', None)
+        background = {} if bg is None else {
+            'background_merged': bg['merged'], 'background_discarded': bg['discarded'],
+            'background_late': bg['late'],
+            'background_lead': bg['leads'][-1] if bg['leads'] else 0}
         self.pub_status.publish(messages.status_array(
             msg.header.stamp, 'kite_nmpc', level, result.status, {
                 'step': self.steps, 'u': result.u, 'success': result.success,
@@ -103,7 +108,7 @@ class NMPCNode(Node):
                 'iterations': result.iterations, 'solve_time_s': result.solve_time_s,
                 'predicted_min_height_m': result.predicted_min_height_m,
                 'predicted_avg_thrust_kN': result.predicted_avg_thrust_kN,
-                'rejected_states': self.rejected_states, **self.box,
+                'rejected_states': self.rejected_states, **self.box, **background,
             }, hardware_id=self.settings.name))
         self.pub_cmd.publish(messages.steering_msg(msg.header.stamp, result.u))
         self.steps += 1

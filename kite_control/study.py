@@ -474,26 +474,37 @@ def _plot_table4(out: Path, runs: list[StudyRun]) -> None:
         except Exception:  # noqa: BLE001 (a failed run has no figure)
             return None
 
-    fig = Figure(figsize=(8, 6), layout='constrained')
-    FigureCanvasAgg(fig)
-    ax = fig.add_subplot()
-    phi_theta_axes(ax, phi_lim_deg=(-80, 80), theta_lim_deg=(0, 60))
-    for ctrl in ('standard_1', 'multistage_1'):
-        r = record(ctrl, 3.0, 0.04)
-        if r is not None:
-            plot_phi_theta(ax, r, label=ctrl)
-    if ax.get_lines():
-        ax.legend(fontsize='small')
-    ax.set_title('true plant E0 = 3, c_tilde = 0.04')
-    fig.savefig(out / 'table4_trajectories_E0_3_c_0.04.png', dpi=120)
+    def records(ctrls, E0, c, name):
+        """The recordings of a figure's runs, or None (and the figure file left as it
+        is: e.g. drawn before, from a study folder whose bags are gone) when one of
+        them is missing."""
+        recs = {ctrl: record(ctrl, E0, c) for ctrl in ctrls}
+        missing = [ctrl for ctrl, r in recs.items() if r is None]
+        if missing and all(f"{ctrl}__{case_tag({'E0': E0, 'c_tilde': c})}" in by_id
+                           for ctrl in ctrls):
+            print(f"[kite-study] {name} not drawn: no complete run with its bag of "
+                  f"{', '.join(missing)} on E0 = {E0:g}, c_tilde = {c:g}", flush=True)
+        return None if missing else recs
 
+    recs = records(('standard_1', 'multistage_1'), 3.0, 0.04, 'table4_trajectories')
+    if recs is not None:
+        fig = Figure(figsize=(8, 6), layout='constrained')
+        FigureCanvasAgg(fig)
+        ax = fig.add_subplot()
+        phi_theta_axes(ax, phi_lim_deg=(-80, 80), theta_lim_deg=(0, 60))
+        for ctrl, r in recs.items():
+            plot_phi_theta(ax, r, label=ctrl)
+        ax.legend(fontsize='small')
+        ax.set_title('true plant E0 = 3, c_tilde = 0.04')
+        fig.savefig(out / 'table4_trajectories_E0_3_c_0.04.png', dpi=120)
+
+    recs = records(('standard_2', 'multistage_1'), 7.0, 0.028, 'table4_timeseries')
+    if recs is None:
+        return
     fig = Figure(figsize=(10, 8), layout='constrained')
     FigureCanvasAgg(fig)
     axes = fig.subplots(4, 1, sharex=True)
-    for ctrl in ('standard_2', 'multistage_1'):
-        r = record(ctrl, 7.0, 0.028)
-        if r is None:
-            continue
+    for ctrl, r in recs.items():
         axes[0].plot(r.state.t, np.degrees(r.state.psi), label=ctrl)
         axes[1].plot(r.thrust.t, r.thrust.T_F / 1e3, label=ctrl)
         u = r.plant_status.get('u_applied')

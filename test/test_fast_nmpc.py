@@ -372,20 +372,24 @@ def realtime_after_three_samples():
 
 
 @pytest.mark.parametrize('merge_at', ['prepare', 'step'])
-def test_background_ipopt_in_realtime_never_waits_and_merges_late_solves(merge_at):
-    """realtime=True: a background solve slower than the samples (held 1 s here) does not
-    delay any step or preparation; it is merged, shifted, when it ends."""
-    fast = FastEconomicNMPC(nominal_desc(), FastNMPCOptions(**BACKGROUND, background_lead=1,
-                                                            merge_at=merge_at),
-                            realtime=True)
+def test_background_ipopt_in_realtime_never_waits_drops_late_solves_and_adapts_its_lead(
+        merge_at):
+    """realtime=True, samples every Ts on the wall clock: a background solve slower than
+    its lead (held 1 s here, lead 1 sample) delays no step or preparation; it is dropped
+    when it ends late, and the next solve is for a state far enough ahead
+    (1.25 x its 1 s, in samples, plus one: 6) to be merged in time."""
+    desc = nominal_desc()
+    fast = FastEconomicNMPC(desc, FastNMPCOptions(**BACKGROUND, background_lead=1,
+                                                  merge_at=merge_at), realtime=True)
     hold_background(fast, 1.0)
     sim = sinusoid_plant()
     s = sim.reset()
     fast.step(s.y)            # cold start: IPOPT in the foreground
     fast.prepare()
     worst = 0.0
-    for _ in range(16):
-        time.sleep(0.1)
+    start = time.perf_counter()
+    for k in range(1, 17):
+        time.sleep(max(0.0, start + k * desc.Ts - time.perf_counter()))
         t0 = time.perf_counter()
         r = fast.step(s.y)
         s = sim.step(r.u).next
@@ -395,7 +399,8 @@ def test_background_ipopt_in_realtime_never_waits_and_merges_late_solves(merge_a
     fast.close()
     assert worst < 0.5
     stats = fast.background_stats
-    assert stats['merged'] >= 1 and stats['late'] == stats['merged']
+    assert stats['leads'][0] == 1 and stats['discarded'] >= 1 and stats['late'] >= 1
+    assert stats['merged'] >= 1 and max(stats['leads']) == 6
     assert all(t >= 1.0 for t in stats['solve_s'])
 
 
@@ -605,6 +610,10 @@ def test_fast_options_name_the_field_and_the_allowed_values():
         FastNMPCOptions(rescue_iter=-1)
     with pytest.raises(SettingsError, match='solver.fast.rescue_budget'):
         FastNMPCOptions(rescue_budget=2.0)
+    with pytest.raises(SettingsError, match=r'solver.fast.lead_margin.*\[1, 10\]'):
+        FastNMPCOptions(lead_margin=0.5)
+    with pytest.raises(SettingsError, match='solver.fast.adaptive_lead.*true or false'):
+        FastNMPCOptions(adaptive_lead='yes')
     with pytest.raises(SettingsError, match="solver.fast.merge_at.*'step'"):
         FastNMPCOptions(merge_at='feedback')
     values = {'E0': [3.0, 7.0], 'c_tilde': [0.005, 0.04], 'v0': [5.0, 15.0]}

@@ -53,6 +53,10 @@ def test_realtime_run_measures_latency_and_deadline_misses(tmp_path):
     assert 0.0 < s['latency_s']['median'] < 0.1
     assert s['latency_s']['max'] >= s['latency_s']['p95'] >= s['latency_s']['median']
     assert s['deadline_misses'] <= 1
+    # the background solves, as the controller status reported them at the last step
+    bg = s['background']
+    assert bg['merged'] >= 1 and bg['merged'] + bg['discarded'] <= 20 and bg['lead_median'] >= 1
+    assert 0 <= s['fallback_steps'] <= 20
     plant_log = (out / 'logs' / 'plant.log').read_text()
     assert 'starting the real-time clock' in plant_log
     first = float(re.search(r'first answer after ([0-9.]+) s', plant_log).group(1))

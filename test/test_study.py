@@ -55,6 +55,10 @@ def test_table4_report_only_tabulates_what_exists_and_runs_nothing(tmp_path):
     assert result['pending_runs'] == 45 and all(v is None for v in result['average_row'].values())
     assert not (out / 'runs').exists()
     assert (out / 'table4.md').read_text().count('pending') >= 45
+    # No figure from runs that have no bag (a figure drawn before is left as it is).
+    assert 'table4_trajectories not drawn' in proc.stdout
+    assert 'table4_timeseries not drawn' in proc.stdout
+    assert not list(out.glob('*.png'))
 
 
 def test_a_run_with_a_command_timeout_is_not_kept():
