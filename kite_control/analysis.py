@@ -115,11 +115,11 @@ def bag_figures(record: RunRecord) -> dict[str, Any]:
     """The figures of kite-run's summary.json that the recording holds: :func:`summarize`,
     ``messages`` ({state, command} counts), ``fallback_steps`` (steps flagged
     ``fallback``), for the fast path's background solves ``background`` ({merged,
-    discarded, late} at the last step, ``lead_median`` [samples]), when the monitor
-    status topic was recorded ``monitor_overrides`` (status messages with ``override``
-    true), ``crashed`` (the plant's last command source is ``crashed``: the kite hit
-    the water) and then
-    ``crash_time_s`` (the stamp of that last plant status [s]). The other keys of
+    discarded, late} at the last step, ``lead_median`` [samples], ``solve_s`` {median,
+    p90, max} [s] of the solves that ended), when the monitor status topic was
+    recorded ``monitor_overrides`` (status messages with ``override`` true),
+    ``crashed`` (the plant's last command source is ``crashed``: the kite hit the
+    water) and then ``crash_time_s`` (the stamp of that last plant status [s]). The other keys of
     summary.json describe the run's configuration and processes (controller, true,
     clock, monitor, wall_time_s, complete, errors)."""
     figures = summarize(record)
@@ -133,6 +133,15 @@ def bag_figures(record: RunRecord) -> dict[str, Any]:
         figures['background'] = {k: int(v) if np.isfinite(v) else None for k, v in last.items()}
         figures['background']['lead_median'] = (float(np.median(leads[leads > 0]))
                                                 if np.any(leads > 0) else None)
+        # each solve's wall time, read where the count of ended solves goes up
+        ended = (np.asarray(cs.get('background_merged'), dtype=float)
+                 + np.asarray(cs.get('background_discarded'), dtype=float))
+        solve = np.asarray(cs.get('background_solve_s', np.full(len(cs), np.nan)), dtype=float)
+        new = np.flatnonzero(np.diff(np.r_[0.0, np.nan_to_num(ended)]) > 0)
+        times = solve[new][np.isfinite(solve[new])]
+        figures['background']['solve_s'] = (
+            {'median': float(np.median(times)), 'p90': float(np.percentile(times, 90)),
+             'max': float(np.max(times))} if len(times) else None)
     monitor = getattr(record, 'monitor_status', None)  # read_run of bags with the monitor
     if monitor is not None and MONITOR_STATUS_TOPIC in record.counts:
         override = monitor.get('override')

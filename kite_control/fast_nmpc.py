@@ -104,9 +104,10 @@ class FastNMPCOptions:
     iterations alone stay in the shifted plan's basin, and the economic optimum jumps
     between basins as the horizon moves); ``'ipopt_background'`` solves it in a
     background thread for the state ``background_lead`` samples ahead (see
-    :class:`FastEconomicNMPC`; in real time with ``adaptive_lead`` at least
-    ``lead_margin`` x the recent solve times ahead, and a solve ending more than
-    ``late_merge_max`` samples after its sample is dropped); ``polish_iter`` then runs
+    :class:`FastEconomicNMPC`; in real time with ``adaptive_lead`` ``lead_margin`` x
+    the recent solve times ahead instead, and a solve ending more than
+    ``late_merge_max`` samples after its sample is dropped, and the design's soft
+    retries are capped at ``realtime_retries``, None: not capped); ``polish_iter`` then runs
     in that thread, at the state
     solved for, and ``merge_iter`` SQP iterations in the preparation that merges the
     plan, at the newest prediction of the sample's state. ``merge_at``: where a
@@ -137,6 +138,7 @@ class FastNMPCOptions:
     adaptive_lead: bool = True
     lead_margin: float = 1.25
     late_merge_max: int = 0
+    realtime_retries: int | None = 0
     merge_iter: int = 1
     merge_at: Literal['prepare', 'step'] = 'prepare'
     compile: bool = True
@@ -166,6 +168,8 @@ class FastNMPCOptions:
             raise SettingsError('solver.fast.adaptive_lead', self.adaptive_lead, 'true or false')
         check_real('solver.fast.lead_margin', self.lead_margin, 1.0, 10.0)
         check_int('solver.fast.late_merge_max', self.late_merge_max, 0, 50)
+        if self.realtime_retries is not None:
+            check_int('solver.fast.realtime_retries', self.realtime_retries, 0, 8)
         check_int('solver.fast.merge_iter', self.merge_iter, 0, 100)
         if self.merge_at not in MERGE_POINTS:
             raise SettingsError('solver.fast.merge_at', self.merge_at,
@@ -322,6 +326,10 @@ class FastEconomicNMPC:
         # the tree cannot keep h_min.
         self.soft = self.reference.height == 'soft'
         self.realtime = bool(realtime)
+        if self.realtime and self.options.realtime_retries is not None:
+            # In real time IPOPT solves only in the background (and the cold start), and
+            # each soft retry is one more full solve that its plan waits for.
+            self.reference.retries = min(self.reference.retries, self.options.realtime_retries)
         # In real time the QP's theta / phi bounds are soft and theta has a floor (a
         # real-time fallback can leave a plan the QP cannot keep within hard bounds). In
         # lock-step they stay hard, at the NLP's [0, pi/2]: there the soft bounds changed
@@ -829,15 +837,19 @@ class FastEconomicNMPC:
 
     def lead(self) -> int:
         """Samples ahead the next background solve is for: ``background_lead``; in real
-        time with ``adaptive_lead`` at least ``lead_margin`` x the median wall time of the
-        last 5 background solves, in samples, plus one (the preparation of its sample),
-        and at most N / 2 (a plan predicted further ahead is mostly stale)."""
+        time with ``adaptive_lead``, once solves have ended, ``lead_margin`` x the
+        median wall time of the last 5, in samples (a solve launched after the command of
+        sample k for sample k + L has L x Ts), between 1 and N / 2. A lead longer than
+        the solves need costs: in a ROS-free multistage_1 loop with real-time fallbacks
+        and every solve waited for, 90 samples flew 256.58 kN with lead 2, 226.68 with
+        lead 4 (lock-step, IPOPT re-solving the failed steps: 261.19).
+        """
         o = self.options
         recent = self.background_stats['solve_s'][-5:]
         if not (self.realtime and o.adaptive_lead and recent):
             return o.background_lead
-        need = math.ceil(o.lead_margin * float(np.median(recent)) / self.desc.Ts) + 1
-        return int(max(o.background_lead, min(need, self.N // 2)))
+        need = math.ceil(o.lead_margin * float(np.median(recent)) / self.desc.Ts)
+        return int(min(max(need, 1), max(self.N // 2, 1)))
 
     def _solve_ahead(self, x_target: np.ndarray, plan: _Iterate):
         """(In the background thread.) The reference controller's step at the

@@ -11,6 +11,7 @@ controller's answers will reach everyone.
 
 from __future__ import annotations
 
+import math
 import os
 import sys
 
@@ -100,7 +101,8 @@ class NMPCNode(Node):
         background = {} if bg is None else {
             'background_merged': bg['merged'], 'background_discarded': bg['discarded'],
             'background_late': bg['late'],
-            'background_lead': bg['leads'][-1] if bg['leads'] else 0}
+            'background_lead': bg['leads'][-1] if bg['leads'] else 0,
+            'background_solve_s': bg['solve_s'][-1] if bg['solve_s'] else math.nan}
         self.pub_status.publish(messages.status_array(
             msg.header.stamp, 'kite_nmpc', level, result.status, {
                 'step': self.steps, 'u': result.u, 'success': result.success,

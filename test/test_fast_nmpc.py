@@ -377,7 +377,7 @@ def test_background_ipopt_in_realtime_never_waits_drops_late_solves_and_adapts_i
     """realtime=True, samples every Ts on the wall clock: a background solve slower than
     its lead (held 1 s here, lead 1 sample) delays no step or preparation; it is dropped
     when it ends late, and the next solve is for a state far enough ahead
-    (1.25 x its 1 s, in samples, plus one: 6) to be merged in time."""
+    (1.25 x its 1 s, in samples: 5) to be merged in time."""
     desc = nominal_desc()
     fast = FastEconomicNMPC(desc, FastNMPCOptions(**BACKGROUND, background_lead=1,
                                                   merge_at=merge_at), realtime=True)
@@ -400,7 +400,7 @@ def test_background_ipopt_in_realtime_never_waits_drops_late_solves_and_adapts_i
     assert worst < 0.5
     stats = fast.background_stats
     assert stats['leads'][0] == 1 and stats['discarded'] >= 1 and stats['late'] >= 1
-    assert stats['merged'] >= 1 and max(stats['leads']) == 6
+    assert stats['merged'] >= 1 and max(stats['leads']) == 5
     assert all(t >= 1.0 for t in stats['solve_s'])
 
 
@@ -679,3 +679,19 @@ def test_fast_fallback_on_a_soft_design_reports_an_unavoidable_violation_as_infe
     assert 'softened by' in r.status
     assert r.predicted_min_height_m < H_MIN - 1e-3
     assert math.isfinite(r.u) and abs(r.u) <= 10.0
+
+
+def test_realtime_background_solves_take_no_soft_retries_unless_configured():
+    """In real time each soft retry is one more full IPOPT solve that the background plan
+    waits for: capped at realtime_retries (0 by default); lock-step keeps the design's."""
+    def reference_retries(realtime, **options):
+        fast = FastEconomicNMPC(tree_desc(), FastNMPCOptions(compile=False, **options),
+                                realtime=realtime, height='soft', soft_weight=1.0, retries=8)
+        return fast.reference.retries
+
+    assert reference_retries(False) == 8
+    assert reference_retries(True) == 0
+    assert reference_retries(True, realtime_retries=3) == 3
+    assert reference_retries(True, realtime_retries=None) == 8
+    with pytest.raises(SettingsError, match=r'solver.fast.realtime_retries.*\[0, 8\]'):
+        FastNMPCOptions(realtime_retries=9)

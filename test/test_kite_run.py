@@ -56,6 +56,7 @@ def test_realtime_run_measures_latency_and_deadline_misses(tmp_path):
     # the background solves, as the controller status reported them at the last step
     bg = s['background']
     assert bg['merged'] >= 1 and bg['merged'] + bg['discarded'] <= 20 and bg['lead_median'] >= 1
+    assert bg['solve_s']['max'] >= bg['solve_s']['median'] > 0
     assert 0 <= s['fallback_steps'] <= 20
     plant_log = (out / 'logs' / 'plant.log').read_text()
     assert 'starting the real-time clock' in plant_log
