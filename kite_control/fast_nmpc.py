@@ -107,7 +107,8 @@ class FastNMPCOptions:
     :class:`FastEconomicNMPC`; in real time with ``adaptive_lead`` ``lead_margin`` x
     the recent solve times ahead instead, and a solve ending more than
     ``late_merge_max`` samples after its sample is dropped, and the design's soft
-    retries are capped at ``realtime_retries``, None: not capped); ``polish_iter`` then runs
+    retries are capped at ``realtime_retries``, None: not capped, and IPOPT takes the
+    options ``realtime_ipopt`` on top of ``ipopt``); ``polish_iter`` then runs
     in that thread, at the state
     solved for, and ``merge_iter`` SQP iterations in the preparation that merges the
     plan, at the newest prediction of the sample's state. ``merge_at``: where a
@@ -139,6 +140,12 @@ class FastNMPCOptions:
     lead_margin: float = 1.25
     late_merge_max: int = 0
     realtime_retries: int | None = 0
+    # The background solve's plan is polished by SQP iterations anyway; in real time it
+    # has to end within the lead. multistage_1 over ROS in real time, 150 s: background
+    # solves 0.39 s median with these (lead 2, 255.32 kN) against 0.74 s without (lead 4,
+    # 227.23 kN).
+    realtime_ipopt: dict | None = field(default_factory=lambda: {'tol': 1e-5,
+                                                                 'mu_init': 1e-3})
     merge_iter: int = 1
     merge_at: Literal['prepare', 'step'] = 'prepare'
     compile: bool = True
@@ -170,6 +177,14 @@ class FastNMPCOptions:
         check_int('solver.fast.late_merge_max', self.late_merge_max, 0, 50)
         if self.realtime_retries is not None:
             check_int('solver.fast.realtime_retries', self.realtime_retries, 0, 8)
+        if self.realtime_ipopt is not None:
+            if not isinstance(self.realtime_ipopt, dict) or not all(
+                    isinstance(k, str) for k in self.realtime_ipopt):
+                raise SettingsError('solver.fast.realtime_ipopt', self.realtime_ipopt,
+                                    'a mapping of IPOPT option names to values, or null')
+            if 'tol' in self.realtime_ipopt:
+                check_real('solver.fast.realtime_ipopt.tol', self.realtime_ipopt['tol'],
+                           0.0, 1.0, low_open=True)
         check_int('solver.fast.merge_iter', self.merge_iter, 0, 100)
         if self.merge_at not in MERGE_POINTS:
             raise SettingsError('solver.fast.merge_at', self.merge_at,
@@ -320,12 +335,17 @@ class FastEconomicNMPC:
         # IPOPT: the reference controller takes the cold start, the background solves
         # and the fallback steps. (``reference``: the height-constraint keywords of
         # EconomicNMPC, e.g. the soft constraint and retries of the multi-stage designs)
-        self.reference = EconomicNMPC(desc, self.options.ipopt, fallback, **reference)
+        self.realtime = bool(realtime)
+        ipopt = self.options.ipopt
+        if self.realtime and self.options.realtime_ipopt:
+            rt = dict(self.options.realtime_ipopt)
+            ipopt = dataclasses.replace(ipopt, tol=float(rt.pop('tol', ipopt.tol)),
+                                        extra={**ipopt.extra, **rt})
+        self.reference = EconomicNMPC(desc, ipopt, fallback, **reference)
         # A soft design's height constraint is soft in the QP too, with the NLP's L1
         # weight per metre and scenario through the node, so the QP has a solution where
         # the tree cannot keep h_min.
         self.soft = self.reference.height == 'soft'
-        self.realtime = bool(realtime)
         if self.realtime and self.options.realtime_retries is not None:
             # In real time IPOPT solves only in the background (and the cold start), and
             # each soft retry is one more full solve that its plan waits for.

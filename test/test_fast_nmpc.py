@@ -16,7 +16,7 @@ from kite_control.fast_codegen import CompiledFunction
 from kite_control.fast_hpipm import HpipmOptions, ScenarioTreeQPStructure, TreeOcpQp
 from kite_control import fast_nmpc
 from kite_control.fast_nmpc import THETA_FLOOR, FastEconomicNMPC, FastNMPCOptions
-from kite_control.nmpc import EconomicNMPC
+from kite_control.nmpc import EconomicNMPC, IpoptOptions
 from kite_control.transcription import OCPDescription
 from kite_control.tree import ScenarioTree
 from kite_plant.model import KiteModel
@@ -693,5 +693,26 @@ def test_realtime_background_solves_take_no_soft_retries_unless_configured():
     assert reference_retries(True) == 0
     assert reference_retries(True, realtime_retries=3) == 3
     assert reference_retries(True, realtime_retries=None) == 8
+
+
+def test_realtime_background_ipopt_takes_the_realtime_options_on_top_of_the_design():
+    """In real time the background IPOPT solve (polished by SQP iterations afterwards)
+    stops at tol 1e-5 and starts its barrier at mu 1e-3, so it ends within a short
+    lead; lock-step keeps the design's IPOPT settings."""
+    base = IpoptOptions(tol=1e-8, extra={'acceptable_iter': 5})
+    lock = FastEconomicNMPC(nominal_desc(), FastNMPCOptions(compile=False, ipopt=base))
+    rt = FastEconomicNMPC(nominal_desc(), FastNMPCOptions(compile=False, ipopt=base),
+                          realtime=True)
+    assert lock.reference.ipopt == base
+    assert rt.reference.ipopt.tol == 1e-5
+    assert rt.reference.ipopt.extra == {'acceptable_iter': 5, 'mu_init': 1e-3}
+    plain = FastEconomicNMPC(nominal_desc(), FastNMPCOptions(compile=False, ipopt=base,
+                                                             realtime_ipopt=None),
+                             realtime=True)
+    assert plain.reference.ipopt == base
+    with pytest.raises(SettingsError, match='solver.fast.realtime_ipopt.tol'):
+        FastNMPCOptions(realtime_ipopt={'tol': 0.0})
+    with pytest.raises(SettingsError, match='solver.fast.realtime_ipopt.*mapping'):
+        FastNMPCOptions(realtime_ipopt=[1e-5])
     with pytest.raises(SettingsError, match=r'solver.fast.realtime_retries.*\[0, 8\]'):
         FastNMPCOptions(realtime_retries=9)
