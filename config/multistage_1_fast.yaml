@@ -7,7 +7,13 @@
 # 2 more (lock-step, 150 samples: 2 instead of 15 steps left for IPOPT to re-solve).
 extends: multistage_1
 name: multistage_1_fast
+# In real time the background solve has to end within its lead, and the SQP iterations
+# hold the optimum only a sample or two after a merged plan: it stops at tol 1e-5 with
+# its barrier from mu 1e-3 (its plan is polished by SQP afterwards). Over ROS in real time,
+# 150 s on the nominal plant: solves 0.43 s median, lead 2 samples, 256.14 kN, minimum
+# 100.27 m, against 0.74 s, lead 4, 227.23 kN, 98.90 m with the design's IPOPT settings
+# (lock-step IPOPT loop: 258.60 kN). Lock-step runs keep the design's settings.
 solver:
   backend: fast
   fast: {prepare_solver: ipopt_background, background_lead: 4, prepare_iter: 0, max_iter: 2,
-       rescue_iter: 2}
+       rescue_iter: 2, realtime_ipopt: {tol: 1.0e-5, mu_init: 1.0e-3}}

@@ -140,12 +140,7 @@ class FastNMPCOptions:
     lead_margin: float = 1.25
     late_merge_max: int = 0
     realtime_retries: int | None = 0
-    # The background solve's plan is polished by SQP iterations anyway; in real time it
-    # has to end within the lead. multistage_1 over ROS in real time, 150 s: background
-    # solves 0.39 s median with these (lead 2, 255.32 kN) against 0.74 s without (lead 4,
-    # 227.23 kN).
-    realtime_ipopt: dict | None = field(default_factory=lambda: {'tol': 1e-5,
-                                                                 'mu_init': 1e-3})
+    realtime_ipopt: dict | None = None
     merge_iter: int = 1
     merge_at: Literal['prepare', 'step'] = 'prepare'
     compile: bool = True

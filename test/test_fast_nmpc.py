@@ -17,6 +17,7 @@ from kite_control.fast_hpipm import HpipmOptions, ScenarioTreeQPStructure, TreeO
 from kite_control import fast_nmpc
 from kite_control.fast_nmpc import THETA_FLOOR, FastEconomicNMPC, FastNMPCOptions
 from kite_control.nmpc import EconomicNMPC, IpoptOptions
+from kite_control.settings import load_controller_settings
 from kite_control.transcription import OCPDescription
 from kite_control.tree import ScenarioTree
 from kite_plant.model import KiteModel
@@ -697,19 +698,21 @@ def test_realtime_background_solves_take_no_soft_retries_unless_configured():
 
 def test_realtime_background_ipopt_takes_the_realtime_options_on_top_of_the_design():
     """In real time the background IPOPT solve (polished by SQP iterations afterwards)
-    stops at tol 1e-5 and starts its barrier at mu 1e-3, so it ends within a short
-    lead; lock-step keeps the design's IPOPT settings."""
+    takes ``realtime_ipopt`` on top of the design's settings (multistage_1_fast: tol
+    1e-5, mu_init 1e-3, so it ends within a short lead); lock-step keeps the design's."""
     base = IpoptOptions(tol=1e-8, extra={'acceptable_iter': 5})
-    lock = FastEconomicNMPC(nominal_desc(), FastNMPCOptions(compile=False, ipopt=base))
-    rt = FastEconomicNMPC(nominal_desc(), FastNMPCOptions(compile=False, ipopt=base),
-                          realtime=True)
+    fast = FastNMPCOptions(compile=False, ipopt=base,
+                           realtime_ipopt={'tol': 1e-5, 'mu_init': 1e-3})
+    lock = FastEconomicNMPC(nominal_desc(), fast)
+    rt = FastEconomicNMPC(nominal_desc(), fast, realtime=True)
     assert lock.reference.ipopt == base
     assert rt.reference.ipopt.tol == 1e-5
     assert rt.reference.ipopt.extra == {'acceptable_iter': 5, 'mu_init': 1e-3}
-    plain = FastEconomicNMPC(nominal_desc(), FastNMPCOptions(compile=False, ipopt=base,
-                                                             realtime_ipopt=None),
+    plain = FastEconomicNMPC(nominal_desc(), FastNMPCOptions(compile=False, ipopt=base),
                              realtime=True)
     assert plain.reference.ipopt == base
+    shipped = load_controller_settings('multistage_1_fast').solver.options['fast']
+    assert shipped['realtime_ipopt'] == {'tol': 1e-5, 'mu_init': 1e-3}
     with pytest.raises(SettingsError, match='solver.fast.realtime_ipopt.tol'):
         FastNMPCOptions(realtime_ipopt={'tol': 0.0})
     with pytest.raises(SettingsError, match='solver.fast.realtime_ipopt.*mapping'):
