@@ -104,12 +104,7 @@ class FastNMPCOptions:
     iterations alone stay in the shifted plan's basin, and the economic optimum jumps
     between basins as the horizon moves); ``'ipopt_background'`` solves it in a
     background thread for the state ``background_lead`` samples ahead (see
-    :class:`FastEconomicNMPC`; in real time with ``adaptive_lead`` ``lead_margin`` x
-    the recent solve times ahead instead, and a solve ending more than
-    ``late_merge_max`` samples after its sample is dropped, and the design's soft
-    retries are capped at ``realtime_retries``, None: not capped, and IPOPT takes the
-    options ``realtime_ipopt`` on top of ``ipopt``); ``polish_iter`` then runs
-    in that thread, at the state
+    :class:`FastEconomicNMPC`); ``polish_iter`` then runs in that thread, at the state
     solved for, and ``merge_iter`` SQP iterations in the preparation that merges the
     plan, at the newest prediction of the sample's state. ``merge_at``: where a
     background plan joins: ``'prepare'`` (the preparation after the sample it was
@@ -119,6 +114,12 @@ class FastNMPCOptions:
     linearised in the preparation). ``compile``: gcc-compile the
     derivative functions (cached). ``qp``: HPIPM settings. ``ipopt``: settings of
     the IPOPT reference/fallback solver.
+
+    In real time only: with ``adaptive_lead`` the background lead is ``lead_margin`` x
+    the recent solve times (:meth:`FastEconomicNMPC.lead`); a solve that ends more than
+    ``late_merge_max`` samples after its sample is dropped; the design's soft retries
+    are capped at ``realtime_retries`` (None: not capped); IPOPT takes the options
+    ``realtime_ipopt`` (e.g. ``tol``, ``mu_init``) on top of ``ipopt``.
     """
 
     integrator: Literal['rk4', 'collocation'] = 'rk4'
