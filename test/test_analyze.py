@@ -148,9 +148,10 @@ def test_figures_of_a_synthetic_bag_are_summarize_plus_message_counts(tmp_path, 
     write_steps(tmp_path / 'run', 12, drop={T.STEERING_CMD: {11}})
     record = read_run(tmp_path / 'run')
     figures = bag_figures(record)
-    assert {k: v for k, v in figures.items() if k not in ('messages', 'crashed')} == \
-        summarize(record)
+    assert {k: v for k, v in figures.items()
+            if k not in ('messages', 'crashed', 'fallback_steps')} == summarize(record)
     assert figures['messages'] == {'state': 12, 'command': 11}
+    assert figures['fallback_steps'] == 0 and 'background' not in figures  # IPOPT path
     assert 'monitor_overrides' not in figures  # no monitor status recorded
     assert figures['crashed'] is False and 'crash_time_s' not in figures
     code, out, _ = run_cli(capsys, str(tmp_path / 'run'), '--json', '--quiet')
@@ -240,6 +241,7 @@ def test_solver_statistics_from_the_controller_status(tmp_path):
                            'Maximum_Iterations_Exceeded': 1}
     assert s['levels'] == {'OK': 8, 'WARN': 2}
     assert (s['success'], s['infeasible'], s['failed'], s['fallbacks']) == (8, 1, 1, 2)
+    assert bag_figures(read_run(tmp_path / 'run'))['fallback_steps'] == 2
     assert s['iterations']['total'] == 188 and s['iterations']['max'] == 50.0
     assert s['iterations']['median'] == 14.5 and s['iterations']['min'] == 10.0
     st = s['solve_time_s']
