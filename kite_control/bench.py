@@ -355,7 +355,7 @@ def summarize(c: Contender, h_min: float, Ts: float) -> dict[str, Any]:
             'solve_median_s': solve['median'], 'solve_p95_s': solve['p95'],
             'solve_max_s': solve['max'], 'wait_median_s': wait['median'],
             'wait_max_s': wait['max'],
-            'lead_s': float(np.median(bg['leads'])) * Ts if bg.get('leads')
+            'lead_s': float(np.median(bg['leads'])) * Ts if bg['leads']
             else c.controller.options.background_lead * Ts}
     if c.error:
         out['error'] = c.error

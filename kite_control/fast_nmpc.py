@@ -50,7 +50,7 @@ import numpy as np
 
 from kite_control.fast_codegen import CompiledFunction
 from kite_control.fast_hpipm import HPIPM_STATUS, HpipmOptions, ScenarioTreeQPStructure, TreeOcpQp
-from kite_control.nmpc import EconomicNMPC, IpoptOptions, StepResult
+from kite_control.nmpc import MAX_SOFT_RETRIES, EconomicNMPC, IpoptOptions, StepResult
 from kite_control.transcription import (THRUST_SCALE, OCPDescription, collocation_coefficients,
                                         trajectories)
 from kite_plant.params import SettingsError, check_int, check_real
@@ -337,15 +337,16 @@ class FastEconomicNMPC:
             rt = dict(self.options.realtime_ipopt)
             ipopt = dataclasses.replace(ipopt, tol=float(rt.pop('tol', ipopt.tol)),
                                         extra={**ipopt.extra, **rt})
+        if self.realtime and self.options.realtime_retries is not None:
+            # In real time IPOPT solves only in the background (and the cold start), and
+            # each soft retry is one more full solve that its plan waits for.
+            reference = {**reference, 'retries': min(
+                reference.get('retries', MAX_SOFT_RETRIES), self.options.realtime_retries)}
         self.reference = EconomicNMPC(desc, ipopt, fallback, **reference)
         # A soft design's height constraint is soft in the QP too, with the NLP's L1
         # weight per metre and scenario through the node, so the QP has a solution where
         # the tree cannot keep h_min.
         self.soft = self.reference.height == 'soft'
-        if self.realtime and self.options.realtime_retries is not None:
-            # In real time IPOPT solves only in the background (and the cold start), and
-            # each soft retry is one more full solve that its plan waits for.
-            self.reference.retries = min(self.reference.retries, self.options.realtime_retries)
         # In real time the QP's theta / phi bounds are soft and theta has a floor (a
         # real-time fallback can leave a plan the QP cannot keep within hard bounds). In
         # lock-step they stay hard, at the NLP's [0, pi/2]: there the soft bounds changed
@@ -896,8 +897,8 @@ class FastEconomicNMPC:
         self.advanced_step_status = r.status
         late = j - job.target
         stats['late'] += int(late > 0)
-        max_late = self.options.late_merge_max if self.realtime else self.N - 1
-        if new is None or late > min(max_late, self.N - 1):
+        max_late = min(self.options.late_merge_max, self.N - 1) if self.realtime else self.N - 1
+        if new is None or late > max_late:
             # Failed, or later than late_merge_max samples: shifting a tree plan moves
             # its root to the scenarios' weighted mean while every branch goes on from
             # its own states, so the shooting defects grow with the branches' spread

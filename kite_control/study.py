@@ -463,14 +463,17 @@ def _plot_table4(out: Path, runs: list[StudyRun]) -> None:
     from kite_control.bag import read_run
     by_id = {r.run_id: r for r in runs}
 
+    def rid(ctrl, E0, c):
+        return f"{ctrl}__{case_tag({'E0': E0, 'c_tilde': c})}"
+
     def record(ctrl, E0, c):
-        rid = f"{ctrl}__{case_tag({'E0': E0, 'c_tilde': c})}"
-        if rid not in by_id:
+        if rid(ctrl, E0, c) not in by_id:
             return None
         try:
-            if not json.loads((out / 'runs' / rid / 'summary.json').read_text())['complete']:
+            d = out / 'runs' / rid(ctrl, E0, c)
+            if not json.loads((d / 'summary.json').read_text())['complete']:
                 return None
-            return read_run(out / 'runs' / rid / 'bag')
+            return read_run(d / 'bag')
         except Exception:  # noqa: BLE001 (a failed run has no figure)
             return None
 
@@ -480,8 +483,7 @@ def _plot_table4(out: Path, runs: list[StudyRun]) -> None:
         them is missing."""
         recs = {ctrl: record(ctrl, E0, c) for ctrl in ctrls}
         missing = [ctrl for ctrl, r in recs.items() if r is None]
-        if missing and all(f"{ctrl}__{case_tag({'E0': E0, 'c_tilde': c})}" in by_id
-                           for ctrl in ctrls):
+        if missing and all(rid(ctrl, E0, c) in by_id for ctrl in ctrls):
             print(f"[kite-study] {name} not drawn: no complete run with its bag of "
                   f"{', '.join(missing)} on E0 = {E0:g}, c_tilde = {c:g}", flush=True)
         return None if missing else recs
