@@ -47,10 +47,10 @@ def run_h_min(record: RunRecord, default: float | None = None) -> float | None:
     return default if value is None else value
 
 
-def _flag_is(values: np.ndarray | None, flag: bool, n: int) -> np.ndarray:
-    """Mask of the messages whose boolean status value equals ``flag`` (a missing key or
-    value, NaN, counts as neither)."""
-    if values is None:
+def flag_is(values: np.ndarray | None, flag: bool, n: int) -> np.ndarray:
+    """Mask of the ``n`` messages whose boolean status value equals ``flag`` (a missing
+    key or value, NaN, counts as neither)."""
+    if values is None or not len(values):
         return np.zeros(n, dtype=bool)
     v = np.asarray(values, dtype=float)  # bool, or float with NaN where missing
     return np.isfinite(v) & ((v != 0) == flag)
@@ -75,8 +75,8 @@ def summarize(record: RunRecord) -> dict[str, Any]:
     Ts = sample_time(record)
     hmin = run_h_min(record)
     cs = record.controller_status
-    infeasible = _flag_is(cs.get('infeasible'), True, len(cs))
-    failed = _flag_is(cs.get('success'), False, len(cs)) & ~infeasible
+    infeasible = flag_is(cs.get('infeasible'), True, len(cs))
+    failed = flag_is(cs.get('success'), False, len(cs)) & ~infeasible
     solve = np.asarray(cs.get('solve_time_s', np.zeros(0)), dtype=float)
     solve = solve[np.isfinite(solve)]
     timeouts = np.asarray(record.plant_status.get('timeouts', np.zeros(0)), dtype=float)
@@ -125,7 +125,7 @@ def bag_figures(record: RunRecord) -> dict[str, Any]:
     figures = summarize(record)
     figures['messages'] = {'state': len(record.state.t), 'command': len(record.steering.t)}
     cs = record.controller_status
-    figures['fallback_steps'] = int(np.count_nonzero(_flag_is(cs.get('fallback'), True, len(cs))))
+    figures['fallback_steps'] = int(np.count_nonzero(flag_is(cs.get('fallback'), True, len(cs))))
     if cs.get('background_merged') is not None and len(cs):
         # the fast path's background IPOPT solves, counted up to the last step
         last = {k: cs.get(f'background_{k}')[-1] for k in ('merged', 'discarded', 'late')}

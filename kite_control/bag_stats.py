@@ -23,7 +23,7 @@ import numpy as np
 import yaml
 from rosbags.highlevel import AnyReader, AnyReaderError
 
-from kite_control.analysis import sample_time
+from kite_control.analysis import flag_is, sample_time
 from kite_control.bag import RunRecord
 from kite_plant import topics as T
 
@@ -260,13 +260,6 @@ def _percentiles(values: np.ndarray) -> dict[str, float | None]:
             'max': float(np.max(v))}
 
 
-def _count(values: np.ndarray | None, flag: bool = True) -> int:
-    if values is None or not len(values):
-        return 0
-    v = np.asarray(values, dtype=float)
-    return int(np.count_nonzero(np.isfinite(v) & ((v != 0) == flag)))
-
-
 def solver_stats(record: RunRecord) -> dict[str, Any]:
     """Solver statistics from the controller status (plain Python values).
 
@@ -279,15 +272,8 @@ def solver_stats(record: RunRecord) -> dict[str, Any]:
     cs = record.controller_status
     n = len(cs)
     names = {0: 'OK', 1: 'WARN', 2: 'ERROR', 3: 'STALE'}
-    infeasible = cs.get('infeasible')
-    success = cs.get('success')
-    inf_mask = (np.isfinite(np.asarray(infeasible, dtype=float))
-                & (np.asarray(infeasible, dtype=float) != 0)) if infeasible is not None \
-        and len(infeasible) else np.zeros(n, dtype=bool)
-    failed = 0
-    if success is not None and len(success):
-        s = np.asarray(success, dtype=float)
-        failed = int(np.count_nonzero(np.isfinite(s) & (s == 0) & ~inf_mask))
+    infeasible = flag_is(cs.get('infeasible'), True, n)
+    failed = flag_is(cs.get('success'), False, n) & ~infeasible
     iterations = cs.get('iterations')
     it = _percentiles(iterations if iterations is not None else np.zeros(0))
     it_values = np.asarray(iterations if iterations is not None else [], dtype=float)
@@ -297,10 +283,10 @@ def solver_stats(record: RunRecord) -> dict[str, Any]:
         'solves': n,
         'status': dict(Counter(str(m) for m in cs.message)),
         'levels': dict(Counter(names.get(int(v), str(int(v))) for v in cs.level)),
-        'success': _count(success, True),
-        'infeasible': int(np.count_nonzero(inf_mask)),
-        'failed': failed,
-        'fallbacks': _count(cs.get('fallback'), True),
+        'success': int(np.count_nonzero(flag_is(cs.get('success'), True, n))),
+        'infeasible': int(np.count_nonzero(infeasible)),
+        'failed': int(np.count_nonzero(failed)),
+        'fallbacks': int(np.count_nonzero(flag_is(cs.get('fallback'), True, n))),
         'iterations': it,
         'solve_time_s': _percentiles(solve if solve is not None else np.zeros(0)),
     }
