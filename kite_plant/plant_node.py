@@ -44,6 +44,10 @@ from kite_plant.simulator import DEFAULT_X_INIT_DEG, Drift, PlantSimulator
 from kite_plant.wind import wind_from_settings
 
 QOS = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
+# [s] of wall time between the start-up and lock-step timeout checks: the samples
+# themselves are driven by the commands (lock-step) or the Ts timer (real time). At 5 ms
+# a lock-step plant waiting for a multi-stage solve took about 20 % of a core.
+POLL_S = 0.05
 
 
 class PlantNode(Node):
@@ -122,7 +126,7 @@ class PlantNode(Node):
         self.t_start = time.monotonic()
         self.sample_wall = 0.0
         self.live = False   # real time: the wall clock runs (from the first answer)
-        self.poll = self.create_timer(0.005, self.on_poll, clock=self.wall)
+        self.poll = self.create_timer(POLL_S, self.on_poll, clock=self.wall)
         self.get_logger().info(
             f"{self.mode}, {steps} samples of {Ts} s, E0 {params.E0}, c_tilde {params.c_tilde}, "
             f"wind {wind_kind}; waiting for subscribers")
