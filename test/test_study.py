@@ -117,3 +117,17 @@ def test_runs_start_with_the_most_expensive_designs_and_report_in_grid_order(
     out = study.Study(tmp_path, jobs=1).run_all(runs)
     assert [o['run_id'] for o in out] == [r.run_id for r in runs]
     assert started == ['multistage_2', 'multistage_1', 'standard_3', 'standard_1', 'standard_2']
+
+
+def test_the_run_files_kept_in_docs_are_not_ignored_by_git():
+    """docs/results/<study>/runs/<id>/ holds each finished run's summary (what a resumed
+    study reuses); a '.gitignore' pattern 'runs/' once kept it out of the repository."""
+    root = Path(__file__).parents[1]
+    if not (root / '.git').exists():
+        import pytest
+        pytest.skip('not a git checkout')
+    kept = 'docs/results/table4/runs/multistage_1__E0-3_c_tilde-0.04/summary.json'
+    scratch = 'runs/table4/runs/multistage_1__E0-3_c_tilde-0.04/summary.json'
+    check = subprocess.run(['git', 'check-ignore', '--no-index', kept, scratch], cwd=root,
+                           capture_output=True, text=True)
+    assert check.stdout.split() == [scratch]
