@@ -7,8 +7,8 @@
 # Lead 2, not 4: with 4 samples of SQP steps between merges, lock-step runs over ROS flew
 # into the water on E0 = 5 and 7 with c_tilde = 0.005 (at t = 106.8 and 81.9 s: SQP steps
 # turned the kite the other way in a dive, then IPOPT steered it back too late); with
-# lead 2, ROS-free lock-step loops of the same cases kept 100.74 m over 400 samples and
-# 101.21 m over 300 samples.
+# lead 2 the same runs over ROS kept 100.74 and 101.05 m (344.40 and 624.90 kN, against
+# the IPOPT design's 353.09 and 647.65).
 # A step whose 2 iterations end outside the tolerances while still moving gets up to
 # 2 more (lock-step, 150 samples: 2 instead of 15 steps left for IPOPT to re-solve).
 extends: multistage_1
