@@ -5,6 +5,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 from kite_control.run import RunConfig
 from kite_control import study
 from kite_control.study import clean
@@ -124,7 +126,6 @@ def test_the_run_files_kept_in_docs_are_not_ignored_by_git():
     study reuses); a '.gitignore' pattern 'runs/' once kept it out of the repository."""
     root = Path(__file__).parents[1]
     if not (root / '.git').exists():
-        import pytest
         pytest.skip('not a git checkout')
     kept = 'docs/results/table4/runs/multistage_1__E0-3_c_tilde-0.04/summary.json'
     scratch = 'runs/table4/runs/multistage_1__E0-3_c_tilde-0.04/summary.json'
