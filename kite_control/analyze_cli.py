@@ -135,6 +135,10 @@ def format_run(run: dict[str, Any]) -> str:
     lines += ['', f"solver ({solver['solves']} solves)"]
     status = ', '.join(f'{s} {n}' for s, n in solver['status'].items()) or 'none'
     lines.append(f"  status: {status}")
+    soft = solver.get('height_softened_m') or {}
+    if soft.get('steps'):
+        lines.append(f"  height softened [m below h_min]: {soft['steps']} steps, "
+                     f"median {_fmt(soft['median'])}, max {_fmt(soft['max'])}")
     lines.append(f"  success {solver['success']}, infeasible {solver['infeasible']}, "
                  f"failed {solver['failed']}, fallbacks {solver['fallbacks']}")
     it = solver['iterations']

@@ -14,6 +14,7 @@ counts and rates, gaps and lost messages, solver statistics. ROS-free.
 from __future__ import annotations
 
 import os
+import re
 from collections import Counter
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -31,6 +32,8 @@ from kite_plant import topics as T
 GAP_FACTOR = 1.5
 #: Stamps closer than this [s] are the same sample.
 STAMP_MATCH_S = 1e-6
+#: The end of a status flown on a softened plan (``nmpc.softened_status``).
+SOFTENED = re.compile(r'; height softened by up to (\S+) m$')
 
 
 class BagError(Exception):
@@ -264,7 +267,10 @@ def solver_stats(record: RunRecord) -> dict[str, Any]:
     """Solver statistics from the controller status (plain Python values).
 
     ``solves``: status messages; ``status``: counts of the status message (the
-    solver's return status, e.g. ``Solve_Succeeded``); ``levels``: counts of OK / WARN /
+    solver's return status, e.g. ``Solve_Succeeded``; a softened step's count under
+    ``<status>; height softened``, without its figure); ``height_softened_m``: how far
+    the softened steps' plans went below h_min [m] ({min, ..., max} as below, and
+    ``steps``); ``levels``: counts of OK / WARN /
     ERROR; ``success``, ``infeasible``, ``failed`` (not success, not infeasible, as in
     the summary), ``fallbacks``; ``iterations`` and ``solve_time_s`` ({min, mean, median,
     p90, p95, p99, max}, linear percentiles; iterations also ``total``).
@@ -279,9 +285,17 @@ def solver_stats(record: RunRecord) -> dict[str, Any]:
     it_values = np.asarray(iterations if iterations is not None else [], dtype=float)
     it['total'] = int(np.nansum(it_values)) if len(it_values) else 0
     solve = cs.get('solve_time_s')
+    status, softened = Counter(), []
+    for m in map(str, cs.message):
+        match = SOFTENED.search(m)
+        if match:
+            softened.append(float(match.group(1)))
+            m = m[:match.start()] + '; height softened'
+        status[m] += 1
     return {
         'solves': n,
-        'status': dict(Counter(str(m) for m in cs.message)),
+        'status': dict(status),
+        'height_softened_m': _percentiles(np.asarray(softened)) | {'steps': len(softened)},
         'levels': dict(Counter(names.get(int(v), str(int(v))) for v in cs.level)),
         'success': int(np.count_nonzero(flag_is(cs.get('success'), True, n))),
         'infeasible': int(np.count_nonzero(infeasible)),

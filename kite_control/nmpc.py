@@ -84,6 +84,12 @@ class StepResult:
     predicted_avg_thrust_kN: float
 
 
+def softened_status(status: str, violation_m: float) -> str:
+    """The status of a step flown on a softened plan: the solver's status and how far
+    [m] the plan goes below h_min (``bag_stats.solver_stats`` reads it back)."""
+    return f'{status}; height softened by up to {violation_m:.3g} m'
+
+
 def constant_guess(nlp: CollocationNLP, x0: np.ndarray, u: float = 0.0) -> np.ndarray:
     """Every state of every scenario at ``x0``, every input at ``u``."""
     lay = nlp.layout
@@ -400,7 +406,7 @@ class EconomicNMPC:
         if softened:
             # The least-violating plan: the hard problem has no solution at this state.
             success, infeasible = False, True
-            status = f'{status}; height softened by up to {violation:.3g} m'
+            status = softened_status(status, violation)
         heights = np.asarray(self.nlp.heights(w)) if finite else np.full((1, 2), np.nan)
         pred_min_h = float(np.min(heights[:, 1:])) if finite else math.nan
         pred_thrust = float(self.nlp.avg_thrust(w)) / 1e3 if finite else math.nan

@@ -19,6 +19,7 @@ from kite_control.analysis_plots import SERIES, plot_runs
 from kite_control.analyze_cli import analyze, main
 from kite_control.bag import RunRecord, read_run
 from kite_control.bag_stats import gap_report, solver_stats
+from kite_control.nmpc import softened_status
 from kite_control.recording import BagWriter
 from kite_plant import messages as m
 from kite_plant import topics as T
@@ -251,6 +252,35 @@ def test_solver_statistics_from_the_controller_status(tmp_path):
     assert (st['min'], st['max']) == (pytest.approx(0.10), pytest.approx(0.50))
     empty = solver_stats(RunRecord(path=Path('empty')))
     assert empty['solves'] == 0 and empty['solve_time_s']['median'] is None
+
+
+def test_softened_steps_are_counted_under_one_status_with_their_depth(tmp_path, capsys):
+    """The NMPC names how far below h_min a softened plan goes; the counts group those
+    steps under one status and report the depths, not one status per figure."""
+    depth = {3: 0.00823, 5: 0.0785, 6: 0.0226}
+
+    def status(k):
+        if k in depth:
+            return dict(iterations=20, solve=0.2, success=False, infeasible=True,
+                        fallback=True, message=softened_status('Solve_Succeeded', depth[k]))
+        if k == 7:
+            return dict(iterations=30, solve=0.3, success=False, infeasible=True,
+                        fallback=True, message='ipopt_fallback(qp):' + softened_status(
+                            'Solve_Succeeded', 0.178))
+        return dict(iterations=10, solve=0.1)
+    write_steps(tmp_path / 'run', 9, status=status)
+    s = solver_stats(read_run(tmp_path / 'run'))
+    assert s['status'] == {'Solve_Succeeded': 5, 'Solve_Succeeded; height softened': 3,
+                           'ipopt_fallback(qp):Solve_Succeeded; height softened': 1}
+    soft = s['height_softened_m']
+    assert soft['steps'] == 4 and soft['max'] == pytest.approx(0.178)
+    assert soft['min'] == pytest.approx(0.00823)
+    assert soft['median'] == pytest.approx((0.0226 + 0.0785) / 2)
+    assert s['infeasible'] == 4
+    code, out, _ = run_cli(capsys, str(tmp_path / 'run'), '--quiet')
+    assert code == 0
+    assert 'height softened [m below h_min]: 4 steps, median 0.05055, max 0.178' in out
+    assert solver_stats(read_run(_clean(tmp_path)))['height_softened_m']['steps'] == 0
 
 
 def test_csv_export_writes_one_file_per_topic_with_the_values(tmp_path, capsys):
