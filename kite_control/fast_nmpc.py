@@ -838,6 +838,17 @@ class FastEconomicNMPC:
             return job
         return None
 
+    def _discard_background(self) -> None:
+        """Drop the finished background solve still queued (counted as discarded); its
+        errors still reach the caller."""
+        job, self._job = self._job, None
+        if job is None:
+            return
+        if job.error is not None:
+            raise RuntimeError(f'background IPOPT solve failed: {job.error!r}') from job.error
+        self.background_stats['solve_s'].append(job.elapsed_s)
+        self.background_stats['discarded'] += 1
+
     def _launch(self, it: _Iterate, j: int) -> None:
         """Start the background solve due ``background_lead`` samples on, from ``it``
         (the plan the preparation keeps; with ``merge_at='step'`` the last step's own
@@ -1196,7 +1207,8 @@ class FastEconomicNMPC:
     def _ipopt_step(self, x0: np.ndarray, t_start: float, reason: str) -> StepResult:
         """The step the design itself takes (the reference controller's IPOPT solve, with
         its soft height constraint and retries), started from the prepared guess; a
-        running background solve is waited for first (the reference is its until then)."""
+        running background solve is waited for first (the reference is its until then)
+        and dropped when this solve's plan is flown."""
         if self._job is not None:
             self._job.wait()
         self._ensure_maps()
@@ -1211,6 +1223,12 @@ class FastEconomicNMPC:
             it = self._from_w(w, None)
             self._it = self._polished(it, x0)
             u = r.u
+            # The background plan still queued was started from the plan this solve
+            # replaced, and may turn the other way: merged a sample later, it flipped the
+            # turn after each re-solve (multistage_1_fast on E0 = 7, c_tilde = 0.04,
+            # lock-step: u = -5.57, 7.07, -7.07, 7.07 in a dive, down to 73.49 m). The
+            # next preparation starts a new one from this plan.
+            self._discard_background()
         else:
             # Shifted plan: the prepared guess holds the previous plan moved one sample.
             u = float(np.clip(self._guess.U[0] * self.u_max, -self.u_first_max,

@@ -348,6 +348,34 @@ def test_background_ipopt_in_lockstep_is_reproducible_and_follows_the_ipopt_clos
     assert runs[0] == runs[1]
 
 
+def test_a_background_plan_started_before_an_ipopt_fallback_is_never_merged_after_it():
+    """Lock-step, lead 2, every fast step failing its tolerances: each step is IPOPT's
+    re-solve, and the background plan queued then (started from the plan that re-solve
+    replaced) is dropped instead of merged a sample later; the next preparation starts
+    one from the re-solved plan. The loop is then IPOPT's own."""
+    steps = 8
+    _, _, r_ip, _ = closed_loop(EconomicNMPC(nominal_desc()), steps)
+    fast = FastEconomicNMPC(nominal_desc(), FastNMPCOptions(**BACKGROUND, background_lead=2,
+                                                           tol_dynamics=1e-14))
+    sim = sinusoid_plant()
+    s = sim.reset()
+    inputs = []
+    for k in range(steps):
+        r = fast.step(s.y)
+        inputs.append(r.u)
+        if k:
+            assert r.status.startswith('ipopt_fallback') and r.success
+            assert fast._job is None
+        s = sim.step(r.u).next
+        fast.prepare()
+        assert fast._job is not None and fast._job.target == k + 1 + 2
+    fast.close()
+    stats = fast.background_stats
+    assert stats['merged'] == 0
+    assert stats['discarded'] == steps - 1
+    assert np.abs(np.array(inputs) - [r.u for r in r_ip]).max() < 1e-3
+
+
 def hold_background(fast, seconds):
     """Every background solve of ``fast`` takes at least ``seconds`` longer."""
     solve = fast._solve_ahead
