@@ -842,12 +842,17 @@ class FastEconomicNMPC:
         """Drop the finished background solve still queued (counted as discarded); its
         errors still reach the caller."""
         job, self._job = self._job, None
-        if job is None:
-            return
+        if job is not None:
+            self._job_result(job)
+            self.background_stats['discarded'] += 1
+
+    def _job_result(self, job: '_BackgroundSolve'):
+        """A finished background solve's ``(StepResult, plan or None)``, its wall time
+        counted; its error, if it raised one, re-raised here."""
         if job.error is not None:
             raise RuntimeError(f'background IPOPT solve failed: {job.error!r}') from job.error
         self.background_stats['solve_s'].append(job.elapsed_s)
-        self.background_stats['discarded'] += 1
+        return job.result
 
     def _launch(self, it: _Iterate, j: int) -> None:
         """Start the background solve due ``background_lead`` samples on, from ``it``
@@ -900,11 +905,8 @@ class FastEconomicNMPC:
 
     def _merge(self, job: '_BackgroundSolve', it: _Iterate, j: int,
                iterations: int | None = None) -> _Iterate | None:
-        if job.error is not None:
-            raise RuntimeError(f'background IPOPT solve failed: {job.error!r}') from job.error
-        r, new = job.result
+        r, new = self._job_result(job)
         stats = self.background_stats
-        stats['solve_s'].append(job.elapsed_s)
         self.advanced_step_status = r.status
         late = j - job.target
         stats['late'] += int(late > 0)
