@@ -29,7 +29,7 @@ from kite_control.launch import (DomainLock, NodeProcess, node_command, ros_envi
 from kite_control.settings import available_designs, load_controller_settings
 from kite_plant import topics
 from kite_plant.params import KiteParameters, SettingsError, check_real
-from kite_plant.simulator import DEFAULT_X_INIT_DEG
+from kite_plant.simulator import DEFAULT_X_INIT_DEG, check_x0_deg
 
 
 MONITOR_MODES = ('gate', 'observe', 'off')
@@ -119,9 +119,7 @@ def validate(cfg: RunConfig) -> None:
     KiteParameters(**cfg.true)
     check_real('duration', cfg.duration, 0.0, 1e6, low_open=True)
     check_real('Ts', cfg.Ts, 0.01, 10.0)
-    check_real('x0_deg.theta', cfg.x0_deg[0], 0.0, 90.0, low_open=True, high_open=True)
-    check_real('x0_deg.phi', cfg.x0_deg[1], -90.0, 90.0)
-    check_real('x0_deg.psi', cfg.x0_deg[2], -3600.0, 3600.0)
+    check_x0_deg('x0_deg', cfg.x0_deg)
     from kite_plant.wind import wind_from_settings
     wind_from_settings(cfg.wind)
     if cfg.clock not in ('lockstep', 'realtime'):

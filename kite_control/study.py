@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import re
 import signal
 import subprocess
 import sys
@@ -32,7 +33,7 @@ from kite_control.controllers import scenario_tree
 from kite_control.launch import stop_signals_as_interrupt
 from kite_control.settings import load_controller_settings, load_yaml, resolve_design
 from kite_plant.params import KiteParameters, SettingsError, check_int, check_real
-from kite_plant.simulator import DEFAULT_X_INIT_DEG
+from kite_plant.simulator import DEFAULT_X_INIT_DEG, check_x0_deg
 from kite_plant.wind import wind_from_settings
 
 TABLE2_REFERENCE_KN = {20: 243.11, 40: 250.21, 60: 241.24, 80: 255.10, 100: 252.35}
@@ -288,19 +289,38 @@ def case_tag(true: dict) -> str:
     return '_'.join(f'{k}-{v:g}' for k, v in true.items())
 
 
+def case_folder(case: dict) -> str:
+    """The case part of its runs' folder names: its ``id``, else its true parameters."""
+    return case.get('id') or case_tag(
+        {k: v for k, v in case.items() if k in ('E0', 'c_tilde', 'L', 'A', 'h_min', 'rho')})
+
+
 def grid_runs(controllers, cases, duration, wind, monitor) -> list[StudyRun]:
     runs = []
     for case in cases:
         for ctrl in controllers:
             name = Path(ctrl).stem
             true = {k: v for k, v in case.items() if k in ('E0', 'c_tilde', 'L', 'A', 'h_min', 'rho')}
-            tag = case_tag(true)
-            extra = case.get('id')
-            runs.append(StudyRun(run_id=f"{name}__{extra or tag}", controller=ctrl, true=true,
+            runs.append(StudyRun(run_id=f"{name}__{case_folder(case)}", controller=ctrl, true=true,
                                  wind=case.get('wind', wind), duration=case.get('duration', duration),
                                  x0_deg=tuple(case.get('x0_deg', DEFAULT_X_INIT_DEG)),
                                  monitor=monitor))
     return runs
+
+
+def _case_key(run: StudyRun) -> tuple:
+    """What makes a run's case, the controller aside: true parameters, initial state,
+    wind and length (two cases of a grid may differ in the initial state alone)."""
+    return (tuple(sorted((k, float(v)) for k, v in run.true.items())),
+            tuple(float(v) for v in run.x0_deg), json.dumps(run.wind, sort_keys=True),
+            float(run.duration))
+
+
+def _case_label(run: StudyRun) -> str:
+    """``3, 0.04`` for a case given by its parameters, else the case's own ``id``."""
+    tag = case_tag(run.true)
+    suffix = run.run_id.split('__', 1)[1] if '__' in run.run_id else tag
+    return ', '.join(f'{v:g}' for v in run.true.values()) if suffix == tag else suffix
 
 
 def _mean_thrust(cell: dict, cases: list, controllers: list) -> dict:
@@ -322,7 +342,8 @@ def tabulate(out: Path, name: str, runs: list[StudyRun], summaries: list[dict],
     cases, infeasible solves or not, as the published study averaged."""
     rows = []
     for run, s in zip(runs, summaries):
-        rows.append({'run_id': run.run_id, 'controller': Path(run.controller).stem,
+        rows.append({'run_id': run.run_id, 'case': _case_label(run),
+                     'controller': Path(run.controller).stem,
                      **{k: float(v) for k, v in run.true.items()},
                      'avg_thrust_kN': s.get('avg_thrust_kN'), 'min_height_m': s.get('min_height_m'),
                      'time_below_hmin_s': s.get('time_below_hmin_s'),
@@ -334,33 +355,36 @@ def tabulate(out: Path, name: str, runs: list[StudyRun], summaries: list[dict],
                      'complete': bool(s.get('complete')), 'pending': bool(s.get('pending')),
                      'wall_time_s': s.get('wall_time_s')})
     controllers = list(dict.fromkeys(r['controller'] for r in rows))
-    case_key = lambda r: tuple((k, r[k]) for k in ('E0', 'c_tilde', 'L', 'A', 'h_min', 'rho') if k in r)
-    cases = list(dict.fromkeys(case_key(r) for r in rows))
-    cell = {(case_key(r), r['controller']): r for r in rows}
+    keys = [_case_key(run) for run in runs]
+    cases = list(dict.fromkeys(keys))
+    cell = {(key, r['controller']): r for key, r in zip(keys, rows)}
+    true_of = {key: dict(key[0]) for key in keys}
+    label_of = {key: r['case'] for key, r in zip(keys, rows)}
     clean = [c for c in cases if all(
         (c, ctrl) in cell and cell[(c, ctrl)]['complete'] and not cell[(c, ctrl)]['crashed']
         and not cell[(c, ctrl)]['infeasible_steps'] for ctrl in controllers)]
     average = _mean_thrust(cell, clean, controllers)
-    excluded = [dict(c) for c in cases if c not in clean]
-    result = {'runs': rows, 'average_row': average, 'average_over_cases': [dict(c) for c in clean],
+    excluded = [true_of[c] for c in cases if c not in clean]
+    result = {'runs': rows, 'average_row': average,
+              'average_over_cases': [true_of[c] for c in clean],
               'excluded_cases': excluded,
               'pending_runs': sum(1 for r in rows if r['pending']),
               'run_wall_time_sum_s': float(sum(r['wall_time_s'] or 0.0 for r in rows))}
     published = None
     if published_excluded is not None:
         skip = {tuple(float(v) for v in pair) for pair in published_excluded}
-        kept = [c for c in cases if (dict(c).get('E0'), dict(c).get('c_tilde')) not in skip]
+        kept = [c for c in cases if (true_of[c].get('E0'), true_of[c].get('c_tilde')) not in skip]
         published = _mean_thrust(cell, kept, controllers)
         result['average_row_published_cases'] = published
-        result['published_cases'] = [dict(c) for c in kept]
+        result['published_cases'] = [true_of[c] for c in kept]
     (out / f'{name}.json').write_text(json.dumps(result, indent=2))
     with open(out / f'{name}.csv', 'w', newline='', encoding='utf-8') as f:
         w = csv.writer(f)
-        w.writerow(['controller', 'E0', 'c_tilde', 'avg_thrust_kN', 'min_height_m',
+        w.writerow(['case', 'controller', 'E0', 'c_tilde', 'avg_thrust_kN', 'min_height_m',
                     'time_below_hmin_s', 'infeasible_steps', 'failed_steps', 'solve_median_s',
                     'solve_p95_s', 'solve_max_s'])
         for r in rows:
-            w.writerow([r['controller'], r.get('E0'), r.get('c_tilde'), r['avg_thrust_kN'],
+            w.writerow([r['case'], r['controller'], r.get('E0'), r.get('c_tilde'), r['avg_thrust_kN'],
                         r['min_height_m'], r['time_below_hmin_s'], r['infeasible_steps'],
                         r['failed_steps'], *r['solve_time_s'].values()])
 
@@ -383,7 +407,7 @@ def tabulate(out: Path, name: str, runs: list[StudyRun], summaries: list[dict],
                 cells.append(f"inf. ({r['avg_thrust_kN']:.2f})")
             else:
                 cells.append(f"{r['avg_thrust_kN']:.2f}")
-        md.append(f"| {', '.join(f'{v:g}' for _, v in c)} | " + ' | '.join(cells) + ' |')
+        md.append(f"| {label_of[c]} | " + ' | '.join(cells) + ' |')
     md.append('| **average performance** | ' + ' | '.join(
         '-' if average[c] is None else f'**{average[c]:.2f}**' for c in controllers) + ' |')
     if published is not None:
@@ -392,7 +416,7 @@ def tabulate(out: Path, name: str, runs: list[StudyRun], summaries: list[dict],
                                for c in controllers) + ' |')
     pending = result['pending_runs']
     md += ['', f"Average performance: over the {len(clean)} cases where no controller went "
-           f"infeasible; excluded: {', '.join(str(tuple(d.values())) for d in excluded) or 'none'}."
+           f"infeasible; excluded: {', '.join(f'({label_of[c]})' for c in cases if c not in clean) or 'none'}."
            + ('' if published is None else
               " The row below it averages every case but those the published study left out ("
               + ', '.join(str(tuple(p)) for p in published_excluded)
@@ -407,7 +431,7 @@ def tabulate(out: Path, name: str, runs: list[StudyRun], summaries: list[dict],
             cells.append(_unfinished(r) if r is None or not r['complete'] else
                          f"{fmt(r, 'min_height_m', '.2f')} / {fmt(r, 'time_below_hmin_s', '.1f')} / "
                          f"{r['infeasible_steps']}")
-        md.append(f"| {', '.join(f'{v:g}' for _, v in c)} | " + ' | '.join(cells) + ' |')
+        md.append(f"| {label_of[c]} | " + ' | '.join(cells) + ' |')
     md += ['', '## Solve time per step [ms]: median / p95 / max', '', head, sep]
     for c in cases:
         cells = []
@@ -416,7 +440,7 @@ def tabulate(out: Path, name: str, runs: list[StudyRun], summaries: list[dict],
             st = r['solve_time_s'] if r else {}
             cells.append('-' if not r or st.get('median') is None else
                          f"{st['median'] * 1e3:.0f} / {st['p95'] * 1e3:.0f} / {st['max'] * 1e3:.0f}")
-        md.append(f"| {', '.join(f'{v:g}' for _, v in c)} | " + ' | '.join(cells) + ' |')
+        md.append(f"| {label_of[c]} | " + ' | '.join(cells) + ' |')
     text = '\n'.join(md) + '\n'
     (out / f'{name}.md').write_text(text)
     print(text, flush=True)
@@ -557,6 +581,19 @@ def load_grid(path: Path) -> tuple[list, list, float, dict]:
             key = sorted(unknown)[0]
             raise SettingsError(f'cases[{i}].{key}', case[key],
                                 'one of E0, c_tilde, L, A, h_min, rho, x0_deg, wind, duration, id')
+        if 'id' in case and not (isinstance(case['id'], str) and case['id']
+                                 and re.fullmatch(r'[A-Za-z0-9._+-]+', case['id'])):
+            raise SettingsError(f'cases[{i}].id', case['id'],
+                                'a non-empty name of letters, digits and . _ + -')
+        if 'x0_deg' in case:
+            check_x0_deg(f'cases[{i}].x0_deg', case['x0_deg'])
+    folders = {}
+    for i, case in enumerate(cases):
+        j = folders.setdefault(case_folder(case), i)
+        if j != i:
+            raise SettingsError(f'cases[{i}].id', case.get('id'),
+                                f'a name no other case has (cases[{j}] would share its run '
+                                f'folders, {case_folder(case)!r})')
     return controllers, cases, duration, wind
 
 

@@ -20,6 +20,15 @@ from kite_plant.wind import ConstantWind, WindModel
 DEFAULT_X_INIT_DEG = (20.0, 30.0, 0.0)
 
 
+def check_x0_deg(field: str, x0) -> tuple[float, float, float]:
+    """An initial state ``[theta, phi, psi]`` in degrees, each within its range."""
+    if isinstance(x0, (str, bytes)) or not hasattr(x0, '__len__') or len(x0) != 3:
+        raise SettingsError(field, x0, 'three numbers [theta, phi, psi] in degrees')
+    return (check_real(f'{field}.theta', x0[0], 0.0, 90.0, low_open=True, high_open=True),
+            check_real(f'{field}.phi', x0[1], -90.0, 90.0),
+            check_real(f'{field}.psi', x0[2], -3600.0, 3600.0))
+
+
 @dataclass(frozen=True)
 class Drift:
     """Linear drift of the true parameters: ``E0_rate`` [1/s], ``c_tilde_rate`` [1/s]."""

@@ -132,3 +132,45 @@ def test_the_run_files_kept_in_docs_are_not_ignored_by_git():
     check = subprocess.run(['git', 'check-ignore', '--no-index', kept, scratch], cwd=root,
                            capture_output=True, text=True)
     assert check.stdout.split() == [scratch]
+
+
+def test_grid_cases_that_differ_in_the_initial_state_alone_get_their_own_runs_and_rows(tmp_path):
+    """An ensemble over initial states: two cases with the same plant need their own
+    ids (else they would share run folders), and each keeps its own row in the table."""
+    from kite_control.study import StudyRun, load_grid, tabulate
+    from kite_plant.params import SettingsError
+    grid = tmp_path / 'grid.yaml'
+    cases = ('  - {E0: 5.0, c_tilde: 0.028, x0_deg: [19.95, 30, 0]}\n'
+             '  - {E0: 5.0, c_tilde: 0.028, x0_deg: [20.05, 30, 0]}\n')
+    grid.write_text('controllers: [standard_1]\ncases:\n' + cases)
+    with pytest.raises(SettingsError, match=r"cases\[1\]\.id .*cases\[0\] would share"):
+        load_grid(grid)
+    grid.write_text('controllers: [standard_1]\ncases:\n  - {E0: 5.0, c_tilde: 0.028, '
+                    'x0_deg: [95, 30, 0]}\n')
+    with pytest.raises(SettingsError, match=r'cases\[0\]\.x0_deg\.theta'):
+        load_grid(grid)
+    grid.write_text('controllers: [standard_1]\ncases:\n  - {E0: 5.0, c_tilde: 0.028, '
+                    'id: a/b}\n')
+    with pytest.raises(SettingsError, match=r'cases\[0\]\.id'):
+        load_grid(grid)
+    grid.write_text('controllers: [standard_1, standard_2]\ncases:\n'
+                    + cases.replace('0]}', '0], id: low}', 1).replace('0]}\n', '0], id: high}\n'))
+    controllers, cases, duration, wind = load_grid(grid)
+    runs = study.grid_runs(controllers, cases, duration, wind, 'observe')
+    assert [r.run_id for r in runs] == ['standard_1__low', 'standard_2__low',
+                                        'standard_1__high', 'standard_2__high']
+    summaries = [{'complete': True, 'avg_thrust_kN': v, 'min_height_m': 100.0,
+                  'time_below_hmin_s': 0.0, 'infeasible_steps': 0, 'solve_time_s': {}}
+                 for v in (270.0, 220.0, 260.0, 230.0)]
+    result = tabulate(tmp_path, 'grid', runs, summaries)
+    assert [r['case'] for r in result['runs']] == ['low', 'low', 'high', 'high']
+    assert result['average_row'] == {'standard_1': 265.0, 'standard_2': 225.0}
+    md = (tmp_path / 'grid.md').read_text()
+    assert '| low | 270.00 | 220.00 |' in md and '| high | 260.00 | 230.00 |' in md
+    csv_rows = (tmp_path / 'grid.csv').read_text().splitlines()
+    assert csv_rows[0].startswith('case,controller,') and csv_rows[3].startswith('high,standard_1,')
+    # Cases given by their parameters alone keep the parameters as their label.
+    plain = [StudyRun(run_id='standard_1__E0-7_c_tilde-0.04', controller='standard_1',
+                      true={'E0': 7.0, 'c_tilde': 0.04})]
+    tabulate(tmp_path, 'plain', plain, summaries[:1])
+    assert '| 7, 0.04 | 270.00 |' in (tmp_path / 'plain.md').read_text()
