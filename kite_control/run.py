@@ -26,6 +26,7 @@ import yaml
 
 from kite_control.launch import (DomainLock, NodeProcess, node_command, ros_environment,
                                  stop_signals_as_interrupt)
+from kite_control.provenance import code_fingerprint
 from kite_control.settings import available_designs, load_controller_settings
 from kite_plant import topics
 from kite_plant.params import KiteParameters, SettingsError, check_real
@@ -192,8 +193,8 @@ class ClosedLoop:
             json.dump({'controller': cfg.controller, 'true': cfg.true, 'wind': cfg.wind,
                        'x0_deg': list(cfg.x0_deg), 'duration_s': cfg.duration, 'Ts_s': cfg.Ts,
                        'clock': cfg.clock, 'monitor': cfg.monitor,
-                       'noise_std_deg': list(cfg.noise_std_deg), 'drift': cfg.drift}, f,
-                      indent=2)
+                       'noise_std_deg': list(cfg.noise_std_deg), 'drift': cfg.drift,
+                       'code': code_fingerprint()}, f, indent=2)
         self._lock: DomainLock | None = None
         self._starts: dict[str, int] = {}
         self.env: dict[str, str] = {}

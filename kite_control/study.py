@@ -31,6 +31,7 @@ import yaml
 
 from kite_control.controllers import scenario_tree
 from kite_control.launch import stop_signals_as_interrupt
+from kite_control.provenance import same_code
 from kite_control.settings import load_controller_settings, load_yaml, resolve_design
 from kite_plant.params import KiteParameters, SettingsError, check_int, check_real
 from kite_plant.simulator import DEFAULT_X_INIT_DEG, check_x0_deg
@@ -99,6 +100,14 @@ class StudyRun:
         return cfg
 
 
+def recorded_code(run_dir: Path) -> dict | None:
+    """The code fingerprint a run's ``run.json`` recorded (None before runs recorded it)."""
+    try:
+        return json.loads((Path(run_dir) / 'run.json').read_text()).get('code')
+    except (OSError, ValueError, AttributeError):
+        return None
+
+
 def expected_cost(run: StudyRun) -> float:
     """A run's relative solve cost: scenarios x horizon of its design (a multi-stage
     step of 8 scenarios costs roughly 8 nominal ones)."""
@@ -119,9 +128,11 @@ def monitor_supported() -> bool:
 class Study:
     """Runs a list of StudyRuns in DIR/runs with resumption and progress lines."""
 
-    def __init__(self, out: Path, jobs: int = 1) -> None:
+    def __init__(self, out: Path, jobs: int = 1, rerun_other_code: bool = False) -> None:
         self.out = Path(out)
         self.jobs = jobs
+        #: Run again a finished run that other code made (see :func:`recorded_code`).
+        self.rerun_other_code = rerun_other_code
         self._lock = threading.Lock()
         self._done = 0
         self._procs: set[subprocess.Popen] = set()
@@ -137,7 +148,11 @@ class Study:
             config = json.loads((d / 'study_run.json').read_text())
         except (OSError, ValueError):
             return None
-        return summary if clean(summary) and config == run.config() else None
+        if not (clean(summary) and config == run.config()):
+            return None
+        if self.rerun_other_code and not same_code(recorded_code(d)):
+            return None
+        return summary
 
     def _execute(self, run: StudyRun, total: int) -> dict:
         summary = self._finished(run)
@@ -166,7 +181,10 @@ class Study:
                 summary = {'complete': False, 'errors': [stderr.strip()[-500:]]}
         with self._lock:
             self._done += 1
-            how = 'resumed' if resumed else f'{time.monotonic() - t0:.0f} s'
+            how = f'{time.monotonic() - t0:.0f} s'
+            if resumed:
+                how = ('resumed' if same_code(recorded_code(self.run_dir(run)))
+                       else 'resumed, made by other code')
             if summary.get('avg_thrust_kN') is not None:
                 inf = summary.get('infeasible_steps', 0)
                 text = (f"{summary['avg_thrust_kN']:.2f} kN, min h {summary['min_height_m']:.2f} m,"
@@ -212,7 +230,8 @@ class Study:
 
 # --------------------------------------------------------------------------- table 2
 
-def table2(out: Path, jobs: int, horizons: list[int], duration: float) -> dict:
+def table2(out: Path, jobs: int, horizons: list[int], duration: float,
+           rerun_other_code: bool = False) -> dict:
     from kite_control.bag import read_run
     from kite_control.orbit import DETECTION_TEXT, settled_orbit
     from kite_control.periodic import solve_periodic
@@ -229,7 +248,7 @@ def table2(out: Path, jobs: int, horizons: list[int], duration: float) -> dict:
                              wind={'kind': 'constant', 'mean': 10.0}, duration=duration))
     print(f"[kite-study] table2: {len(runs)} runs of {duration:g} s, constant wind 10 m/s, "
           f"exact model; {DETECTION_TEXT}", flush=True)
-    Study(out, jobs).run_all(runs)
+    Study(out, jobs, rerun_other_code).run_all(runs)
     orbit = solve_periodic(80)
     rows, orbits = [], {}
     for N, run in zip(horizons, runs):
@@ -353,7 +372,9 @@ def tabulate(out: Path, name: str, runs: list[StudyRun], summaries: list[dict],
                                       for k in ('median', 'p95', 'max')},
                      'crashed': bool(s.get('crashed')), 'crash_time_s': s.get('crash_time_s'),
                      'complete': bool(s.get('complete')), 'pending': bool(s.get('pending')),
-                     'wall_time_s': s.get('wall_time_s')})
+                     'wall_time_s': s.get('wall_time_s'),
+                     'same_code': None if s.get('pending') else
+                     same_code(recorded_code(out / 'runs' / run.run_id))})
     controllers = list(dict.fromkeys(r['controller'] for r in rows))
     keys = [_case_key(run) for run in runs]
     cases = list(dict.fromkeys(keys))
@@ -369,6 +390,7 @@ def tabulate(out: Path, name: str, runs: list[StudyRun], summaries: list[dict],
               'average_over_cases': [true_of[c] for c in clean],
               'excluded_cases': excluded,
               'pending_runs': sum(1 for r in rows if r['pending']),
+              'runs_by_other_code': [r['run_id'] for r in rows if r['same_code'] is False],
               'run_wall_time_sum_s': float(sum(r['wall_time_s'] or 0.0 for r in rows))}
     published = None
     if published_excluded is not None:
@@ -421,7 +443,10 @@ def tabulate(out: Path, name: str, runs: list[StudyRun], summaries: list[dict],
               " The row below it averages every case but those the published study left out ("
               + ', '.join(str(tuple(p)) for p in published_excluded)
               + "), infeasible steps or not.")
-           + (f" {pending} runs are still pending: the table is partial." if pending else ''),
+           + (f" {pending} runs are still pending: the table is partial." if pending else '')
+           + (f" {len(result['runs_by_other_code'])} of the runs were made by other code than"
+              " this table's (`run.json`, `code`; `--rerun-other-code` runs them again)."
+              if result['runs_by_other_code'] else ''),
            '',
            '## Minimum height [m] / time below h_min [s] / infeasible steps', '', head, sep]
     for c in cases:
@@ -453,10 +478,10 @@ def _unfinished(row: dict | None) -> str:
 
 
 def table4(out: Path, jobs: int, controllers, duration: float, monitor: str,
-           report_only: bool = False) -> dict:
+           report_only: bool = False, rerun_other_code: bool = False) -> dict:
     cases = [{'E0': E0, 'c_tilde': c} for E0, c in TABLE4_CASES]
     runs = grid_runs(controllers, cases, duration, dict(SINUSOID), monitor)
-    study = Study(out, jobs)
+    study = Study(out, jobs, rerun_other_code)
     if report_only:
         out.mkdir(parents=True, exist_ok=True)
         summaries = study.collect(runs)
@@ -603,6 +628,9 @@ def main(argv: list[str] | None = None) -> None:
     common = argparse.ArgumentParser(add_help=False)
     common.add_argument('--out', type=Path, required=True, help='study folder')
     common.add_argument('--jobs', type=int, default=1, help='runs in parallel (default 1)')
+    common.add_argument('--rerun-other-code', action='store_true',
+                        help='run again the finished runs that other code made (their '
+                             "run.json records the package's source fingerprint)")
     t2 = sub.add_parser('table2', parents=[common], help='settled orbit per horizon N')
     t2.add_argument('--horizons', default='20,40,60,80,100', help='comma-separated N values')
     t2.add_argument('--duration', type=float, default=300.0, help='run length [s] (default 300)')
@@ -625,18 +653,18 @@ def main(argv: list[str] | None = None) -> None:
             raise SettingsError('monitor', args.monitor, "'observe' (no monitor node installed)")
         if args.study == 'table2':
             horizons = [check_int('horizons', int(v), 1, 1000) for v in args.horizons.split(',')]
-            table2(args.out, args.jobs, horizons, args.duration)
+            table2(args.out, args.jobs, horizons, args.duration, args.rerun_other_code)
         elif args.study == 'table4':
             controllers = [c for c in args.controllers.split(',') if c]
             for c in controllers:
                 load_controller_settings(c)
             table4(args.out, args.jobs, controllers, args.duration, args.monitor,
-                   report_only=args.report_only)
+                   report_only=args.report_only, rerun_other_code=args.rerun_other_code)
         else:
             controllers, cases, duration, wind = load_grid(args.file)
             runs = grid_runs(controllers, cases, duration, wind, args.monitor)
             args.out.mkdir(parents=True, exist_ok=True)
-            summaries = Study(args.out, args.jobs).run_all(runs)
+            summaries = Study(args.out, args.jobs, args.rerun_other_code).run_all(runs)
             tabulate(args.out, 'grid', runs, summaries)
     except SettingsError as err:
         print(f'kite-study: {err}', file=sys.stderr)

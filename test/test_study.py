@@ -39,6 +39,28 @@ def test_grid_study_runs_each_case_once_writes_the_tables_and_resumes(tmp_path):
     assert again.returncode == 0, again.stderr
     assert again.stdout.count('(resumed)') == 2
     assert json.loads((out / 'grid.json').read_text())['runs'] == table['runs']
+    # Each run records the code that made it; a run made by other code is reported as
+    # such on resume, and run again with --rerun-other-code.
+    from kite_control.provenance import code_fingerprint
+    first_run = out / 'runs' / table['runs'][0]['run_id'] / 'run.json'
+    recorded = json.loads(first_run.read_text())
+    assert recorded['code'] == code_fingerprint() and len(recorded['code']['sources_sha256']) == 64
+    recorded['code']['sources_sha256'] = '0' * 64
+    first_run.write_text(json.dumps(recorded))
+    other = subprocess.run(STUDY + ['grid', str(grid), '--out', str(out)],
+                           capture_output=True, text=True, timeout=120)
+    assert other.returncode == 0, other.stderr
+    assert other.stdout.count('(resumed, made by other code)') == 1
+    assert other.stdout.count('(resumed)') == 1
+    assert json.loads((out / 'grid.json').read_text())['runs_by_other_code'] == [
+        table['runs'][0]['run_id']]
+    assert '1 of the runs were made by other code' in (out / 'grid.md').read_text()
+    rerun = subprocess.run(STUDY + ['grid', str(grid), '--out', str(out), '--rerun-other-code'],
+                           capture_output=True, text=True, timeout=300)
+    assert rerun.returncode == 0, rerun.stderr
+    assert rerun.stdout.count('(resumed)') == 1 and rerun.stdout.count(' s)') == 1
+    assert json.loads(first_run.read_text())['code'] == code_fingerprint()
+    assert json.loads((out / 'grid.json').read_text())['runs_by_other_code'] == []
     # A changed design file makes its finished runs stale: they are run again.
     design.write_text(design.read_text().replace('horizon: 40', 'horizon: 30'))
     changed = subprocess.run(STUDY + ['grid', str(grid), '--out', str(out), '--jobs', '2'],
