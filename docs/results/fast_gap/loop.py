@@ -11,7 +11,7 @@ design, E0, c, steps, out = sys.argv[1], float(sys.argv[2]), float(sys.argv[3]),
 ctrl = build_controller(load_controller_settings(design))
 sim = PlantSimulator(params=KiteParameters(E0=E0, c_tilde=c), wind=SinusoidWind(10.0, 5.0, 0.1))
 s = sim.reset()
-log = {'u': [], 'T': [], 'h': [], 'status': [], 'x': [], 'pred': []}
+log = {'u': [], 'T': [], 'h': [], 'status': [], 'x': [], 'pred': [], 't': []}
 t0 = time.time()
 for k in range(steps):
     log['x'].append(s.y.tolist())
@@ -19,7 +19,7 @@ for k in range(steps):
     tr = sim.step(r.u)
     if hasattr(ctrl, 'prepare'):
         ctrl.prepare()
-    log['u'].append(r.u); log['T'].append(tr.thrust); log['h'].append(tr.next.height)
+    log['t'].append(r.solve_time_s); log['u'].append(r.u); log['T'].append(tr.thrust); log['h'].append(tr.next.height)
     log['status'].append(r.status); log['pred'].append(r.predicted_avg_thrust_kN)
     s = tr.next
     if (k + 1) % 50 == 0:

@@ -1,5 +1,6 @@
-"""SQP iterations from a fast step's starting plan against IPOPT from the same plan, at given
-samples of a multistage_1_fast loop on E0 = 7, c_tilde = 0.005. `python conv2.py 24 43 45 56`."""
+"""SQP iterations (clip, riccati and abs convexification) from a fast step's starting plan
+against IPOPT from the same plan, at given samples of a multistage_1_fast loop on E0 = 7,
+c_tilde = 0.005. `python conv.py 43 56`."""
 import sys, json, numpy as np
 from kite_control.controllers import build_controller
 from kite_control.settings import load_controller_settings
@@ -31,9 +32,15 @@ for k in range(max(targets) + 1):
         for xi in shadow.nlp.layout.x: w0[xi[0]] = y
         shadow._w = None; rs = shadow.step(y, guess=w0)
         print(k, 'IPOPT from guess: u %.3f obj %.3f' % (rs.u, rs.predicted_avg_thrust_kN))
-        for n in (1, 2, 3, 4, 6, 8, 12, 16, 24, 32):
-            res = sqp(g, y, n)
-            print('   sqp', n, None if res is None else 'u %.3f obj %.3f defect %.1e' % res, flush=True)
+        import dataclasses as dc
+        keep = ctrl.options
+        for conv in ('clip', 'riccati', 'abs'):
+            ctrl.options = dc.replace(keep, convexify=conv)
+            ctrl._assemble(g, ctrl._evaluate(g))
+            for n in (1, 2, 4, 8, 16):
+                res = sqp(g, y, n)
+                print('   ', conv, 'sqp', n, None if res is None else 'u %.3f obj %.3f defect %.1e' % res, flush=True)
+        ctrl.options = keep
         ctrl._assemble(ctrl._guess, ctrl._evaluate(ctrl._guess))
     r = ctrl.step(y)
     tr = sim.step(r.u); ctrl.prepare(); s = tr.next
