@@ -308,18 +308,26 @@ def case_tag(true: dict) -> str:
     return '_'.join(f'{k}-{v:g}' for k, v in true.items())
 
 
+#: The keys of a case that are true plant parameters.
+TRUE_KEYS = ('E0', 'c_tilde', 'L', 'A', 'h_min', 'rho')
+
+
+def true_parameters(case: dict) -> dict:
+    """A case's true plant parameters, in the case's order."""
+    return {k: v for k, v in case.items() if k in TRUE_KEYS}
+
+
 def case_folder(case: dict) -> str:
     """The case part of its runs' folder names: its ``id``, else its true parameters."""
-    return case.get('id') or case_tag(
-        {k: v for k, v in case.items() if k in ('E0', 'c_tilde', 'L', 'A', 'h_min', 'rho')})
+    return case.get('id') or case_tag(true_parameters(case))
 
 
 def grid_runs(controllers, cases, duration, wind, monitor) -> list[StudyRun]:
     runs = []
     for case in cases:
+        true = true_parameters(case)
         for ctrl in controllers:
             name = Path(ctrl).stem
-            true = {k: v for k, v in case.items() if k in ('E0', 'c_tilde', 'L', 'A', 'h_min', 'rho')}
             runs.append(StudyRun(run_id=f"{name}__{case_folder(case)}", controller=ctrl, true=true,
                                  wind=case.get('wind', wind), duration=case.get('duration', duration),
                                  x0_deg=tuple(case.get('x0_deg', DEFAULT_X_INIT_DEG)),
@@ -385,7 +393,8 @@ def tabulate(out: Path, name: str, runs: list[StudyRun], summaries: list[dict],
         (c, ctrl) in cell and cell[(c, ctrl)]['complete'] and not cell[(c, ctrl)]['crashed']
         and not cell[(c, ctrl)]['infeasible_steps'] for ctrl in controllers)]
     average = _mean_thrust(cell, clean, controllers)
-    excluded = [true_of[c] for c in cases if c not in clean]
+    left_out = [c for c in cases if c not in clean]
+    excluded = [true_of[c] for c in left_out]
     result = {'runs': rows, 'average_row': average,
               'average_over_cases': [true_of[c] for c in clean],
               'excluded_cases': excluded,
@@ -438,7 +447,7 @@ def tabulate(out: Path, name: str, runs: list[StudyRun], summaries: list[dict],
                                for c in controllers) + ' |')
     pending = result['pending_runs']
     md += ['', f"Average performance: over the {len(clean)} cases where no controller went "
-           f"infeasible; excluded: {', '.join(f'({label_of[c]})' for c in cases if c not in clean) or 'none'}."
+           f"infeasible; excluded: {', '.join(f'({label_of[c]})' for c in left_out) or 'none'}."
            + ('' if published is None else
               " The row below it averages every case but those the published study left out ("
               + ', '.join(str(tuple(p)) for p in published_excluded)
@@ -593,15 +602,13 @@ def load_grid(path: Path) -> tuple[list, list, float, dict]:
     for i, case in enumerate(cases):
         if not isinstance(case, dict):
             raise SettingsError(f'cases[{i}]', case, 'a mapping with E0 and c_tilde')
-        true = {k: v for k, v in case.items() if k in ('E0', 'c_tilde', 'L', 'A', 'h_min', 'rho')}
         try:
-            KiteParameters(**true)
+            KiteParameters(**true_parameters(case))
             if 'wind' in case:
                 wind_from_settings(case['wind'])
         except SettingsError as err:
             raise SettingsError(f'cases[{i}].{err.field}', err.value, err.allowed) from None
-        unknown = set(case) - {'E0', 'c_tilde', 'L', 'A', 'h_min', 'rho', 'x0_deg', 'wind',
-                               'duration', 'id'}
+        unknown = set(case) - set(TRUE_KEYS) - {'x0_deg', 'wind', 'duration', 'id'}
         if unknown:
             key = sorted(unknown)[0]
             raise SettingsError(f'cases[{i}].{key}', case[key],
