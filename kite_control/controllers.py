@@ -30,25 +30,40 @@ def ocp_description(settings: ControllerSettings) -> OCPDescription:
                           min_glide_ratio=settings.min_glide_ratio)
 
 
+def ipopt_options(settings: ControllerSettings) -> IpoptOptions:
+    """The IPOPT settings of a design (the reference solve, and the fast path's)."""
+    return IpoptOptions(tol=settings.solver.tol, max_iter=settings.solver.max_iter,
+                        first_max_iter=settings.solver.first_max_iter,
+                        extra=dict(settings.solver.options.get('ipopt', {}) or {}))
+
+
+def fast_options(settings: ControllerSettings):
+    """The fast path's settings of a design (``solver.fast``, its HPIPM settings in
+    ``solver.fast.qp`` replacing the defaults one by one); an unknown option or a value
+    out of range is refused by its YAML name."""
+    from kite_control.fast_hpipm import HpipmOptions
+    from kite_control.fast_nmpc import FastNMPCOptions
+    extra = dict(settings.solver.options.get('fast', {}) or {})
+    known = {f.name for f in dataclasses.fields(FastNMPCOptions)} - {'ipopt'}
+    for key in extra:
+        if key not in known:
+            raise SettingsError(f'solver.fast.{key}', extra[key],
+                                f"one of the fast-path options {sorted(known)}")
+    if 'qp' in extra:
+        extra['qp'] = HpipmOptions.from_mapping(extra['qp'], FastNMPCOptions().qp,
+                                                'solver.fast.qp')
+    return FastNMPCOptions(**extra, ipopt=ipopt_options(settings))
+
+
 def build_controller(settings: ControllerSettings, realtime: bool = False):
     """The NMPC a design asks for: ``step(x) -> StepResult``. ``realtime``: the plant
     runs on the wall clock, so nothing may wait for a background solve."""
     desc = ocp_description(settings)
-    ipopt = IpoptOptions(tol=settings.solver.tol, max_iter=settings.solver.max_iter,
-                         first_max_iter=settings.solver.first_max_iter,
-                         extra=dict(settings.solver.options.get('ipopt', {}) or {}))
     height = dict(soft_weight=settings.soft_height_weight, height=settings.height_constraint,
                   retries=settings.soft_retries, retry_above_m=settings.soft_retry_above_m,
                   retry_cooldown=settings.soft_retry_cooldown)
     if settings.solver.backend == 'fast':
-        from kite_control.fast_nmpc import FastEconomicNMPC, FastNMPCOptions
-        extra = dict(settings.solver.options.get('fast', {}) or {})
-        known = {f.name for f in dataclasses.fields(FastNMPCOptions)} - {'qp', 'ipopt'}
-        for key in extra:
-            if key not in known:
-                raise SettingsError(f'solver.fast.{key}', extra[key],
-                                    f"one of the fast-path options {sorted(known)}")
-        options = FastNMPCOptions(**extra, ipopt=ipopt)
-        return FastEconomicNMPC(desc, options, fallback=settings.fallback, realtime=realtime,
-                                **height)
-    return EconomicNMPC(desc, ipopt, fallback=settings.fallback, **height)
+        from kite_control.fast_nmpc import FastEconomicNMPC
+        return FastEconomicNMPC(desc, fast_options(settings), fallback=settings.fallback,
+                                realtime=realtime, **height)
+    return EconomicNMPC(desc, ipopt_options(settings), fallback=settings.fallback, **height)

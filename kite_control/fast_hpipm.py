@@ -28,10 +28,14 @@ from __future__ import annotations
 
 import ctypes as ct
 import os
-from dataclasses import dataclass
+from collections.abc import Mapping
+from dataclasses import dataclass, fields, replace
+from typing import Any
 
 import casadi
 import numpy as np
+
+from kite_plant.params import SettingsError, check_int, check_real
 
 _LIB: ct.CDLL | None = None
 
@@ -141,6 +145,32 @@ class HpipmOptions:
     mu0: float = 10.0
     reg_prim: float = 1e-12
     warm_start: int = 0
+
+    def check(self, field: str) -> None:
+        """Every setting within its range; errors name ``field.<setting>``."""
+        if self.mode not in _MODES:
+            raise SettingsError(f'{field}.mode', self.mode, f"one of {list(_MODES)}")
+        check_int(f'{field}.iter_max', self.iter_max, 1, 1000)
+        for name in ('tol_stat', 'tol_eq', 'tol_ineq', 'tol_comp'):
+            check_real(f'{field}.{name}', getattr(self, name), 0.0, 1.0, low_open=True)
+        check_real(f'{field}.mu0', self.mu0, 0.0, 1e12, low_open=True)
+        check_real(f'{field}.reg_prim', self.reg_prim, 0.0, 1.0)
+        check_int(f'{field}.warm_start', self.warm_start, 0, 1)
+
+    @classmethod
+    def from_mapping(cls, values: Any, base: 'HpipmOptions', field: str) -> 'HpipmOptions':
+        """``base`` with the settings in ``values`` (a YAML mapping) replaced; an unknown
+        name or a value out of range is refused naming ``field.<setting>``."""
+        if not isinstance(values, Mapping):
+            raise SettingsError(field, values, "a mapping of HPIPM setting -> value")
+        known = [f.name for f in fields(cls)]
+        for key in values:
+            if key not in known:
+                raise SettingsError(f'{field}.{key}', values[key],
+                                    f"one of the HPIPM settings {known}")
+        options = replace(base, **values)
+        options.check(field)
+        return options
 
 
 class TreeOcpQp:

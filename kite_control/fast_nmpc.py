@@ -112,7 +112,8 @@ class FastNMPCOptions:
     ``'step'`` (the start of the step of that sample: its feedback iterations start from
     the plan solved for the predicted state, with no polish and no shifted plan
     linearised in the preparation). ``compile``: gcc-compile the
-    derivative functions (cached). ``qp``: HPIPM settings. ``ipopt``: settings of
+    derivative functions (cached). ``qp``: HPIPM settings (YAML ``solver.fast.qp``,
+    each given one replacing its default). ``ipopt``: settings of
     the IPOPT reference/fallback solver.
 
     In real time only: with ``adaptive_lead`` the background lead is ``lead_margin`` x
@@ -152,6 +153,7 @@ class FastNMPCOptions:
     ipopt: IpoptOptions = field(default_factory=IpoptOptions)
 
     def __post_init__(self) -> None:
+        self.qp.check('solver.fast.qp')
         check_int('solver.fast.substeps', self.substeps, 1, 50)
         check_int('solver.fast.newton_iter', self.newton_iter, 1, 20)
         if self.integrator not in INTEGRATORS:

@@ -2,7 +2,7 @@
 
 import pytest
 
-from kite_control.controllers import build_controller
+from kite_control.controllers import build_controller, fast_options
 from kite_control.settings import ControllerSettings, load_controller_settings
 from kite_plant.params import SettingsError
 
@@ -116,3 +116,25 @@ def test_unknown_fast_option_is_refused_by_its_yaml_name(tmp_path):
     with pytest.raises(SettingsError, match=r'\[1, 50\]') as err:
         build_controller(load_controller_settings(str(f)))
     assert err.value.field == 'solver.fast.background_lead'
+
+
+def test_fast_qp_settings_replace_the_defaults_one_by_one_and_are_checked_by_name(tmp_path):
+    f = tmp_path / 'x.yaml'
+    f.write_text('extends: multistage_1_fast\n'
+                 'solver: {fast: {qp: {mode: speed_abs, tol_comp: 1.0e-10}}}\n')
+    qp = fast_options(load_controller_settings(str(f))).qp
+    default = fast_options(load_controller_settings('multistage_1_fast')).qp
+    assert (qp.mode, qp.tol_comp) == ('speed_abs', 1e-10)
+    assert (qp.mu0, qp.iter_max, qp.tol_stat) == (default.mu0, default.iter_max,
+                                                  default.tol_stat) == (100.0, 60, 1e-8)
+    for yaml_qp, field, allowed in (
+            ('{mode: fastest}', 'solver.fast.qp.mode', "'speed_abs'"),
+            ('{tol_comp: 0.0}', 'solver.fast.qp.tol_comp', r'\(0, 1\]'),
+            ('{iter_max: 0}', 'solver.fast.qp.iter_max', r'\[1, 1000\]'),
+            ('{warm_start: 2}', 'solver.fast.qp.warm_start', r'\[0, 1\]'),
+            ('{tolerance: 1.0e-6}', 'solver.fast.qp.tolerance', 'tol_comp'),
+            ('speed_abs', 'solver.fast.qp', 'mapping')):
+        f.write_text(f'extends: multistage_1_fast\nsolver: {{fast: {{qp: {yaml_qp}}}}}\n')
+        with pytest.raises(SettingsError, match=allowed) as err:
+            build_controller(load_controller_settings(str(f)))
+        assert err.value.field == field
