@@ -120,11 +120,12 @@ def test_unknown_fast_option_is_refused_by_its_yaml_name(tmp_path):
 
 def test_fast_qp_settings_replace_the_defaults_one_by_one_and_are_checked_by_name(tmp_path):
     f = tmp_path / 'x.yaml'
-    f.write_text('extends: multistage_1_fast\n'
-                 'solver: {fast: {qp: {mode: speed_abs, tol_comp: 1.0e-10}}}\n')
+    f.write_text('extends: standard_1_fast\n'
+                 'solver: {fast: {qp: {mode: balance, tol_comp: 1.0e-9}}}\n')
     qp = fast_options(load_controller_settings(str(f))).qp
-    default = fast_options(load_controller_settings('multistage_1_fast')).qp
-    assert (qp.mode, qp.tol_comp) == ('speed_abs', 1e-10)
+    default = fast_options(load_controller_settings('standard_1_fast')).qp
+    assert (default.mode, default.tol_comp) == ('speed', 1e-8)
+    assert (qp.mode, qp.tol_comp) == ('balance', 1e-9)
     assert (qp.mu0, qp.iter_max, qp.tol_stat) == (default.mu0, default.iter_max,
                                                   default.tol_stat) == (100.0, 60, 1e-8)
     for yaml_qp, field, allowed in (
