@@ -51,7 +51,7 @@ with warnings.catch_warnings():
     warnings.simplefilter('ignore')
     import do_mpc
 
-from kite_control.controllers import ocp_description
+from kite_control.controllers import ipopt_options, ocp_description
 from kite_control.nmpc import INFEASIBLE_STATUSES, SUCCESS_STATUSES, IpoptOptions, StepResult
 from kite_control.settings import ControllerSettings
 from kite_control.transcription import THRUST_SCALE, CollocationNLP, OCPDescription
@@ -113,29 +113,15 @@ class DompcNMPC:
 
     @classmethod
     def from_settings(cls, settings: ControllerSettings) -> 'DompcNMPC':
-        """The peer of ``build_controller(settings)``: same OCP, same IPOPT settings."""
-        s = settings.solver
-        ipopt = IpoptOptions(tol=s.tol, max_iter=s.max_iter, first_max_iter=s.first_max_iter)
-        return cls(ocp_description(settings), ipopt)
+        """The peer of ``build_controller(settings)``: same OCP, same IPOPT settings
+        (``solver.ipopt`` included)."""
+        return cls(ocp_description(settings), ipopt_options(settings))
 
     @property
     def u_max(self) -> float:
         return self.desc.u_max
 
     # ------------------------------------------------------------------ set-up
-    def _ipopt_options(self, max_iter: int) -> dict:
-        return {
-            'ipopt.tol': self.ipopt.tol,
-            'ipopt.max_iter': max_iter,
-            'ipopt.linear_solver': self.ipopt.linear_solver,
-            'ipopt.print_level': 0,
-            'ipopt.sb': 'yes',
-            'print_time': False,
-            # Without record_time, t_wall_total is missing when output is suppressed.
-            'record_time': True,
-            'error_on_fail': False,
-        }
-
     def _build(self) -> None:
         desc, tree = self.desc, self.desc.tree
         if tree.shared_inputs != 1:
@@ -178,7 +164,7 @@ class DompcNMPC:
         st.store_lagr_multiplier = False
         st.store_solver_stats = ['success', 't_wall_total', 'iter_count']  # numbers only
         first_max_iter = self.ipopt.first_max_iter
-        st.nlpsol_opts = self._ipopt_options(first_max_iter)
+        st.nlpsol_opts = self.ipopt.casadi_options(first_max_iter)
 
         # After setup the model's own symbols (model.aux, model.tvp) carry the expressions.
         lterm = -model.aux['T_F'] / (THRUST_SCALE * N)
@@ -223,7 +209,7 @@ class DompcNMPC:
         self._first_solver = mpc.S
         if first_max_iter != self.ipopt.max_iter:
             self._solver = ca.nlpsol('S', 'ipopt', mpc.nlp,
-                                     self._ipopt_options(self.ipopt.max_iter))
+                                     self.ipopt.casadi_options(self.ipopt.max_iter))
         else:
             self._solver = mpc.S
 
