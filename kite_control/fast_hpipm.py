@@ -160,7 +160,8 @@ class HpipmOptions:
     @classmethod
     def from_mapping(cls, values: Any, base: 'HpipmOptions', field: str) -> 'HpipmOptions':
         """``base`` with the settings in ``values`` (a YAML mapping) replaced; an unknown
-        name or a value out of range is refused naming ``field.<setting>``."""
+        name is refused naming ``field.<setting>`` (the ranges are checked by the options
+        that hold these, e.g. ``FastNMPCOptions``, through :meth:`check`)."""
         if not isinstance(values, Mapping):
             raise SettingsError(field, values, "a mapping of HPIPM setting -> value")
         known = [f.name for f in fields(cls)]
@@ -168,9 +169,7 @@ class HpipmOptions:
             if key not in known:
                 raise SettingsError(f'{field}.{key}', values[key],
                                     f"one of the HPIPM settings {known}")
-        options = replace(base, **values)
-        options.check(field)
-        return options
+        return replace(base, **values)
 
 
 class TreeOcpQp:
