@@ -55,6 +55,7 @@ class IpoptOptions:
             'ipopt.print_level': 0,
             'ipopt.sb': 'yes',
             'print_time': False,
+            # Without record_time, t_wall_total is missing when output is suppressed.
             'record_time': True,
             'error_on_fail': False,
         }
