@@ -135,6 +135,19 @@ def _write_params(path: Path, node: str, params: dict) -> Path:
     return path
 
 
+def stop_problem(name: str, code: int, flown: bool) -> str | None:
+    """What a node's exit status at the end of a run means: ``None`` for a clean stop
+    (0, or ended by SIGINT), ``'warning'`` for a node other than a recorder that had to
+    be terminated or killed after the plant had flown every sample (its messages are in
+    the bag; the recorders stop last and are judged by their own status), else
+    ``'error'``, which marks the run incomplete."""
+    if code in (0, -2, 130):
+        return None
+    if flown and not name.startswith('recorder') and code in (-9, -15):
+        return 'warning'
+    return 'error'
+
+
 class ClosedLoop:
     """The processes of one closed-loop run and their wiring.
 
@@ -159,6 +172,7 @@ class ClosedLoop:
         self.gate = cfg.monitor == 'gate'
         self.procs: dict[str, NodeProcess] = {}
         self.errors: list[str] = []
+        self.warnings: list[str] = []
         self.expected_exits: set[str] = set()
         self.say = (lambda *a: None) if cfg.quiet else (
             lambda *a: print('[kite-run]', *a, flush=True))
@@ -267,13 +281,18 @@ class ClosedLoop:
     def stop(self) -> None:
         """Stop every process, the recorder(s) last, so they see every message."""
         order = sorted(self.procs, key=lambda n: n.startswith('recorder'))
+        plant = self.procs.get('plant')
+        flown = plant is not None and plant.returncode == 0 and not self.errors
         for name in order:
             proc = self.procs[name]
             expected = name in self.expected_exits and proc.returncode is not None
             code = proc.stop()
-            if code not in (0, -2, 130) and name != 'plant' and not expected:
-                self.errors.append(f'the {name} stopped with status {code}: see '
-                                   f'{proc.log_path}')
+            if name == 'plant' or expected:
+                continue
+            problem = stop_problem(name, code, flown)
+            if problem is not None:
+                (self.errors if problem == 'error' else self.warnings).append(
+                    f'the {name} stopped with status {code}: see {proc.log_path}')
         if self._lock is not None:
             self._lock.release()
         self.wall_time = time.monotonic() - self.t_start
@@ -308,6 +327,9 @@ def run_summary(loop: ClosedLoop, bag: Path | None = None) -> dict:
     summary['complete'] = bool(complete and not loop.errors)
     if loop.errors:
         summary['errors'] = loop.errors
+    if loop.warnings:
+        summary['warnings'] = loop.warnings
+        loop.say('; '.join(loop.warnings))
     with open(loop.out / 'summary.json', 'w', encoding='utf-8') as f:
         json.dump(summary, f, indent=2)
     if cfg.plot:

@@ -9,7 +9,7 @@ import pytest
 
 from kite_control.analysis import summarize
 from kite_control.bag import read_run
-from kite_control.run import solver_design
+from kite_control.run import solver_design, stop_problem
 from kite_plant.params import SettingsError
 
 RUN = [sys.executable, '-m', 'kite_control.run']
@@ -98,6 +98,18 @@ def test_realtime_gate_waits_for_a_multi_second_cold_start(tmp_path):
 ])
 def test_solver_choice_picks_the_fast_variant_in_real_time(controller, clock, solver, expected):
     assert solver_design(controller, clock, solver) == expected
+
+
+@pytest.mark.parametrize('name, code, flown, expected', [
+    ('controller', 0, True, None), ('controller', -2, False, None),
+    # A controller that outlasts SIGINT after every sample was flown and recorded (a
+    # starved background solve) is a warning: the run keeps its data.
+    ('controller', -9, True, 'warning'), ('monitor', -15, True, 'warning'),
+    ('controller', -9, False, 'error'), ('controller', 1, True, 'error'),
+    ('recorder', -9, True, 'error'), ('recorder_1', -15, True, 'error')])
+def test_a_node_killed_at_shutdown_fails_the_run_only_where_data_may_be_lost(
+        name, code, flown, expected):
+    assert stop_problem(name, code, flown) == expected
 
 
 def test_fast_solver_without_a_fast_variant_is_refused_by_name():
