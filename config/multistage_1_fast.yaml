@@ -14,7 +14,16 @@ name: multistage_1_fast
 # with its barrier from mu 1e-3 (its plan is polished by SQP afterwards), 0.43 s median
 # against 0.74 s with the design's settings (lead 2 against 4; 256.14 against 227.23 kN
 # over 150 s on the nominal plant). Lock-step runs keep the design's settings.
+# The tree QP in HPIPM's speed_abs mode (no residuals computed; it stops on the duality
+# measure, here 1e-10): each QP of a 40-step loop on E0 = 7, c_tilde = 0.005, solved both
+# ways side by side, took 15 instead of 17 iterations and 0.71 x the time, its first
+# input within 1.8e-7 (median, 1.3e-4 max, scaled input) of the speed mode's at 1e-8.
+# Whole steps side by side: 0.81 x the speed mode's median. kite-bench, unloaded, 40
+# steps: 17.9 and 16.3 ms (median, two runs; 24.3 ms in the speed mode, two days before);
+# over the study's nine plants (lock-step over ROS) within
+# -2.43 to +7.04 % of the IPOPT design's thrust (speed mode: -2.47 to +5.35 %).
 solver:
   backend: fast
   fast: {prepare_solver: ipopt_background, background_lead: 2, prepare_iter: 0, max_iter: 2,
-       rescue_iter: 2, realtime_ipopt: {tol: 1.0e-5, mu_init: 1.0e-3}}
+       rescue_iter: 2, realtime_ipopt: {tol: 1.0e-5, mu_init: 1.0e-3},
+       qp: {mode: speed_abs, tol_comp: 1.0e-10}}
