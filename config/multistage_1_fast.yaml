@@ -20,8 +20,8 @@ name: multistage_1_fast
 # input within 1.8e-7 (median, 1.3e-4 max, scaled input) of the speed mode's at 1e-8.
 # Whole steps side by side: 0.81 x the speed mode's median. kite-bench, unloaded, 40
 # steps: 17.9 and 16.3 ms (median, two runs; 24.3 ms in the speed mode, two days before);
-# over the study's nine plants (lock-step over ROS) within
-# -2.43 to +7.04 % of the IPOPT design's thrust (speed mode: -2.47 to +5.35 %).
+# over the study's nine plants (lock-step over ROS) within -2.43 to +7.04 % of the IPOPT
+# design's thrust (speed mode: -2.47 to +5.35 %).
 solver:
   backend: fast
   fast: {prepare_solver: ipopt_background, background_lead: 2, prepare_iter: 0, max_iter: 2,
