@@ -170,7 +170,8 @@ def run_chaos(cfg: RunConfig, restart_after_s: float = 3.0) -> dict:
         loop.stop()
 
     report: dict = {'controller': cfg.controller, 'true': cfg.true, 'duration_s': cfg.duration,
-                    'wall_time_s': loop.wall_time, 'errors': list(loop.errors), 'faults': {}}
+                    'wall_time_s': loop.wall_time, 'errors': list(loop.errors),
+                    'warnings': list(loop.warnings), 'faults': {}}
     promises: dict[str, bool] = {}
     # Recover the killed recorder's bag, then read both parts.
     rec_report = None
@@ -197,7 +198,9 @@ def run_chaos(cfg: RunConfig, restart_after_s: float = 3.0) -> dict:
     })
     promises['min_height'] = report['min_height_m'] is not None and \
         report['min_height_m'] >= h_min - HEIGHT_MARGIN_M
-    promises['no_unexpected_exit'] = not loop.errors
+    # A node that had to be killed at shutdown keeps a plain run complete (a warning),
+    # but under faults it is what this promise is about.
+    promises['no_unexpected_exit'] = not loop.errors and not loop.warnings
     promises['applied_inputs_finite_and_bounded'] = bool(
         len(u_applied) and np.isfinite(u_applied).all() and np.abs(u_applied).max() <= 10.0)
     # Per fault.
