@@ -10,7 +10,9 @@ its own closed loop against its own copy of the same plant:
   thread), else the design with ``solver: {backend: fast}``; its ``prepare()`` (no
   measurement needed) is timed apart from ``step()``. By default it runs as under
   ``kite-run --clock realtime`` (``--fast-clock realtime``): no step waits for IPOPT, a
-  step outside the fast path's tolerances flies the fast iterate. With
+  step outside the fast path's tolerances flies the fast iterate, and its steps are paced
+  at Ts (a step starts no sooner than Ts after the previous one), so the background solve
+  gets the wall time it gets on the real clock. With
   ``--fast-clock lockstep`` such steps are re-solved by IPOPT, and the time a step or a
   preparation waits for the background solve (work done on another core, reported on
   its own) is not counted as the controller's work per sample. As in the controller
@@ -99,6 +101,9 @@ class Contender:
     setup_s: float
     solver_time: Callable[[StepResult], float]
     prepare: Callable[[], None] | None = None
+    #: Real-time pacing [s]: a step starts no sooner than this after the previous one, as
+    #: on the wall clock (the background IPOPT solve gets the sample it would get there).
+    pace_s: float | None = None
     size: dict = field(default_factory=dict)
     warmup: dict = field(default_factory=dict)
     error: str | None = None
@@ -109,11 +114,20 @@ class Contender:
     solver_s: list[float] = field(default_factory=list)
     thrust_N: list[float] = field(default_factory=list)
     heights_m: list[float] = field(default_factory=list)
+    paced_s: list[float] = field(default_factory=list)      # time slept before each step
+    _last_start: float | None = None
 
     def take_step(self) -> None:
         """One timed step of the controller, one plant sample, then (fast path) the
         timed preparation for the next sample, in the order the controller node keeps:
         the command goes out first, the preparation runs while the plant flies."""
+        slept = 0.0
+        if self.pace_s is not None and self._last_start is not None:
+            slept = max(self._last_start + self.pace_s - time.perf_counter(), 0.0)
+            if slept > 0.0:
+                time.sleep(slept)
+        self._last_start = time.perf_counter()
+        self.paced_s.append(slept)
         x = self.plant.current.y
         t0 = time.perf_counter()
         r = self.controller.step(x)
@@ -200,6 +214,7 @@ def build_contenders(settings: ControllerSettings, use_fast: bool, use_dompc: bo
                 out.append(Contender('ours_fast', 'ours (fast)', fast, make_plant(settings.Ts),
                                      setup, lambda r: r.solve_time_s,
                                      prepare=prepare if callable(prepare) else None,
+                                     pace_s=settings.Ts if fast_clock == 'realtime' else None,
                                      size=_nlp_size(fast)))
                 log(f'[{name}] ours (fast) built in {setup:.1f} s')
     else:
@@ -357,6 +372,11 @@ def summarize(c: Contender, h_min: float, Ts: float) -> dict[str, Any]:
             'wait_max_s': wait['max'],
             'lead_s': float(np.median(bg['leads'])) * Ts if bg['leads']
             else c.controller.options.background_lead * Ts}
+    if c.pace_s is not None:
+        # steps_past_Ts: steps that found Ts already gone (the other contenders' steps
+        # took longer), so the background solve had more than a sample.
+        out['paced'] = {'Ts_s': c.pace_s, 'slept_median_s': _stats(c.paced_s[1:])['median'],
+                        'steps_past_Ts': sum(1 for a in c.paced_s[1:] if a <= 0.0)}
     if c.error:
         out['error'] = c.error
     return out
@@ -506,6 +526,13 @@ def format_report(report: dict[str, Any]) -> str:
                          f"{_fmt(b['wait_median_s'], '.3f')} s, max "
                          f"{_fmt(b['wait_max_s'], '.3f')} s")
             lines.append(text)
+        pace = s.get('paced')
+        if pace:
+            lines.append(f"  {name} {s['implementation']}: steps paced at Ts = "
+                         f"{pace['Ts_s']:g} s as on the wall clock (slept "
+                         f"{_fmt(pace['slept_median_s'], '.3f')} s median, not counted); "
+                         f"{pace['steps_past_Ts']} of {max(s['steps'] - 1, 0)} steps found "
+                         f"Ts already gone (the other implementations' steps took longer)")
     lines.append('')
     lines.append('warm-up solve at t = 0 (untimed):')
     for name, s in rows:

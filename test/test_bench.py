@@ -126,6 +126,41 @@ def test_fast_contender_prepares_after_its_step_and_waits_are_not_counted():
         assert total == pytest.approx(t_step - 0.015 + t_prep - 0.02, abs=4e-3)
 
 
+def test_realtime_fast_steps_are_paced_at_Ts_and_the_sleep_is_not_work():
+    """On the real clock a sample's step starts Ts after the previous one, so the
+    background solve gets the wall time it would get there; the time slept before a
+    step is reported apart and not counted as the controller's work."""
+    from kite_control.nmpc import StepResult
+    starts = []
+
+    class Controller:
+        def step(self, x):
+            starts.append(time.perf_counter())
+            return StepResult(u=0.0, status='fake', success=True, infeasible=False,
+                              fallback=False, iterations=1, solve_time_s=0.001,
+                              predicted_min_height_m=110.0, predicted_avg_thrust_kN=250.0)
+
+    Ts = 0.05
+    c = bench.Contender('ours_fast', 'fake', Controller(), bench.make_plant(0.3), 0.0,
+                        lambda r: r.solve_time_s, pace_s=Ts)
+    for _ in range(4):
+        c.take_step()
+    gaps = np.diff(starts)
+    assert gaps.min() >= Ts - 1e-4, gaps          # never sooner than Ts
+    assert c.paced_s[0] == 0.0 and min(c.paced_s[1:]) > 0.5 * Ts
+    assert max(c.step_s) < 0.5 * Ts               # the sleep is not the controller's work
+    s = bench.summarize(c, 100.0, 0.3)
+    assert s['paced']['Ts_s'] == Ts and s['paced']['steps_past_Ts'] == 0
+    assert s['paced']['slept_median_s'] > 0.5 * Ts
+    # Without pacing (lock-step) the steps follow one another at once.
+    starts.clear()
+    free = bench.Contender('ours_fast', 'fake', Controller(), bench.make_plant(0.3), 0.0,
+                           lambda r: r.solve_time_s)
+    for _ in range(3):
+        free.take_step()
+    assert np.diff(starts).max() < Ts and 'paced' not in bench.summarize(free, 100.0, 0.3)
+
+
 def test_bad_fast_clock_is_refused_by_name(capsys):
     with pytest.raises(SystemExit) as exc:
         main(['--fast-clock', 'wall'])
