@@ -115,7 +115,7 @@ class Contender:
     thrust_N: list[float] = field(default_factory=list)
     heights_m: list[float] = field(default_factory=list)
     paced_s: list[float] = field(default_factory=list)      # time slept before each step
-    _last_start: float | None = None
+    _last_start: float | None = field(default=None, init=False, repr=False)  # of the last step
 
     def take_step(self) -> None:
         """One timed step of the controller, one plant sample, then (fast path) the
