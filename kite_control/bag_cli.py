@@ -2,10 +2,12 @@
 
 ``info``: what metadata.yaml says (format, storage, start, duration, messages) and per
 topic the type, count, rate, RIHS01 type hash and offered QoS. ``recover``: rebuild a
-killed recording (a .mcap without its end and no metadata.yaml) into a valid bag with
-every message of its complete chunks (:func:`kite_control.recording.recover`); an intact
-bag is left alone. Both print JSON with ``--json``; a missing path or a directory that
-is not a bag gives one line on stderr and status 2.
+killed recording (a .mcap without its end and no metadata.yaml), or a bag whose
+metadata.yaml or .mcap is unreadable, into a valid bag with every message of its complete
+chunks (:func:`kite_control.recording.recover`); an intact bag (readable metadata.yaml,
+complete and readable .mcap) is left alone. Both print JSON with ``--json``; a missing
+path or a directory that is not a bag gives one line on stderr and status 2; a recovery
+that cannot be written (a full disk) one line and status 1, the bag left as it was.
 """
 
 from __future__ import annotations
@@ -66,7 +68,7 @@ def cmd_info(args) -> int:
 
 
 def cmd_recover(args) -> int:
-    from kite_control.recording import RecoveryError, recover
+    from kite_control.recording import RecoveryError, RecoveryWriteError, recover
     bag = Path(args.bag)
     if not bag.exists():
         raise BagError(f"{str(bag)!r} does not exist")
@@ -76,21 +78,31 @@ def cmd_recover(args) -> int:
         raise BagError(f"{str(bag)!r} is not a bag directory (no .mcap file in it)")
     try:
         report = recover(bag, keep_original=not args.discard_original)
+    except RecoveryWriteError as err:
+        print(f'{PROG} recover: {err}', file=sys.stderr, flush=True)
+        return 1
     except RecoveryError as err:
         raise BagError(str(err)) from err
-    result = {'bag': str(report.bag_dir), 'intact': report.intact, 'counts': report.counts,
+    result = {'bag': str(report.bag_dir), 'intact': report.intact,
+              'damage': report.damage or None, 'counts': report.counts,
               'messages': report.messages, 'truncated_bytes': report.truncated_bytes,
-              'original': str(report.original) if report.original else None}
+              'original': str(report.original) if report.original else None,
+              'original_metadata': (str(report.original_metadata)
+                                    if report.original_metadata else None)}
     if args.json:
         print(json.dumps(result, indent=2))
     elif report.intact:
-        print(f'{bag}: intact (metadata.yaml and a complete .mcap), nothing to do')
+        print(f'{bag}: intact (readable metadata.yaml and a complete, readable .mcap), '
+              'nothing to do')
     else:
         counts = ', '.join(f'{t} {n}' for t, n in report.counts.items()) or 'no topics'
-        kept = (f'; the damaged file is kept as {report.original}' if report.original
-                else '; the damaged file was removed')
-        print(f'{bag}: recovered {report.messages} messages ({counts}), dropped '
-              f'{report.truncated_bytes} bytes of torn tail{kept}')
+        kept = [str(p) for p in (report.original, report.original_metadata) if p]
+        kept_text = (f'; the damaged files are kept as {", ".join(kept)}' if kept
+                     else '; the damaged file was removed')
+        dropped = (f', dropped {report.truncated_bytes} bytes of torn tail'
+                   if report.truncated_bytes else '')
+        print(f'{bag}: damaged ({report.damage}): recovered {report.messages} messages '
+              f'({counts}){dropped}{kept_text}')
     return 0
 
 

@@ -62,6 +62,7 @@ from typing import Any, Callable
 import numpy as np
 
 from kite_control.analysis import HEIGHT_TOLERANCE_M
+from kite_control.cli import OneLineParser, check_out_file
 from kite_control.controllers import build_controller
 from kite_control.nmpc import StepResult
 from kite_control.settings import ControllerSettings, available_designs, load_controller_settings
@@ -579,7 +580,7 @@ def _designs(text: str) -> list[str]:
 
 
 def parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(
+    ap = OneLineParser(
         prog='kite-bench',
         description='Time the per-step NMPC solve of this project (IPOPT path, and the fast '
                     'path when kite_control.fast_nmpc is available) beside do-mpc built to the '
@@ -620,6 +621,8 @@ def main(argv: list[str] | None = None) -> None:
     previous = {sig: signal.signal(sig, StopRequest.handler)
                 for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
+        if args.out is not None:
+            check_out_file('out', args.out)
         for name in args.designs:  # fail on a bad design before any long work
             load_controller_settings(name)
         report = benchmark(args.designs, args.steps, use_fast=not args.no_fast,

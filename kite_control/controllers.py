@@ -55,6 +55,17 @@ def fast_options(settings: ControllerSettings):
     return FastNMPCOptions(**extra, ipopt=ipopt_options(settings))
 
 
+def check_design(settings: ControllerSettings) -> None:
+    """What only the controller factory can check before anything starts: the fast
+    path's options (``solver.fast``, ``solver.fast.qp``) by name, type and range."""
+    if settings.solver.backend == 'fast':
+        try:
+            fast_options(settings)
+        except TypeError as err:
+            raise SettingsError('solver.fast', settings.solver.options.get('fast'),
+                                f"options of the right types ({err})") from None
+
+
 def build_controller(settings: ControllerSettings, realtime: bool = False):
     """The NMPC a design asks for: ``step(x) -> StepResult``. ``realtime``: the plant
     runs on the wall clock, so nothing may wait for a background solve."""

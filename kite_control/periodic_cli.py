@@ -2,26 +2,27 @@
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 from pathlib import Path
 
 import numpy as np
 
+from kite_control.cli import OneLineParser, check_out_dir
 from kite_control.periodic import solve_periodic
-from kite_plant.params import SettingsError, check_int
+from kite_plant.params import SettingsError, check_int, check_real
 
 REFERENCE_KN = 256.18
 
 
 def main(argv: list[str] | None = None) -> None:
-    ap = argparse.ArgumentParser(
+    ap = OneLineParser(
         prog='kite-periodic',
         description='Solve the periodic OCP (max average thrust, x(N_p) = x(0), h >= h_min) '
                     'and write OUT/periodic_orbit.json and OUT/periodic_orbit.png. '
                     f'Reference: {REFERENCE_KN} kN at 80 samples.')
-    ap.add_argument('--samples', type=int, default=80, help='orbit length N_p in samples (default 80)')
+    ap.add_argument('--samples', type=int, default=80,
+                    help='orbit length N_p in samples (default 80)')
     ap.add_argument('--Ts', type=float, default=0.3, help='sample time [s] (default 0.3)')
     ap.add_argument('--degree', type=int, default=3, help='Radau collocation degree (default 3)')
     ap.add_argument('--out', type=Path, default=Path('runs/periodic'), help='output folder')
@@ -30,6 +31,8 @@ def main(argv: list[str] | None = None) -> None:
     try:
         check_int('samples', args.samples, 4, 2000)
         check_int('degree', args.degree, 1, 9)
+        check_real('Ts', args.Ts, 0.01, 10.0)
+        check_out_dir('out', args.out)
     except SettingsError as err:
         print(f'kite-periodic: {err}', file=sys.stderr)
         sys.exit(2)

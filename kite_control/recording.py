@@ -36,6 +36,7 @@ from pathlib import Path
 from types import TracebackType
 from typing import BinaryIO, cast
 
+import yaml
 from mcap.exceptions import McapError
 from mcap.records import Channel as McapChannel
 from mcap.records import Message as McapMessage
@@ -44,6 +45,7 @@ from mcap.stream_reader import StreamReader
 from rosbags.interfaces import (Connection, ConnectionExtRosbag2, MessageDefinitionFormat, Qos,
                                 QosDurability, QosHistory, QosLiveliness, QosReliability,
                                 QosTime)
+from rosbags.rosbag2 import Reader as Rosbag2Reader
 from rosbags.rosbag2 import StoragePlugin, Writer, WriterError
 from rosbags.rosbag2.metadata import parse_qos
 from rosbags.rosbag2.storage_mcap import (Channel, McapWriter, Schema, write_channel,
@@ -101,6 +103,10 @@ class UnknownMessageTypeError(RecordingError):
 
 class RecoveryError(RecordingError):
     """A bag directory cannot be recovered."""
+
+
+class RecoveryWriteError(RecoveryError):
+    """The recovered bag could not be written (e.g. a full disk); the bag is unchanged."""
 
 
 def parse_topic_specs(entries: Iterable[str],
@@ -347,10 +353,11 @@ def _prepare_output(path: Path) -> None:
 class RecoveryReport:
     """What :func:`recover` did.
 
-    ``intact``: the bag had metadata.yaml and a complete .mcap, nothing was changed.
-    ``counts``: messages kept per topic. ``truncated_bytes``: bytes after the last
-    complete record (dropped). ``original``: where the damaged file was kept (None if
-    removed or intact).
+    ``intact``: the bag had a readable metadata.yaml and a complete, readable .mcap,
+    nothing was changed. ``damage``: what was wrong otherwise. ``counts``: messages
+    kept per topic. ``truncated_bytes``: bytes after the last complete record (dropped).
+    ``original``: where the damaged file was kept (None if removed or intact);
+    ``original_metadata``: where the bag's own metadata.yaml was kept.
     """
 
     bag_dir: Path
@@ -358,6 +365,8 @@ class RecoveryReport:
     counts: dict[str, int] = field(default_factory=dict)
     truncated_bytes: int = 0
     original: Path | None = None
+    damage: str = ''
+    original_metadata: Path | None = None
 
     @property
     def messages(self) -> int:
@@ -388,6 +397,50 @@ def _has_footer(mcap_file: Path) -> bool:
     with mcap_file.open('rb') as f:
         f.seek(-len(MCAP_MAGIC), os.SEEK_END)
         return f.read() == MCAP_MAGIC
+
+
+def _first_line(err: BaseException) -> str:
+    text = str(err).strip().splitlines()
+    return text[0] if text else type(err).__name__
+
+
+def _metadata_problem(bag_dir: Path, source: Path) -> str | None:
+    """Why ``bag_dir/metadata.yaml`` is not readable rosbag2 metadata of ``source``."""
+    path = bag_dir / 'metadata.yaml'
+    try:
+        data = yaml.safe_load(path.read_text(encoding='utf-8'))
+    except (OSError, UnicodeDecodeError, yaml.YAMLError) as err:
+        return f'metadata.yaml is unreadable ({_first_line(err)})'
+    info = data.get('rosbag2_bagfile_information') if isinstance(data, dict) else None
+    if not isinstance(info, dict):
+        return 'metadata.yaml is not rosbag2 metadata (no rosbag2_bagfile_information)'
+    try:
+        Rosbag2Reader(bag_dir)
+    except Exception as err:  # (rosbags: ReaderError, and KeyError etc. on odd fields)
+        return f'metadata.yaml is not readable rosbag2 metadata ({_first_line(err)})'
+    if source.name not in (info.get('relative_file_paths') or []):
+        return f'metadata.yaml does not list {source.name}'
+    return None
+
+
+def _mcap_problem(source: Path) -> str | None:
+    """Why ``source`` is not a complete, readable MCAP file (every record, CRCs)."""
+    if not _has_footer(source):
+        return f'{source.name} lacks its end (a killed recording?)'
+    try:
+        with source.open('rb') as f:
+            for _ in StreamReader(f, validate_crcs=True).records:
+                pass
+    except Exception as err:  # (any decoding error: the file is not readable whole)
+        return f'{source.name} is unreadable ({_first_line(err)})'
+    return None
+
+
+def bag_damage(bag_dir: Path, source: Path) -> str | None:
+    """What is wrong with a bag (None: intact)."""
+    if not (bag_dir / 'metadata.yaml').exists():
+        return 'no metadata.yaml'
+    return _mcap_problem(source) or _metadata_problem(bag_dir, source)
 
 
 class _CountingReader:
@@ -426,39 +479,67 @@ def recover(bag_dir: str | os.PathLike[str], *, keep_original: bool = True,
         raise RecoveryError(f"bag directory {str(bag_dir)!r} must hold exactly one .mcap file, "
                             f"found {[f.name for f in files]}")
     source = files[0]
-    if (bag_dir / 'metadata.yaml').exists() and _has_footer(source):
+    damage = bag_damage(bag_dir, source)
+    if damage is None:
         return RecoveryReport(bag_dir, intact=True)
 
     work = bag_dir / '.recover'
     shutil.rmtree(work, ignore_errors=True)
-    work.mkdir()
     rebuilt_dir = work / bag_dir.name
     try:
-        with source.open('rb') as f:
-            counting = _CountingReader(f)
-            records = StreamReader(cast('BinaryIO', counting), skip_magic=False).records
-            try:
-                next(records)  # the header record
-            except _TORN as err:
-                raise RecoveryError(f"{str(source)!r} is not an MCAP file: {err}") from err
-            complete, counts = _rewrite(records, counting, rebuilt_dir, max_chunk_seconds,
-                                        source)
-            truncated_bytes = source.stat().st_size - complete if complete >= 0 else 0
+        work.mkdir()
+        complete, counts = _rebuild(source, rebuilt_dir, max_chunk_seconds)
+        truncated_bytes = source.stat().st_size - complete if complete >= 0 else 0
+    except (OSError, OutputNotWritableError, WriterError) as err:
+        shutil.rmtree(work, ignore_errors=True)
+        reason = getattr(err, 'strerror', None) or _first_line(err)
+        raise RecoveryWriteError(
+            f"cannot write the recovered bag next to {str(source)!r}: {reason}; "
+            "the bag is left as it was") from err
     except BaseException:
         shutil.rmtree(work, ignore_errors=True)
         raise
+    original, old_metadata = _swap_in(bag_dir, source, rebuilt_dir, keep_original,
+                                      torn=complete >= 0)
+    shutil.rmtree(work, ignore_errors=True)
+    return RecoveryReport(bag_dir, intact=False, counts=counts,
+                          truncated_bytes=truncated_bytes, original=original, damage=damage,
+                          original_metadata=old_metadata)
 
+
+def _rebuild(source: Path, rebuilt_dir: Path, max_chunk_seconds: float
+             ) -> tuple[int, dict[str, int]]:
+    """Rewrite the readable records of ``source`` into the bag ``rebuilt_dir``."""
+    with source.open('rb') as f:
+        counting = _CountingReader(f)
+        records = StreamReader(cast('BinaryIO', counting), skip_magic=False,
+                               validate_crcs=True).records
+        try:
+            next(records)  # the header record
+        except _TORN as err:
+            raise RecoveryError(f"{str(source)!r} is not an MCAP file: {err}") from err
+        return _rewrite(records, counting, rebuilt_dir, max_chunk_seconds, source)
+
+
+def _swap_in(bag_dir: Path, source: Path, rebuilt_dir: Path, keep_original: bool,
+             torn: bool) -> tuple[Path | None, Path | None]:
+    """Put the rebuilt .mcap and metadata.yaml in place of the damaged ones (kept as
+    ``<file>.truncated`` / ``.damaged`` and ``metadata.yaml.orig`` unless
+    ``keep_original`` is false); returns where they were kept."""
     original: Path | None = None
+    old_metadata: Path | None = None
+    metadata = bag_dir / 'metadata.yaml'
     if keep_original:
-        original = source.with_name(source.name + '.truncated')
+        original = source.with_name(source.name + ('.truncated' if torn else '.damaged'))
         source.replace(original)
+        if metadata.exists():
+            old_metadata = metadata.with_name('metadata.yaml.orig')
+            metadata.replace(old_metadata)
     else:
         source.unlink()
     (rebuilt_dir / f'{bag_dir.name}.mcap').replace(bag_dir / f'{bag_dir.name}.mcap')
-    (rebuilt_dir / 'metadata.yaml').replace(bag_dir / 'metadata.yaml')
-    shutil.rmtree(work, ignore_errors=True)
-    return RecoveryReport(bag_dir, intact=False, counts=counts,
-                          truncated_bytes=truncated_bytes, original=original)
+    (rebuilt_dir / 'metadata.yaml').replace(metadata)
+    return original, old_metadata
 
 
 def _rewrite(records: Iterator[object], counting: _CountingReader, out: Path,

@@ -39,6 +39,7 @@ from typing import Any, Mapping
 
 import yaml
 
+from kite_control.ipopt_options import check_ipopt_options
 from kite_control.nmpc import HEIGHT_MODES, MAX_SOFT_RETRIES
 from kite_plant.model import KiteModel, UNCERTAIN_NAMES
 from kite_plant.params import KiteParameters, SettingsError, check_int, check_real
@@ -177,6 +178,7 @@ class ControllerSettings:
         coll = data.get('collocation') or {}
         if not isinstance(coll, Mapping):
             raise SettingsError('collocation', coll, "a mapping with scheme, degree, elements")
+        check_keys('collocation', coll, COLLOCATION_KEYS)
         scheme = coll.get('scheme', 'radau')
         if scheme not in SCHEMES:
             raise SettingsError('collocation.scheme', scheme, f"one of {list(SCHEMES)}")
@@ -219,11 +221,7 @@ class ControllerSettings:
         if glide is not None:
             lowest = min([model.E0] + list((uncertainty or {}).get('E0', [])))
             glide = check_real('min_glide_ratio', glide, 0.0, lowest, high_open=True)
-        weights = data.get('weights')
-        if weights is not None:
-            if not isinstance(weights, (list, tuple)):
-                raise SettingsError('weights', weights, "null or a list of non-negative numbers")
-            weights = [check_real(f'weights[{i}]', w, 0.0, 1e9) for i, w in enumerate(weights)]
+        weights = _weights(data.get('weights'), scenario_count(uncertainty, robust_horizon))
         solver = _solver_settings(data.get('solver') or {})
         fallback = data.get('fallback', 'shifted_plan')
         if fallback not in FALLBACKS:
@@ -240,13 +238,54 @@ class ControllerSettings:
                            data.get('soft_retry_above_m', cls.soft_retry_above_m), 0.0, 1e3)
         cooldown = check_int('soft_retry_cooldown',
                              data.get('soft_retry_cooldown', cls.soft_retry_cooldown), 0, 1000)
-        return cls(name=name, horizon=horizon, Ts=Ts, scheme=scheme, degree=degree,
-                   elements=elements, cost_sample=cost_sample, model=model,
-                   uncertainty=uncertainty, robust_horizon=robust_horizon, weights=weights,
-                   solver=solver, fallback=fallback, height_constraint=height,
-                   soft_height_weight=soft, soft_retries=retries, soft_retry_above_m=above,
-                   soft_retry_cooldown=cooldown, shared_inputs=shared_inputs,
-                   min_glide_ratio=glide)
+        settings = cls(name=name, horizon=horizon, Ts=Ts, scheme=scheme, degree=degree,
+                       elements=elements, cost_sample=cost_sample, model=model,
+                       uncertainty=uncertainty, robust_horizon=robust_horizon,
+                       weights=weights, solver=solver, fallback=fallback,
+                       height_constraint=height, soft_height_weight=soft,
+                       soft_retries=retries, soft_retry_above_m=above,
+                       soft_retry_cooldown=cooldown, shared_inputs=shared_inputs,
+                       min_glide_ratio=glide)
+        return settings
+
+
+#: The keys of a design's ``collocation`` mapping.
+COLLOCATION_KEYS = ('scheme', 'degree', 'elements')
+#: The most scenarios a design's tree may have (as :class:`ScenarioTree` allows).
+MAX_SCENARIOS = 4096
+
+
+def check_keys(where: str, data: Mapping[str, Any], known: Any) -> None:
+    """Refuse a key of ``data`` not in ``known``, naming it ``where.key``."""
+    for key in data:
+        if key not in known:
+            raise SettingsError(f'{where}.{key}', data[key], f"one of the keys {sorted(known)}")
+
+
+def scenario_count(uncertainty: Mapping[str, list] | None, robust_horizon: int) -> int:
+    """Scenarios of the tree a design describes (1 without uncertainty)."""
+    branches = 1
+    for values in (uncertainty or {}).values():
+        branches *= len(values)
+    count = 1 if branches == 1 else branches ** robust_horizon
+    if count > MAX_SCENARIOS:
+        raise SettingsError('robust_horizon', robust_horizon,
+                            f"values giving at most {MAX_SCENARIOS} scenarios (here {count})")
+    return count
+
+
+def _weights(weights: Any, scenarios: int) -> list[float] | None:
+    """Scenario weights: one per scenario, non-negative, finite, with a positive sum."""
+    if weights is None:
+        return None
+    allowed = (f"null or a list of {scenarios} non-negative finite numbers (one per "
+               f"scenario), not all zero")
+    if not isinstance(weights, (list, tuple)) or len(weights) != scenarios:
+        raise SettingsError('weights', weights, allowed)
+    checked = [check_real(f'weights[{i}]', w, 0.0, 1e9) for i, w in enumerate(weights)]
+    if sum(checked) <= 0.0:
+        raise SettingsError('weights', weights, allowed)
+    return checked
 
 
 def _solver_settings(data: Mapping[str, Any]) -> SolverSettings:
@@ -270,6 +309,12 @@ def _solver_settings(data: Mapping[str, Any]) -> SolverSettings:
     if 'fast' in data and backend != 'fast':
         raise SettingsError('solver.fast', data['fast'],
                             "given only with backend: fast (it holds the fast path's options)")
+    if data.get('ipopt'):
+        data['ipopt'] = check_ipopt_options('solver.ipopt', data['ipopt'])
+    realtime = (data.get('fast') or {}).get('realtime_ipopt')
+    if isinstance(realtime, Mapping) and realtime:
+        data['fast'] = {**data['fast'], 'realtime_ipopt': check_ipopt_options(
+            'solver.fast.realtime_ipopt', realtime)}
     return SolverSettings(backend=backend, tol=tol, max_iter=max_iter, first_max_iter=first,
                           options=data)
 

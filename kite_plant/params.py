@@ -55,6 +55,10 @@ def check_int(field: str, value: Any, low: int, high: int) -> int:
     return v
 
 
+#: The largest seed accepted (the nodes' integer parameter ranges).
+SEED_MAX = 2 ** 31 - 1
+
+
 #: Physical ranges accepted for each parameter: (low, high, low_open).
 PARAMETER_RANGES: dict[str, tuple[float, float, bool]] = {
     'L': (1.0, 5000.0, False),          # tether length [m]

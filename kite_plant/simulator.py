@@ -29,6 +29,34 @@ def check_x0_deg(field: str, x0) -> tuple[float, float, float]:
             check_real(f'{field}.psi', x0[2], -3600.0, 3600.0))
 
 
+#: Largest measurement noise std [deg] (the simulator's 1 rad).
+NOISE_STD_MAX_DEG = math.degrees(1.0)
+#: Drift rates accepted [1/s] (the plant node's parameter ranges).
+DRIFT_RANGES = {'E0_rate': (-1.0, 1.0), 'c_tilde_rate': (-0.01, 0.01)}
+STATE_NAMES = ('theta', 'phi', 'psi')
+
+
+def check_noise_std_deg(field: str, std) -> tuple[float, float, float]:
+    """Measurement noise std ``[theta, phi, psi]`` in degrees, each finite and >= 0."""
+    if isinstance(std, (str, bytes)) or not hasattr(std, '__len__') or len(std) != 3:
+        raise SettingsError(field, std, 'three numbers [theta, phi, psi] in degrees')
+    return tuple(check_real(f'{field}.{name}', v, 0.0, NOISE_STD_MAX_DEG)  # type: ignore
+                 for name, v in zip(STATE_NAMES, std))
+
+
+def check_drift(field: str, drift) -> dict[str, float]:
+    """Drift rates by name (``E0_rate``, ``c_tilde_rate``) [1/s], each within its range."""
+    if not hasattr(drift, 'items'):
+        raise SettingsError(field, drift, f'a mapping with the keys {sorted(DRIFT_RANGES)}')
+    checked = {}
+    for key, value in drift.items():
+        if key not in DRIFT_RANGES:
+            raise SettingsError(f'{field}.{key}', value, f'one of the keys {sorted(DRIFT_RANGES)}')
+        low, high = DRIFT_RANGES[key]
+        checked[key] = check_real(f'{field}.{key}', value, low, high)
+    return checked
+
+
 @dataclass(frozen=True)
 class Drift:
     """Linear drift of the true parameters: ``E0_rate`` [1/s], ``c_tilde_rate`` [1/s]."""

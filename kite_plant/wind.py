@@ -20,7 +20,7 @@ from typing import Any, Mapping, Protocol, Sequence
 
 import numpy as np
 
-from kite_plant.params import SettingsError, check_real
+from kite_plant.params import SEED_MAX, SettingsError, check_real
 
 
 class WindModel(Protocol):
@@ -161,8 +161,8 @@ def wind_from_settings(data: Mapping[str, Any]) -> WindModel:
         raise SettingsError(f'wind.turbulence.{key}', turb[key],
                             "one of the keys intensity, length_scale, seed")
     seed = turb.get('seed', 0)
-    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
-        raise SettingsError('wind.turbulence.seed', seed, "a non-negative integer")
+    if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed <= SEED_MAX:
+        raise SettingsError('wind.turbulence.seed', seed, f"an integer in [0, {SEED_MAX}]")
     return TurbulentWind(
         base=base,
         intensity=check_real('wind.turbulence.intensity', turb.get('intensity', 0.0), 0.0, 2.0),
