@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import os
 import re
 import signal
 import subprocess
@@ -29,8 +30,9 @@ from pathlib import Path
 import numpy as np
 import yaml
 
+from kite_control.cli import OneLineParser, check_out_dir
 from kite_control.controllers import scenario_tree
-from kite_control.launch import stop_signals_as_interrupt
+from kite_control.launch import PARENT_PID_ENV, stop_signals_as_interrupt
 from kite_control.provenance import same_code
 from kite_control.settings import load_controller_settings, load_yaml, resolve_design
 from kite_plant.params import KiteParameters, SettingsError, check_int, check_real
@@ -165,9 +167,12 @@ class Study:
             with self._lock:
                 if self._stopping:
                     return {'complete': False, 'errors': ['the study was stopped']}
+                # KITE_PARENT_PID: the kite-run (and through it each node) ends itself
+                # when this study is gone, also after a kill -9 of it (ParentWatch).
                 proc = subprocess.Popen(kite_run_command() + run.argv(d), text=True,
                                         stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                                        stdin=subprocess.DEVNULL)
+                                        stdin=subprocess.DEVNULL,
+                                        env={**os.environ, PARENT_PID_ENV: str(os.getpid())})
                 self._procs.add(proc)
             try:
                 stdout, stderr = proc.communicate()
@@ -629,9 +634,21 @@ def load_grid(path: Path) -> tuple[list, list, float, dict]:
     return controllers, cases, duration, wind
 
 
+def _horizons(text: str) -> list[int]:
+    """``--horizons 20,40``: comma-separated horizons N, each an integer in [1, 1000]."""
+    allowed = 'comma-separated integers in [1, 1000]'
+    try:
+        values = [int(v) for v in text.split(',')]
+    except ValueError:
+        raise SettingsError('horizons', text, allowed) from None
+    if not values:
+        raise SettingsError('horizons', text, allowed)
+    return [check_int('horizons', v, 1, 1000) for v in values]
+
+
 def main(argv: list[str] | None = None) -> None:
-    ap = argparse.ArgumentParser(prog='kite-study', description=__doc__.split('\n\n')[0])
-    sub = ap.add_subparsers(dest='study', required=True)
+    ap = OneLineParser(prog='kite-study', description=__doc__.split('\n\n')[0])
+    sub = ap.add_subparsers(dest='study', required=True, parser_class=OneLineParser)
     common = argparse.ArgumentParser(add_help=False)
     common.add_argument('--out', type=Path, required=True, help='study folder')
     common.add_argument('--jobs', type=int, default=1, help='runs in parallel (default 1)')
@@ -655,11 +672,14 @@ def main(argv: list[str] | None = None) -> None:
     args = ap.parse_args(argv)
     stop_signals_as_interrupt()
     try:
+        check_out_dir('out', args.out)
         check_int('jobs', args.jobs, 1, 64)
+        if args.study in ('table2', 'table4'):
+            check_real('duration', args.duration, 0.0, 1e6, low_open=True)
         if getattr(args, 'monitor', 'observe') != 'observe' and not monitor_supported():
             raise SettingsError('monitor', args.monitor, "'observe' (no monitor node installed)")
         if args.study == 'table2':
-            horizons = [check_int('horizons', int(v), 1, 1000) for v in args.horizons.split(',')]
+            horizons = _horizons(args.horizons)
             table2(args.out, args.jobs, horizons, args.duration, args.rerun_other_code)
         elif args.study == 'table4':
             controllers = [c for c in args.controllers.split(',') if c]

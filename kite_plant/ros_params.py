@@ -5,8 +5,10 @@ Shared by the nodes of this package; the only rclpy-dependent helpers besides th
 
 from __future__ import annotations
 
+import os
 import signal
 import sys
+import time
 from typing import Callable, Sequence
 
 import rclpy
@@ -18,6 +20,7 @@ from rclpy.node import Node
 from rclpy.signals import SignalHandlerOptions
 
 from kite_plant.params import SettingsError
+from kite_plant.parent_watch import NODE_LOG_ENV, ParentWatch
 
 #: Exceptions that mean "bad configuration": the node stops with one line.
 SETTINGS_ERRORS = (SettingsError, InvalidParameterValueException, InvalidParameterTypeException,
@@ -89,9 +92,23 @@ def run_node(make_node: Callable[[], Node], name: str, args: list[str] | None = 
     most 0.1 s, and the node's ``close()`` runs while the context is still valid.
     ``errors``: further exception types reported the same way. A node with a
     ``ready_line`` attribute has it printed once it is built.
+
+    A node started by a runner (``KITE_PARENT_PID``, see ``kite_plant.parent_watch.
+    ParentWatch``) stops the same way once that runner is gone, also after its
+    ``kill -9``, and ends itself hard if it has not stopped within the grace period
+    (e.g. stuck in a solve); a runner gone before the node started ends it at once.
     """
-    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     stop = _StopRequest()
+    watch = _parent_watch(stop)
+    if watch.gone():
+        try:   # (stderr is a pipe to the dead parent)
+            print(f"{name}: the starting process (PID {watch.parent}) is gone; not starting",
+                  file=sys.stderr, flush=True)
+        except OSError:
+            pass
+        return 1
+    watch.start()
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     previous = {sig: signal.signal(sig, stop) for sig in (signal.SIGINT, signal.SIGTERM)}
     executor = SingleThreadedExecutor()
     node = None
@@ -122,4 +139,39 @@ def run_node(make_node: Callable[[], Node], name: str, args: list[str] | None = 
         rclpy.try_shutdown()
         for sig, handler in previous.items():
             signal.signal(sig, handler)
+        watch.stop()
+    if watch.fired:
+        print(f"{name}: stopped because its starting process is gone", flush=True)
     return code
+
+
+def _parent_watch(stop: _StopRequest):
+    """A ``ParentWatch`` whose "parent gone" is a stop request to :func:`run_node`'s
+    loop."""
+    def gone() -> None:
+        stop.requested = True
+    return ParentWatch(gone, log_path=os.environ.pop(NODE_LOG_ENV, None) or None)
+
+
+def subscriber_nodes(node: Node, topic: str) -> int:
+    """How many distinct nodes subscribe to ``topic`` (a node with two subscriptions on
+    it, such as a recorder that also takes a volatile publisher's messages, counts once)."""
+    return len({(i.node_namespace, i.node_name)
+                for i in node.get_subscriptions_info_by_topic(topic)})
+
+
+def note_refusal(node: Node, guard, reason: str, what: str) -> None:
+    """Count a refused input in ``guard`` (a :class:`kite_plant.guard.InputGuard`) and log
+    it as an error the first time and every 100th time."""
+    guard.refuse(reason, what, time.monotonic())
+    n = guard.count(reason)
+    if n == 1 or n % 100 == 0:
+        node.get_logger().error(f"{what}: refused ({n} so far)")
+
+
+def note_publishers(node: Node, guard, topics: Sequence[str]) -> None:
+    """Tell ``guard`` which nodes publish each of ``topics`` now (more than one is an
+    extra publisher it reports)."""
+    for topic in topics:
+        guard.publishers(topic, [f"{i.node_namespace.rstrip('/')}/{i.node_name}"
+                                 for i in node.get_publishers_info_by_topic(topic)])
