@@ -18,6 +18,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
 from kite_control.bag import RunRecord
+from kite_control.recording_gaps import recording_gaps
 
 #: Tether length [m] and minimum height [m] used when a run does not say (SPEC Table 1).
 DEFAULT_L = 400.0
@@ -111,7 +112,29 @@ def summarize(record: RunRecord) -> dict[str, Any]:
     }
 
 
-def bag_figures(record: RunRecord) -> dict[str, Any]:
+REFUSAL_KEYS = ('forged_states', 'forged_commands', 'forged_statuses', 'rejected_states',
+                'rejected_commands', 'extra_publishers')
+
+
+def refused_inputs(record) -> dict[str, dict[str, int]]:
+    """Per node (plant, controller, monitor) the inputs it refused by kind, and the extra
+    publishers it saw, as its last status says (counters only grow)."""
+    out: dict[str, dict[str, int]] = {}
+    for node, series in (('plant', record.plant_status), ('controller',
+                         record.controller_status), ('monitor', record.monitor_status)):
+        counts = {}
+        for key in REFUSAL_KEYS:
+            v = series.get(key)
+            if v is not None and len(v):
+                a = np.asarray(v, dtype=float)
+                if np.isfinite(a).any():
+                    counts[key] = int(np.nanmax(a))
+        if counts:
+            out[node] = counts
+    return out
+
+
+def bag_figures(record: RunRecord, steps: int | None = None) -> dict[str, Any]:
     """The figures of kite-run's summary.json that the recording holds: :func:`summarize`,
     ``messages`` ({state, command} counts), ``fallback_steps`` (steps flagged
     ``fallback``), for the fast path's background solves ``background`` ({merged,
@@ -119,9 +142,13 @@ def bag_figures(record: RunRecord) -> dict[str, Any]:
     p90, max} [s] of the solves that ended), when the monitor status topic was
     recorded ``monitor_overrides`` (status messages with ``override`` true),
     ``crashed`` (the plant's last command source is ``crashed``: the kite hit the
-    water) and then ``crash_time_s`` (the stamp of that last plant status [s]). The other keys of
-    summary.json describe the run's configuration and processes (controller, true,
-    clock, monitor, wall_time_s, complete, errors)."""
+    water) and then ``crash_time_s`` (the stamp of that last plant status [s]);
+    ``recording_gaps`` and ``recording_loss_s`` [s]: the plant's samples the bag lacks
+    (:func:`kite_control.recording_gaps.recording_gaps`, of ``steps`` samples, None: up
+    to the last one recorded); ``refused_inputs``: per node the inputs it refused
+    (:func:`refused_inputs`). The other keys of summary.json describe the run's
+    configuration and processes (controller, true, clock, monitor, auth, wall_time_s,
+    complete, errors)."""
     figures = summarize(record)
     figures['messages'] = {'state': len(record.state.t), 'command': len(record.steering.t)}
     cs = record.controller_status
@@ -153,6 +180,8 @@ def bag_figures(record: RunRecord) -> dict[str, Any]:
                               and sources[-1] == 'crashed')
     if figures['crashed']:
         figures['crash_time_s'] = float(record.plant_status.t[-1])
+    figures.update(recording_gaps([record], steps=steps).summary_fields())
+    figures['refused_inputs'] = refused_inputs(record)
     return figures
 
 

@@ -2,8 +2,11 @@
 
 For each bag: the run's figures (the keys and values of kite-run's summary.json that
 the recording holds, :func:`kite_control.analysis.bag_figures`), per-topic counts and
-rates, gaps and lost messages (:func:`kite_control.bag_stats.gap_report`) and solver
-statistics (:func:`kite_control.bag_stats.solver_stats`). With two or more bags, a
+rates, gaps and lost messages (:func:`kite_control.bag_stats.gap_report`), the plant's
+samples the recording lacks (``recording_gaps`` and ``recording_loss_s`` in the figures,
+:mod:`kite_control.recording_gaps`; of the run's steps when the bag is a kite-run's
+``<run>/bag`` with its run.json) and solver statistics
+(:func:`kite_control.bag_stats.solver_stats`). With two or more bags, a
 side-by-side table and overlaid plots. ``--json`` prints all of it as JSON, ``--csv DIR``
 writes one CSV per topic (``DIR/<label>/`` per bag when there are several), ``--plots
 DIR`` writes ``DIR/<label>.png`` for one bag, ``DIR/comparison.png`` (the runs overlaid)
@@ -26,6 +29,7 @@ from kite_control.bag import BagReadError, read_run
 from kite_control.bag_stats import BagError, bag_info, bag_label, gap_report, resolve_bag, \
     solver_stats
 from kite_control.cli import OneLineParser
+from kite_control.recording_gaps import run_steps
 
 PROG = 'kite-analyze'
 
@@ -38,7 +42,7 @@ def analyze(bag: str | Path) -> tuple[dict[str, Any], Any]:
     result = {
         'label': bag_label(path),
         'bag': str(path),
-        'summary': bag_figures(record),
+        'summary': bag_figures(record, steps=run_steps(path)),
         'bag_info': {k: v for k, v in info.to_dict().items() if k != 'topics'},
         'topics': [{'name': t.name, 'type': t.type, 'count': t.count, 'rate_hz': t.rate_hz,
                     'first_ns': t.first_ns, 'last_ns': t.last_ns, 'type_hash': t.type_hash}
@@ -89,12 +93,33 @@ def _solver_rows(solver: dict[str, Any]) -> dict[str, Any]:
     }
 
 
-def _gap_rows(gaps: dict[str, Any]) -> dict[str, Any]:
-    return {'missing_steps': len(gaps['missing_steps']),
+def _gap_rows(gaps: dict[str, Any], summary: dict[str, Any]) -> dict[str, Any]:
+    return {'recording_loss_s': summary.get('recording_loss_s'),
+            'missing_steps': len(gaps['missing_steps']),
             'unanswered_states': len(gaps['unanswered_states']),
             'lost_messages': sum(gaps['lost'].values()),
             'stamp_gaps': sum(len(v) for v in gaps['stamp_gaps'].values()),
             'stamps_backwards': sum(gaps['stamps_backwards'].values())}
+
+
+def _figures(summary: dict[str, Any]) -> dict[str, Any]:
+    """The flattened figures of the human report (the recording gaps have their own line)."""
+    return flatten({k: v for k, v in summary.items() if k != 'recording_gaps'})
+
+
+def _recording_text(summary: dict[str, Any], limit: int = 3) -> str:
+    """``samples not recorded: ...`` of the figures' recording gaps [s]."""
+    loss = summary.get('recording_loss_s')
+    if loss is None:
+        return 'samples not recorded: unknown (no Ts)'
+    parts = []
+    for topic, g in (summary.get('recording_gaps') or {}).items():
+        if g['missing_samples']:
+            spans = ', '.join(f'{a:g}-{b:g} s' for a, b in g['ranges'][:limit])
+            more = ', ...' if len(g['ranges']) > limit else ''
+            parts.append(f"{topic} {g['missing_samples']} ({spans}{more})")
+    return (f"samples not recorded: {loss:g} s: " + '; '.join(parts) if parts
+            else 'samples not recorded: none')
 
 
 def _listing(values: list, limit: int = 8) -> str:
@@ -110,12 +135,14 @@ def format_run(run: dict[str, Any]) -> str:
     lines = [f"{run['label']} ({run['bag']}): rosbag2 v{info['version']}, "
              f"{info['storage_identifier']}, {info['duration_s']:.3f} s, "
              f"{info['message_count']} messages on {len(run['topics'])} topics", '', 'figures']
-    lines += _table([[k, _fmt(v)] for k, v in flatten(run['summary']).items()], (False, True))
+    lines += _table([[k, _fmt(v)] for k, v in _figures(run['summary']).items()],
+                    (False, True))
     lines += ['', 'topics']
     lines += _table([['topic', 'type', 'count', 'rate [Hz]']]
                     + [[t['name'], t['type'], str(t['count']), _fmt(t['rate_hz'])]
                        for t in run['topics']], (False, False, True, True))
     lines += ['', f"gaps and losses (Ts {_fmt(gaps['Ts_s'])} s, {gaps['samples']} samples)"]
+    lines.append(f"  {_recording_text(run['summary'])}")
     lines.append(f"  missing steps: {_listing(gaps['missing_steps'])}")
     if gaps['duplicate_steps']:
         lines.append(f"  duplicate steps: {_listing(gaps['duplicate_steps'])}")
@@ -152,9 +179,9 @@ def format_comparison(runs: list[dict[str, Any]]) -> str:
     """The side-by-side table of several bags: figures, topic counts, gaps, solver."""
     labels = [r['label'] for r in runs]
     sections = [
-        ('figures', [flatten(r['summary']) for r in runs]),
+        ('figures', [_figures(r['summary']) for r in runs]),
         ('messages per topic', [{t['name']: t['count'] for t in r['topics']} for r in runs]),
-        ('gaps and losses', [_gap_rows(r['gaps']) for r in runs]),
+        ('gaps and losses', [_gap_rows(r['gaps'], r['summary']) for r in runs]),
         ('solver', [_solver_rows(r['solver']) for r in runs]),
     ]
     lines = [f"{len(runs)} runs: " + ', '.join(f"{r['label']} ({r['bag']})" for r in runs)]

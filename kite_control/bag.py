@@ -1,14 +1,22 @@
 """Reading a recorded run (rosbag2 directory) into numpy arrays. ROS-free (rosbags).
 
 :func:`read_run` returns a :class:`RunRecord` with one series per topic of the topic
-table; times are the header stamps [s]. A topic that is missing from the bag, or has
-no messages, gives empty arrays.
+table; times are the header stamps [s], in the order of the bag's log times (the
+recorder logs a message from a publisher's history at its publication time, so each
+topic's messages stay in stamp order). A topic that is missing from the bag, or has no
+messages, gives empty arrays.
+
+:func:`merge_runs` merges the records of several bags of one run (a killed recorder's and
+its successor's, whose history overlaps the first): sorted by stamp, a message in
+several bags once.
 """
 
 from __future__ import annotations
 
+import math
 import os
-from dataclasses import dataclass, field
+from collections.abc import Sequence
+from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
@@ -219,3 +227,80 @@ def read_run(bag_dir: str | os.PathLike[str]) -> RunRecord:
         monitor_status=_status_series(statuses(T.MONITOR_STATUS), MONITOR_STATUS_KEYS),
         steering=SteeringSeries(stamps(T.STEERING_CMD), steer[:, 0]),
         counts=counts)
+
+
+# ----------------------------------------------------------------------------- merging
+
+#: topic -> the RunRecord series that holds it.
+SERIES_OF_TOPIC: dict[str, str] = {
+    T.STATE: 'state', T.POSITION: 'position', T.WIND: 'wind', T.THRUST: 'thrust',
+    T.PLANT_STATUS: 'plant_status', T.CONTROLLER_STATUS: 'controller_status',
+    T.MONITOR_STATUS: 'monitor_status', T.STEERING_CMD: 'steering'}
+
+
+def _key(value: Any) -> Any:
+    """A hashable, NaN-safe form of one value (NaN and None both mean "no value")."""
+    if value is None or (isinstance(value, float) and math.isnan(value)):
+        return None
+    return value.item() if isinstance(value, np.generic) else value
+
+
+def _order(t: np.ndarray, keys: list[tuple]) -> list[int]:
+    """Indices sorted by stamp (stable), the first of equal keys only."""
+    seen: set[tuple] = set()
+    out = []
+    for i in np.argsort(t, kind='stable'):
+        if keys[i] not in seen:
+            seen.add(keys[i])
+            out.append(int(i))
+    return out
+
+
+def _merge_arrays(parts: list[Any]) -> Any:
+    """Merge series of numeric arrays (same dataclass, fields of equal length)."""
+    names = [f.name for f in fields(parts[0])]
+    cols = {n: np.concatenate([np.asarray(getattr(p, n), dtype=float) for p in parts])
+            for n in names}
+    keys = [tuple(_key(float(cols[n][i])) for n in names) for i in range(len(cols['t']))]
+    idx = _order(cols['t'], keys)
+    return type(parts[0])(**{n: cols[n][idx] for n in names})
+
+
+def _merge_status(parts: list[StatusSeries], known: dict[str, type]) -> StatusSeries:
+    rows: list[tuple[float, str, int, dict[str, Any]]] = []
+    for p in parts:
+        for i in range(len(p)):
+            values = {k: _key(v[i]) for k, v in p.values.items()}
+            rows.append((float(p.t[i]), str(p.message[i]), int(p.level[i]),
+                         {k: v for k, v in values.items() if v is not None}))
+    keys = [(r[0], r[1], r[2], tuple(sorted(r[3].items()))) for r in rows]
+    idx = _order(np.array([r[0] for r in rows], dtype=float), keys)
+    return _status_series([rows[i] for i in idx], known)
+
+
+_STATUS_KEYS = {'plant_status': PLANT_STATUS_KEYS, 'controller_status': CONTROLLER_STATUS_KEYS,
+                'monitor_status': MONITOR_STATUS_KEYS}
+
+
+def merge_runs(records: Sequence[RunRecord]) -> RunRecord:
+    """One record of several bags of one run: each series sorted by stamp, a message
+    that several bags hold (same stamp and values) once. ``path``: the first record's;
+    ``counts``: per series topic the merged messages, per other topic the largest count
+    of one bag (those messages are not read, so not deduplicated)."""
+    if not records:
+        raise ValueError('merge_runs needs at least one record')
+    if len(records) == 1:
+        return records[0]
+    merged: dict[str, Any] = {}
+    for name in SERIES_OF_TOPIC.values():
+        parts = [getattr(r, name) for r in records]
+        merged[name] = (_merge_status(parts, _STATUS_KEYS[name]) if name in _STATUS_KEYS
+                        else _merge_arrays(parts))
+    counts: dict[str, int] = {}
+    for r in records:
+        for topic, n in r.counts.items():
+            counts[topic] = max(counts.get(topic, 0), n)
+    for topic, name in SERIES_OF_TOPIC.items():
+        if topic in counts:
+            counts[topic] = len(merged[name].t)
+    return replace(records[0], counts=counts, **merged)

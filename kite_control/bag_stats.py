@@ -23,6 +23,8 @@ from typing import Any
 import numpy as np
 import yaml
 from rosbags.highlevel import AnyReader, AnyReaderError
+from rosbags.rosbag2.errors import ReaderError
+from rosbags.rosbag2.metadata import dump_qos_v9, parse_qos
 
 from kite_control.analysis import flag_is, sample_time
 from kite_control.bag import RunRecord
@@ -71,8 +73,10 @@ def bag_label(bag: Path) -> str:
 
 @dataclass(frozen=True)
 class TopicStats:
-    """One topic: name, type, messages, RIHS01 type hash, offered QoS profiles (as in
-    metadata.yaml), first and last log time [ns] (None without messages) and the mean
+    """One topic: name, type, messages, RIHS01 type hash, offered QoS profiles (one dict
+    per publisher as rosbag2 version 9 writes them: lower-case policy names such as
+    ``reliable``, ``transient_local``, ``keep_last``, also for older bags), first and
+    last log time [ns] (None without messages) and the mean
     rate [Hz] over them (None with fewer than 2 messages or no time between them)."""
 
     name: str
@@ -147,12 +151,10 @@ def bag_info(path: str | os.PathLike[str], log_times: bool = True) -> BagInfo:
     topics = []
     for entry in entries:
         tm = entry['topic_metadata']
-        qos = tm.get('offered_qos_profiles') or []
-        if isinstance(qos, str):  # rosbag2 before version 9: a YAML string
-            qos = yaml.safe_load(qos) or []
         topics.append(TopicStats(
             name=tm['name'], type=tm['type'], count=int(entry['message_count']),
-            type_hash=str(tm.get('type_description_hash') or ''), offered_qos=list(qos),
+            type_hash=str(tm.get('type_description_hash') or ''),
+            offered_qos=offered_qos(tm.get('offered_qos_profiles')),
             first_ns=first.get(tm['name']), last_ns=last.get(tm['name'])))
     files = [str(f) for f in meta.get('relative_file_paths') or []]
     size = sum((bag / f).stat().st_size for f in files if (bag / f).is_file())
@@ -164,6 +166,20 @@ def bag_info(path: str | os.PathLike[str], log_times: bool = True) -> BagInfo:
         duration_ns=int(meta.get('duration', {}).get('nanoseconds', 0)),
         message_count=int(meta.get('message_count', 0)), files=files, size_bytes=size,
         topics=topics)
+
+
+def offered_qos(profiles: Any) -> list[dict[str, Any]]:
+    """metadata.yaml's ``offered_qos_profiles`` (version 9: a list of dicts with names;
+    before: a YAML string with enum numbers, e.g. durability 1 = transient local) as
+    version-9 dicts. Unparsable entries are kept as they are."""
+    if not profiles:
+        return []
+    try:
+        return [dict(q) for q in dump_qos_v9(parse_qos(profiles))]
+    except (ReaderError, KeyError, TypeError, ValueError, AttributeError):
+        if isinstance(profiles, str):
+            profiles = yaml.safe_load(profiles) or []
+        return list(profiles)
 
 
 # ----------------------------------------------------------------------------- gaps
