@@ -14,10 +14,7 @@ A robust controller's own plan can stand in for the prediction: a successful sol
 scenario tree that covers the monitor's box, with every scenario above h_min, certifies
 its command (the controller publishes its status before its command).
 
-Recovery law: steer the heading toward ``psi_ref = atan(k_phi * phi) / 2`` (toward psi = 0,
-i.e. upward, tilted back toward phi = 0) with ``u = sat(k_psi * wrap(psi_ref - psi))``;
-with psi near 0, ``theta_dot = va/L (cos psi - tan theta / E) > 0`` so theta climbs
-toward atan(E) and the height grows. Hand back: the override holds until the height is
+Recovery law: :mod:`kite_plant.recovery` (heading turned up, toward psi = 0). Hand back: the override holds until the height is
 at least ``h_min + safe_band_m``, the worst-case prediction with the controller's
 command stays above h_min, and the controller has been healthy, for ``hold_samples``
 consecutive samples (hysteresis). Every switch is logged with its reason.
@@ -34,6 +31,7 @@ import numpy as np
 
 from kite_plant.model import KiteModel, state_problem
 from kite_plant.params import KiteParameters, SettingsError, check_int, check_real
+from kite_plant.recovery import RecoveryLaw
 
 OK, WARN, ERROR, STALE = 'OK', 'WARN', 'ERROR', 'STALE'
 _RANK = {OK: 0, WARN: 1, ERROR: 2, STALE: 3}
@@ -111,8 +109,7 @@ class HeightMonitor:
         self.model = KiteModel.create(KiteParameters(h_min=s.h_min, L=s.L, u_max=s.u_max))
         self.corners = np.array(list(itertools.product(s.E0_range, s.c_tilde_range,
                                                        s.v0_range)), dtype=float)
-        xs = ca.SX.sym('x', 3)
-        self._law = ca.Function('recovery_law', [xs], [self._recovery_law(xs)])
+        self._law = RecoveryLaw(s.k_psi, s.k_phi, s.u_max)
         self._rollout = self._build_rollout()
         self.overriding = False
         self.override_reason = ''
@@ -175,7 +172,7 @@ class HeightMonitor:
         for _ in range(n_cmd):
             xk = rk4(xk, u, s.Ts / n_cmd)
             hmin = ca.fmin(hmin, height(xk))
-        step = ca.Function('recovery_step', [x, p], [rk4(x, self._recovery_law(x), 0.05)])
+        step = ca.Function('recovery_step', [x, p], [rk4(x, self._law.expression(x), 0.05)])
         traj = step.mapaccum('recovery_rollout', n_rec)
         X = traj(xk, ca.repmat(p, 1, n_rec)) if n_rec else ca.SX(3, 0)
         if n_rec:
@@ -195,17 +192,9 @@ class HeightMonitor:
         value = float(self._rollout(np.asarray(x, dtype=float), float(u)))
         return value if math.isfinite(value) else -math.inf
 
-    def _recovery_law(self, x):
-        """The recovery law on casadi or numpy values (a state column)."""
-        s = self.settings
-        psi_ref = 0.5 * ca.atan(s.k_phi * x[1])
-        d = psi_ref - x[2]
-        err = ca.atan2(ca.sin(d), ca.cos(d))
-        return ca.fmin(ca.fmax(s.k_psi * err, -s.u_max), s.u_max)
-
     def recovery_input(self, x: np.ndarray) -> float:
         """The recovery law: turn the kite's heading up (psi -> psi_ref near 0)."""
-        return float(self._law(np.asarray(x, dtype=float)))
+        return self._law(x)
 
     # --- decision -------------------------------------------------------------------
     def certifies(self, status: dict) -> bool:
@@ -226,6 +215,30 @@ class HeightMonitor:
         except (KeyError, TypeError):
             return False
         return True
+
+    def blind(self, x, reason: str) -> Decision:
+        """The decision for a physical state that was refused (``reason``) while states
+        keep coming and none is accepted: the monitor cannot see the kite as the plant
+        reports it, so it flies the recovery law on that state (ERROR); the hand-back
+        then needs ``hold_samples`` accepted healthy samples as after any override."""
+        x = np.asarray(x, dtype=float)
+        t = self.last_state_t or 0.0
+        if not self.overriding:
+            self.overriding = True
+            self.override_reason = f'states refused ({reason})'
+            self.switches.append((t, 'override: ' + self.override_reason))
+        self._healthy_run = 0
+        self.overrides += 1
+        u = self.recovery_input(x)
+        height = float(self.model.height_value(x))
+        values = {'height_m': height, 'predicted_min_height_m': math.nan,
+                  'controller_u': math.nan, 'controller_healthy': False, 'certified': False,
+                  'u': u, 'override': True, 'overrides': self.overrides,
+                  'rejected_states': self.rejected_states,
+                  'rejected_commands': self.rejected_commands}
+        return Decision(u=u, override=True, level=ERROR,
+                        message=f'blind: states refused ({reason}); flying the recovery law',
+                        values=values)
 
     def decide(self, u_ctrl: float | None, controller_healthy: bool,
                certified: bool = False) -> Decision:

@@ -18,6 +18,16 @@ does, so the next state can reach the monitor before that command: such a state 
 until the pending one is answered (or timed out), a command for it that comes while it
 waits is kept for it, and every state is judged with its own command.
 The checks and the recovery law live in :mod:`kite_control.monitor`.
+
+Hostile participants: with ``auth_key_file`` set it takes states only with the
+``plant``'s tag and commands and statuses only with the ``controller``'s, and signs its
+own commands as ``monitor``. Every state is judged against the plant's clock
+(:class:`kite_plant.guard.StampJudge`: /clock in lock-step, the wall clock in real time),
+so a forged future stamp never becomes the reference. ``blind_after`` physical,
+authentic states refused in a row (the plant is alive, but the monitor cannot accept
+what it says) make it answer each with the recovery law, at level ERROR. What it refuses
+is counted in /kite/monitor/status; refusals and a second publisher on its inputs raise
+ERROR on /diagnostics.
 """
 
 from __future__ import annotations
@@ -29,15 +39,18 @@ from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.clock import Clock, ClockType
 from rclpy.duration import Duration
 from rclpy.node import Node
-from rclpy.qos import QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
 
-from kite_control.monitor import STALE, HeightMonitor, MonitorSettings
+from kite_control.monitor import ERROR, STALE, HeightMonitor, MonitorSettings, _RANK
 from kite_plant import messages, topics
+from kite_plant.auth import Authenticator
+from kite_plant.guard import InputGuard, StampJudge
+from kite_plant.model import state_problem
+from kite_plant.qos import CONTROL_QOS, SAMPLE_QOS
 from kite_plant.ros_params import (declare_choice, declare_float, declare_floats, declare_int,
-                                   declare_string, run_node)
+                                   declare_string, note_publishers, note_refusal, run_node,
+                                   subscriber_nodes)
 
-QOS = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
 NMPC_COMMAND, MONITOR_STATUS, DIAGNOSTICS = (topics.NMPC_COMMAND, topics.MONITOR_STATUS,
                                              topics.DIAGNOSTICS)
 
@@ -85,12 +98,21 @@ class MonitorNode(Node):
                                              'wall time to wait for the first command')
         self.output_subscribers = declare_int(self, 'output_subscribers', 1, 0, 100,
                                               'subscribers to wait for on /kite/steering_cmd')
+        key_file = declare_string(self, 'auth_key_file', '',
+                                  "the run's key file ('' = no authentication)")
+        self.auth = Authenticator.from_file(key_file) if key_file else None
+        self.blind_after = declare_int(self, 'blind_after', 3, 1, 1000,
+                                       'refused states in a row before flying the recovery '
+                                       'law on them')
         self.monitor = HeightMonitor(settings)
         self.settings = settings
-        self.pub_cmd = (self.create_publisher(JointState, topics.STEERING_CMD, QOS)
+        self.guard = InputGuard('kite_monitor')
+        self.judge = StampJudge(Ts, lockstep=self.clock_mode == 'lockstep')
+        self.refused_run = 0   # refused physical, authentic states in a row
+        self.pub_cmd = (self.create_publisher(JointState, topics.STEERING_CMD, SAMPLE_QOS)
                         if self.mode == 'gate' else None)
-        self.pub_status = self.create_publisher(DiagnosticArray, MONITOR_STATUS, QOS)
-        self.pub_diag = self.create_publisher(DiagnosticArray, DIAGNOSTICS, QOS)
+        self.pub_status = self.create_publisher(DiagnosticArray, MONITOR_STATUS, SAMPLE_QOS)
+        self.pub_diag = self.create_publisher(DiagnosticArray, DIAGNOSTICS, SAMPLE_QOS)
         self.input_topic = input_topic
         self.pending = None   # (stamp msg, stamp [s], wall time of arrival) of the latest state
         # Lock-step observe: states that came before the pending one's command, and
@@ -108,14 +130,16 @@ class MonitorNode(Node):
         self.listening = False
         self.wall = Clock(clock_type=ClockType.STEADY_TIME)
         self.create_timer(0.02, self.on_poll, clock=self.wall)
-        self.create_timer(1.0, self.publish_diagnostics)
+        self.create_timer(1.0, self.on_graph, clock=self.wall)
         self.get_logger().info(f"mode {self.mode}, input {input_topic}, h_min {settings.h_min}")
 
     def _listen(self) -> None:
-        self.create_subscription(JointState, topics.STATE, self.on_state, QOS)
-        self.create_subscription(DiagnosticArray, topics.CONTROLLER_STATUS, self.on_status,
-                                 QOS)
-        self.create_subscription(JointState, self.input_topic, self.on_command, QOS)
+        self.sub_state = self.create_subscription(JointState, topics.STATE, self.on_state,
+                                                  CONTROL_QOS)
+        self.sub_status = self.create_subscription(
+            DiagnosticArray, topics.CONTROLLER_STATUS, self.on_status, CONTROL_QOS)
+        self.sub_cmd = self.create_subscription(JointState, self.input_topic, self.on_command,
+                                                CONTROL_QOS)
         self.listening = True
         self.get_logger().info('output matched; listening')
 
@@ -126,13 +150,35 @@ class MonitorNode(Node):
             return
         now = time.monotonic()
         t = messages.stamp_seconds(msg.header.stamp)
+        if self.auth is not None and not messages.joint_state_signed_by(
+                msg, self.auth, 'plant', self.sub_state.topic_name):
+            self.refuse('forged_states', 'a state without a valid tag of the plant')
+            return
         try:
-            reason = self.monitor.state(t, messages.state_from_msg(msg))
+            x = messages.state_from_msg(msg)
         except ValueError as err:
-            reason = str(err)
+            self.get_logger().warning(f"state rejected: {err}")
+            return
+        reason = state_problem(x)
+        if reason is None:
+            reanchors = self.judge.reanchors
+            reason = self.judge.judge(t, now, self._clock_s())
+            if reason is None and self.judge.reanchors > reanchors:
+                self.get_logger().warning(f"t = {t:g} s: the states advance on their own "
+                                          "clock; it replaces the reference")
+                self.monitor.last_state_t = None
+            elif reason is not None:
+                self.monitor.rejected_states += 1
+                self.refused_run += 1
+                self.get_logger().warning(f"state rejected: {reason}")
+                if self.refused_run >= self.blind_after:
+                    self.fly_blind(msg, t, x, reason)
+                return
+        reason = self.monitor.state(t, x)   # a non-physical state is counted there
         if reason:
             self.get_logger().warning(f"state rejected: {reason}")
             return
+        self.refused_run = 0
         self.last_state_wall = now
         if self.pending is not None and not self._decided():
             self.answer(None, healthy=False)  # a new state came before the old one's answer
@@ -145,7 +191,26 @@ class MonitorNode(Node):
             # While the recovery law flies, do not wait for the controller.
             self.publish_command(self.monitor.recovery_input(self.monitor.x))
 
+    def _clock_s(self) -> float | None:
+        """The plant's /clock as this node follows it (lock-step), else None."""
+        if self.clock_mode != 'lockstep':
+            return None
+        return self.get_clock().now().nanoseconds * 1e-9
+
+    def fly_blind(self, msg: JointState, t: float, x, reason: str) -> None:
+        """Answer a refused (but physical, authentic) state with the recovery law."""
+        if self.pending is not None and not self._decided():
+            self.answer(None, healthy=False)
+        self.pending = (msg.header.stamp, t, time.monotonic())
+        self.decided_t = None
+        n_switches = len(self.monitor.switches)
+        self._publish_decision(self.monitor.blind(x, reason), n_switches)
+
     def on_status(self, msg: DiagnosticArray) -> None:
+        if self.auth is not None and not messages.status_signed_by(
+                msg, self.auth, 'controller', self.sub_status.topic_name):
+            self.refuse('forged_statuses', 'a controller status without its tag')
+            return
         if msg.status:
             t = messages.stamp_seconds(msg.header.stamp)
             self.certificates[round(t, 6)] = self.monitor.certifies(
@@ -155,6 +220,10 @@ class MonitorNode(Node):
 
     def on_command(self, msg: JointState) -> None:
         now = time.monotonic()
+        if self.auth is not None and not messages.joint_state_signed_by(
+                msg, self.auth, 'controller', self.sub_cmd.topic_name):
+            self.refuse('forged_commands', 'a command without a valid tag of the controller')
+            return
         try:
             u = messages.steering_from_msg(msg)
         except ValueError as err:
@@ -187,8 +256,8 @@ class MonitorNode(Node):
 
     def on_poll(self) -> None:
         if not self.listening:
-            if self.pub_cmd is None or \
-                    self.pub_cmd.get_subscription_count() >= self.output_subscribers:
+            if self.pub_cmd is None or subscriber_nodes(
+                    self, self.pub_cmd.topic_name) >= self.output_subscribers:
                 self._listen()
             return
         now = time.monotonic()
@@ -215,13 +284,19 @@ class MonitorNode(Node):
         stamp, t, _ = self.pending
         if self.pub_cmd is not None and not (
                 self.published_t is not None and abs(self.published_t - t) < 1e-6):
-            self.pub_cmd.publish(messages.steering_msg(stamp, u))
+            self.pub_cmd.publish(messages.sign_joint_state(
+                messages.steering_msg(stamp, u), self.auth, 'monitor', self.pub_cmd.topic_name))
         self.published_t = t
 
     def answer(self, u: float | None, healthy: bool, certified: bool = False) -> None:
-        stamp, t, _ = self.pending
         n_switches = len(self.monitor.switches)
-        decision = self.monitor.decide(u, healthy, certified)
+        self._publish_decision(self.monitor.decide(u, healthy, certified), n_switches)
+        while self.deferred and self._decided():
+            self.on_state(self.deferred.pop(0))
+
+    def _publish_decision(self, decision, n_switches: int) -> None:
+        """Publish the command and the status of a decision on the pending state."""
+        stamp, t, _ = self.pending
         self.publish_command(decision.u)
         self.decided_t = t
         for _, text in self.monitor.switches[n_switches:]:
@@ -229,21 +304,35 @@ class MonitorNode(Node):
         self.last = decision
         self.pub_status.publish(messages.status_array(
             stamp, 'kite_monitor', decision.level, decision.message,
-            {**decision.values, 'mode': self.mode}))
+            {**decision.values, **self.guard.values(), 'mode': self.mode}))
         if decision.level != self.level:
             self.level = decision.level
             self.publish_diagnostics()
-        while self.deferred and self._decided():
-            self.on_state(self.deferred.pop(0))
+
+    # --- hostile participants -------------------------------------------------------
+    def refuse(self, reason: str, what: str) -> None:
+        note_refusal(self, self.guard, reason, what)
+        self.publish_diagnostics()
+
+    def on_graph(self) -> None:
+        """Note who publishes on the monitor's inputs; report it on /diagnostics."""
+        if self.listening:
+            note_publishers(self, self.guard, [self.sub_state.topic_name,
+                                               self.sub_cmd.topic_name])
+        self.publish_diagnostics()
 
     def publish_diagnostics(self, message: str | None = None) -> None:
         d = self.last
         values = dict(d.values) if d is not None else {}
-        values['mode'] = self.mode
+        values.update(self.guard.values(), mode=self.mode)
+        level = self.level
+        text = message or (d.message if d is not None else 'waiting for the first state')
+        guard_level, guard_text = self.guard.diagnostic(time.monotonic())
+        if guard_level == ERROR and _RANK[level] < _RANK[ERROR]:
+            level, text = ERROR, f'{guard_text}; {text}'
         self.pub_diag.publish(messages.status_array(
-            self.get_clock().now().to_msg(), 'kite_monitor: height safety', self.level,
-            message or (d.message if d is not None else 'waiting for the first state'), values,
-            hardware_id='kite'))
+            self.get_clock().now().to_msg(), 'kite_monitor: height safety', level, text,
+            values, hardware_id='kite'))
 
     def close(self) -> None:
         for pub in (self.pub_cmd, self.pub_status, self.pub_diag):

@@ -17,6 +17,7 @@ import argparse
 import json
 import shutil
 import sys
+import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -24,16 +25,20 @@ from typing import Callable
 
 import yaml
 
-from kite_control.launch import (DomainLock, NodeProcess, node_command, ros_environment,
-                                 stop_signals_as_interrupt)
+from kite_control.launch import (DomainLock, NodeProcess, check_domain_id, node_command,
+                                 ros_environment, stop_signals_as_interrupt)
 from kite_control.provenance import code_fingerprint
 from kite_control.settings import available_designs, load_controller_settings
 from kite_plant import topics
-from kite_plant.params import KiteParameters, SettingsError, check_real
-from kite_plant.simulator import DEFAULT_X_INIT_DEG, check_x0_deg
+from kite_plant.auth import write_key
+from kite_control.cli import OneLineParser, check_out_dir
+from kite_plant.params import SEED_MAX, KiteParameters, SettingsError, check_int, check_real
+from kite_plant.simulator import (DEFAULT_X_INIT_DEG, check_drift, check_noise_std_deg,
+                                  check_x0_deg)
 
 
 MONITOR_MODES = ('gate', 'observe', 'off')
+AUTH_MODES = ('hmac', 'off')
 
 
 @dataclass
@@ -56,6 +61,8 @@ class RunConfig:
     monitor: str = 'gate'
     monitor_params: dict = field(default_factory=dict)
     domain_id: int | None = None
+    auth: str = 'hmac'
+    recovery_after: int = 3
     plot: bool = True
     quiet: bool = False
 
@@ -72,7 +79,8 @@ class RunConfig:
              'noise_seed': int(self.noise_seed),
              'command_timeout': self.command_timeout,
              'startup_timeout': self.startup_timeout(),
-             'state_subscribers': 2, 'record_subscribers': 1}
+             'state_subscribers': 2, 'record_subscribers': 1,
+             'recovery_after': int(self.recovery_after)}
         p.update({k: float(v) for k, v in self.true.items()})
         w = dict(self.wind)
         turb = w.pop('turbulence', None)
@@ -114,19 +122,55 @@ def solver_design(controller: str, clock: str, solver: str) -> str:
     return controller
 
 
+#: The command-line option of each field :func:`validate` checks (named in its errors).
+CLI_OPTIONS = {
+    'out': '--out', 'E0': '--E0', 'c_tilde': '--c-tilde', 'L': '--L', 'A': '--A',
+    'h_min': '--h-min', 'rho': '--rho', 'x0_deg': '--x0', 'noise_std_deg': '--noise-std',
+    'noise_seed': '--noise-seed', 'drift.E0_rate': '--drift-E0',
+    'drift.c_tilde_rate': '--drift-c-tilde', 'wind.mean': '--wind-mean',
+    'wind.amplitude': '--wind-amplitude', 'wind.frequency': '--wind-frequency',
+    'wind.turbulence.intensity': '--turbulence',
+    'wind.turbulence.length_scale': '--turbulence-length', 'wind.turbulence.seed': '--seed',
+    'duration': '--duration', 'command_timeout': '--command-timeout',
+    'domain_id': '--domain-id', 'controller': '--controller', 'design': '--controller',
+    'recovery_after': '--recovery-after',
+}
+#: The plant's range of ``command_timeout`` [s] (``plant_node``).
+COMMAND_TIMEOUT_RANGE = (0.001, 3600.0)
+
+
+def cli_option(field: str) -> str | None:
+    """The kite-run option a field of :func:`validate`'s errors comes from."""
+    for name, option in CLI_OPTIONS.items():
+        if field == name or field.startswith(name + '.'):
+            return option
+    return None
+
+
 def validate(cfg: RunConfig) -> None:
     """Refuse bad input before any process starts, naming the field and the range."""
-    load_controller_settings(cfg.controller)
+    check_out_dir('out', cfg.out)
     KiteParameters(**cfg.true)
     check_real('duration', cfg.duration, 0.0, 1e6, low_open=True)
     check_real('Ts', cfg.Ts, 0.01, 10.0)
     check_x0_deg('x0_deg', cfg.x0_deg)
+    check_noise_std_deg('noise_std_deg', cfg.noise_std_deg)
+    check_int('noise_seed', cfg.noise_seed, 0, SEED_MAX)
+    check_drift('drift', cfg.drift)
+    check_real('command_timeout', cfg.command_timeout, *COMMAND_TIMEOUT_RANGE)
     from kite_plant.wind import wind_from_settings
     wind_from_settings(cfg.wind)
     if cfg.clock not in ('lockstep', 'realtime'):
         raise SettingsError('clock', cfg.clock, "one of ['lockstep', 'realtime']")
     if cfg.monitor not in MONITOR_MODES:
         raise SettingsError('monitor', cfg.monitor, f"one of {list(MONITOR_MODES)}")
+    if cfg.domain_id is not None:
+        check_domain_id(cfg.domain_id)
+    if cfg.auth not in AUTH_MODES:
+        raise SettingsError('auth', cfg.auth, f"one of {list(AUTH_MODES)}")
+    check_int('recovery_after', cfg.recovery_after, 0, 100000)
+    from kite_control.controllers import check_design
+    check_design(load_controller_settings(cfg.controller))
 
 
 def _write_params(path: Path, node: str, params: dict) -> Path:
@@ -180,14 +224,20 @@ class ClosedLoop:
         # and the controller's command (gate: on its own topic, remapped), feeds the plant.
         plant_params = cfg.plant_parameters()
         plant_params['state_subscribers'] = 2 + int(self.monitor)
+        # The run's secret: states, commands and statuses are signed with it (a folder
+        # of its own, mode 0700, outside OUT so that no results folder carries it).
+        self.key_file = (write_key(tempfile.mkdtemp(prefix='kite_key_'))
+                         if cfg.auth == 'hmac' else None)
+        auth = {'auth_key_file': str(self.key_file) if self.key_file else ''}
         self.params = {
             'plant': _write_params(out / 'params' / 'plant.yaml', 'kite_plant',
-                                   {**plant_params, 'use_sim_time': False}),
+                                   {**plant_params, **auth, 'use_sim_time': False,
+                                    'command_signer': 'monitor' if self.gate else 'controller'}),
             'controller': _write_params(
                 out / 'params' / 'nmpc.yaml', 'kite_nmpc',
                 {'design': cfg.controller, 'clock_mode': cfg.clock,
                  'command_subscribers': 2 + int(cfg.monitor == 'observe'),
-                 'status_subscribers': 1, 'use_sim_time': False}),
+                 'status_subscribers': 1, **auth, 'use_sim_time': False}),
         }
         self.recorded = list(topics.RECORDED_TOPICS)
         if self.monitor:
@@ -202,21 +252,32 @@ class ClosedLoop:
              'Ts': cfg.Ts, 'h_min': true.h_min, 'L': true.L, 'u_max': true.u_max,
              'output_subscribers': 2, 'use_sim_time': self.lockstep,
              'answer_timeout_s': 2.0 * cfg.command_timeout / 3.0,
-             'startup_timeout_s': 2.0 * cfg.startup_timeout() / 3.0, **cfg.monitor_params})
+             'startup_timeout_s': 2.0 * cfg.startup_timeout() / 3.0, **auth,
+             **cfg.monitor_params})
         with open(out / 'run.json', 'w', encoding='utf-8') as f:
             json.dump({'controller': cfg.controller, 'true': cfg.true, 'wind': cfg.wind,
                        'x0_deg': list(cfg.x0_deg), 'duration_s': cfg.duration, 'Ts_s': cfg.Ts,
                        'clock': cfg.clock, 'monitor': cfg.monitor,
                        'noise_std_deg': list(cfg.noise_std_deg), 'drift': cfg.drift,
+                       'auth': cfg.auth, 'recovery_after': cfg.recovery_after,
                        'code': code_fingerprint()}, f, indent=2)
         self._lock: DomainLock | None = None
         self._starts: dict[str, int] = {}
         self.env: dict[str, str] = {}
 
+    def drop_key(self) -> None:
+        """Remove the run's secret once its nodes are stopped."""
+        if self.key_file is not None:
+            shutil.rmtree(self.key_file.parent, ignore_errors=True)
+            self.key_file = None
+
     def recorder_params(self, bag: Path, name: str) -> Path:
+        signers = topics.SIGNERS_GATED if self.gate else topics.SIGNERS_DIRECT
         return _write_params(self.out / 'params' / f'{name}.yaml', 'kite_recorder',
                              {'output': str(bag.resolve()), 'topics': self.recorded,
-                              'use_sim_time': self.lockstep})
+                              'use_sim_time': self.lockstep,
+                              'auth_key_file': str(self.key_file) if self.key_file else '',
+                              'signers': [f'{t}:{r}' for t, r in signers.items()]})
 
     @property
     def domain(self) -> int:
@@ -247,13 +308,23 @@ class ClosedLoop:
         return proc
 
     def start(self) -> None:
+        """Take a free domain (no live nodes on it), then start the nodes. A kite-run
+        started by a runner (kite-study) stops like on Ctrl-C once that runner is gone,
+        also after its ``kill -9`` (ParentWatch; each node watches this process)."""
+        import _thread
+        from kite_control.launch import RUNNER_GRACE_S, ParentWatch
+        self.t_start = time.monotonic()
+        self._watch = ParentWatch(_thread.interrupt_main, grace_s=RUNNER_GRACE_S)
+        if self._watch.gone():
+            raise KeyboardInterrupt('the starting process is gone')
+        self._watch.start()
         self._lock = DomainLock(self.cfg.domain_id)
-        self.env = ros_environment(self.domain, self.out / 'logs' / 'ros')
+        self.env = {**ros_environment(self.domain, self.out / 'logs' / 'ros'),
+                    **self._lock.environment()}
         cfg = self.cfg
         self.say(f"{cfg.controller} on E0 {cfg.true.get('E0')}, c_tilde "
                  f"{cfg.true.get('c_tilde')}, {cfg.wind.get('kind')} wind, {self.steps} "
                  f"samples, {cfg.clock}, monitor {cfg.monitor}, ROS_DOMAIN_ID {self.domain}")
-        self.t_start = time.monotonic()
         self.start_node('recorder')
         if self.monitor:
             self.start_node('monitor')
@@ -279,15 +350,21 @@ class ClosedLoop:
                                f'{plant.log_path}')
 
     def stop(self) -> None:
-        """Stop every process, the recorder(s) last, so they see every message."""
+        """Stop every process, the recorder(s) last, so they see every message; the
+        others get SIGINT together first (their stops overlap instead of adding up)."""
+        from signal import SIGINT
         order = sorted(self.procs, key=lambda n: n.startswith('recorder'))
         plant = self.procs.get('plant')
         flown = plant is not None and plant.returncode == 0 and not self.errors
+        expected = {name: name in self.expected_exits and proc.returncode is not None
+                    for name, proc in self.procs.items()}
+        for name in order:
+            if not name.startswith('recorder'):
+                self.procs[name].signal(SIGINT)
         for name in order:
             proc = self.procs[name]
-            expected = name in self.expected_exits and proc.returncode is not None
             code = proc.stop()
-            if name == 'plant' or expected:
+            if name == 'plant' or expected[name]:
                 continue
             problem = stop_problem(name, code, flown)
             if problem is not None:
@@ -295,7 +372,9 @@ class ClosedLoop:
                     f'the {name} stopped with status {code}: see {proc.log_path}')
         if self._lock is not None:
             self._lock.release()
-        self.wall_time = time.monotonic() - self.t_start
+        if getattr(self, '_watch', None) is not None:
+            self._watch.stop()
+        self.wall_time = time.monotonic() - getattr(self, 't_start', time.monotonic())
 
     def run(self, on_tick: Callable[[], None] | None = None) -> None:
         try:
@@ -305,19 +384,27 @@ class ClosedLoop:
             self.errors.append(str(err) or type(err).__name__)
         finally:
             self.stop()
+            self.drop_key()
 
 
 def run_summary(loop: ClosedLoop, bag: Path | None = None) -> dict:
-    """The run's figures from its bag, written to summary.json (and the plot)."""
+    """The run's figures from its bag, written to summary.json (and the plot).
+
+    ``recording_gaps`` / ``recording_loss_s`` [s]: the plant's samples the bag lacks (of
+    the run's steps at its Ts); they do not make the run incomplete, but a run with
+    gaps says so in the printed line."""
     from kite_control.analysis import bag_figures, plot_trajectory
     from kite_control.bag import read_run
+    from kite_control.recording_gaps import recording_gaps
     cfg, bag = loop.cfg, bag or loop.bag
     if loop.errors and not (bag / 'metadata.yaml').exists():
         raise RuntimeError('; '.join(loop.errors))
     record = read_run(bag)
-    summary = bag_figures(record)
+    summary = bag_figures(record, steps=loop.steps)
+    gaps = recording_gaps([record], cfg.Ts, loop.steps)
+    summary.update(gaps.summary_fields())
     summary.update(controller=cfg.controller, true=cfg.true, clock=cfg.clock,
-                   wall_time_s=loop.wall_time, monitor=cfg.monitor)
+                   wall_time_s=loop.wall_time, monitor=cfg.monitor, auth=cfg.auth)
     if summary['crashed']:
         loop.say(f"the kite hit the water at t = {summary['crash_time_s']:.1f} s")
     crashed = summary['crashed']
@@ -336,14 +423,16 @@ def run_summary(loop: ClosedLoop, bag: Path | None = None) -> dict:
         plot_trajectory(record, loop.out / 'trajectory.png',
                         title=f"{cfg.controller}, E0 {cfg.true.get('E0')}, "
                               f"c_tilde {cfg.true.get('c_tilde')}")
+    lost = f", {gaps.describe()}" if gaps.missing else ''
     if summary['avg_thrust_kN'] is None:
-        loop.say(f"done in {loop.wall_time:.1f} s: no samples recorded -> {loop.out}")
+        loop.say(f"done in {loop.wall_time:.1f} s: no samples recorded{lost} -> {loop.out}")
     else:
         loop.say(f"done in {loop.wall_time:.1f} s: avg thrust {summary['avg_thrust_kN']:.2f} kN,"
                  f" min height {summary['min_height_m']:.2f} m, "
                  f"below h_min {summary['time_below_hmin_s']:.1f} s, "
                  f"infeasible {summary['infeasible_steps']}, failed {summary['failed_steps']}, "
-                 f"solve median {summary['solve_time_s']['median'] * 1e3:.1f} ms -> {loop.out}")
+                 f"solve median {summary['solve_time_s']['median'] * 1e3:.1f} ms{lost} "
+                 f"-> {loop.out}")
     return summary
 
 
@@ -355,14 +444,18 @@ def run_closed_loop(cfg: RunConfig) -> dict:
 
 
 def _triple(text: str) -> tuple[float, float, float]:
-    parts = [float(v) for v in text.replace(',', ' ').split()]
+    try:
+        parts = [float(v) for v in text.replace(',', ' ').split()]
+    except ValueError:
+        parts = []
     if len(parts) != 3:
-        raise argparse.ArgumentTypeError('three numbers "theta,phi,psi" in degrees')
+        raise argparse.ArgumentTypeError(
+            f'{text!r} is invalid: allowed three numbers "theta,phi,psi" in degrees')
     return parts[0], parts[1], parts[2]
 
 
 def parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(
+    ap = OneLineParser(
         prog='kite-run',
         description='One closed-loop run over ROS 2 (plant, controller, recorder as separate '
                     'processes on their own ROS domain); writes OUT/bag, OUT/summary.json and '
@@ -370,7 +463,8 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument('--controller', default='standard_1',
                     help='design name in config/ (standard_1, standard_2, standard_3, '
                          'multistage_1, multistage_2) or a YAML path (default standard_1)')
-    ap.add_argument('--out', type=Path, default=None, help='output folder (default runs/<controller>)')
+    ap.add_argument('--out', type=Path, default=None,
+                    help='output folder (default runs/<controller>)')
     d = KiteParameters()
     g = ap.add_argument_group('true plant')
     g.add_argument('--E0', type=float, default=5.0, help='true glide ratio [-] (default 5)')
@@ -413,10 +507,25 @@ def parser() -> argparse.ArgumentParser:
                         'overrides when needed; default), observe (reports only), off')
     r.add_argument('--domain-id', type=int, default=None,
                    help='ROS_DOMAIN_ID (default: a free one in 1..100)')
+    r.add_argument('--auth', choices=AUTH_MODES, default='hmac',
+                   help='hmac (default): states, commands and statuses signed with a '
+                        'per-run key, anything else refused; off: no tags')
+    r.add_argument('--recovery-after', type=int, default=3,
+                   help='samples without a command before the plant flies its own '
+                        'recovery law (0: never; default 3)')
     r.add_argument('--no-plot', action='store_true', help='skip trajectory.png')
     r.add_argument('--quiet', action='store_true', help='print only errors')
     r.add_argument('--json', action='store_true', help='print the summary as JSON')
     return ap
+
+
+def _check_unused_numbers(args: argparse.Namespace) -> None:
+    """The numbers the run may not use (the sinusoid's with a constant wind, the
+    turbulence's without turbulence) are refused when bad all the same."""
+    check_real('wind.amplitude', args.wind_amplitude, 0.0, 60.0)
+    check_real('wind.frequency', args.wind_frequency, 0.0, 100.0)
+    check_real('wind.turbulence.length_scale', args.turbulence_length, 1.0, 1e5)
+    check_int('wind.turbulence.seed', args.seed, 0, SEED_MAX)
 
 
 def config_from_args(args: argparse.Namespace) -> RunConfig:
@@ -427,13 +536,14 @@ def config_from_args(args: argparse.Namespace) -> RunConfig:
     wind = {'kind': args.wind, 'mean': args.wind_mean}
     if args.wind == 'sinusoid':
         wind.update(amplitude=args.wind_amplitude, frequency=args.wind_frequency)
-    if args.turbulence > 0:
+    _check_unused_numbers(args)
+    if args.turbulence != 0:   # (NaN and negative values too: validate() refuses them)
         wind['turbulence'] = {'intensity': args.turbulence,
                               'length_scale': args.turbulence_length, 'seed': args.seed}
     drift = {}
-    if args.drift_E0:
+    if args.drift_E0 != 0:
         drift['E0_rate'] = args.drift_E0
-    if args.drift_c_tilde:
+    if args.drift_c_tilde != 0:
         drift['c_tilde_rate'] = args.drift_c_tilde
     controller = solver_design(args.controller, args.clock, args.solver)
     name = Path(controller).stem
@@ -441,7 +551,8 @@ def config_from_args(args: argparse.Namespace) -> RunConfig:
                      true=true, wind=wind, x0_deg=args.x0, noise_std_deg=args.noise_std,
                      noise_seed=args.noise_seed, drift=drift, duration=args.duration,
                      clock=args.clock, command_timeout=args.command_timeout,
-                     monitor=args.monitor,
+                     monitor=args.monitor, auth=args.auth,
+                     recovery_after=args.recovery_after,
                      domain_id=args.domain_id, plot=not args.no_plot,
                      quiet=args.quiet or args.json)
 
@@ -457,10 +568,15 @@ def main(argv: list[str] | None = None) -> None:
                   f'design as configured)', file=sys.stderr)
         summary = run_closed_loop(cfg)
     except SettingsError as err:
-        print(f'kite-run: {err}', file=sys.stderr)
+        option = cli_option(err.field)
+        print(f'kite-run: {err}' + (f' (option {option})' if option else ''), file=sys.stderr)
         sys.exit(2)
     except RuntimeError as err:
         print(f'kite-run: {err}', file=sys.stderr)
+        sys.exit(1)
+    except OSError as err:
+        print(f'kite-run: cannot write {err.filename or args.out}: {err.strerror or err}',
+              file=sys.stderr)
         sys.exit(1)
     if args.json:
         print(json.dumps(summary, indent=2))

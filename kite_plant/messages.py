@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import importlib
 import math
+import time
 from typing import Any, Mapping
 
 from builtin_interfaces.msg import Time
@@ -12,6 +13,7 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import PointStamped, Vector3Stamped, WrenchStamped
 from sensor_msgs.msg import JointState
 
+from kite_plant.auth import FRAME_TAG, STATUS_TAG_KEY, Authenticator, split_frame
 from kite_plant.topics import SHIP_FRAME, STATE_JOINTS, STEERING_JOINT
 
 LEVELS = {'OK': DiagnosticStatus.OK, 'WARN': DiagnosticStatus.WARN,
@@ -143,5 +145,66 @@ def parse_value(text: str) -> Any:
 
 
 def status_values(status) -> dict[str, Any]:
-    """Key/values of a DiagnosticStatus (parsed)."""
-    return {kv.key: parse_value(kv.value) for kv in status.values}
+    """Key/values of a DiagnosticStatus (parsed; an authentication tag left out)."""
+    return {kv.key: parse_value(kv.value) for kv in status.values if kv.key != STATUS_TAG_KEY}
+
+
+# --- authentication (kite_plant.auth): tags on states, commands and statuses -------------
+
+def _joint_parts(msg: JointState) -> tuple[list[str], list[float]]:
+    frame, _ = split_frame(msg.header.frame_id)
+    return [frame, *msg.name], list(msg.position)
+
+
+def sign_joint_state(msg: JointState, auth: Authenticator | None, role: str,
+                     topic: str) -> JointState:
+    """Put ``role``'s tag over stamp, frame, joint names and positions into the frame id
+    (``<frame>|hmac:<tag>``); without an authenticator the message is left as it is."""
+    if auth is not None:
+        parts, values = _joint_parts(msg)
+        tag = auth.tag(role, topic, stamp_ns(msg.header.stamp), parts, values)
+        msg.header.frame_id = f"{parts[0]}{FRAME_TAG}{tag}"
+    return msg
+
+
+def joint_state_signed_by(msg: JointState, auth: Authenticator, role: str,
+                          topic: str) -> bool:
+    """Whether ``msg`` carries a valid tag of ``role`` for ``topic``."""
+    _, tag = split_frame(msg.header.frame_id)
+    parts, values = _joint_parts(msg)
+    return auth.verify(tag, role, topic, stamp_ns(msg.header.stamp), parts, values)
+
+
+def _status_parts(arr: DiagnosticArray) -> list[str]:
+    parts = []
+    for s in arr.status:
+        parts += [s.name, str(int.from_bytes(s.level, 'little') if isinstance(s.level, bytes)
+                              else int(s.level)), s.message, s.hardware_id]
+        parts += [f"{kv.key}={kv.value}" for kv in s.values if kv.key != STATUS_TAG_KEY]
+    return parts
+
+
+def sign_status(arr: DiagnosticArray, auth: Authenticator | None, role: str,
+                topic: str) -> DiagnosticArray:
+    """Append ``role``'s tag (key ``hmac``) to the first status's values."""
+    if auth is not None and arr.status:
+        tag = auth.tag(role, topic, stamp_ns(arr.header.stamp), _status_parts(arr))
+        arr.status[0].values.append(KeyValue(key=STATUS_TAG_KEY, value=tag))
+    return arr
+
+
+def status_signed_by(arr: DiagnosticArray, auth: Authenticator, role: str,
+                     topic: str) -> bool:
+    if not arr.status:
+        return False
+    tags = [kv.value for kv in arr.status[0].values if kv.key == STATUS_TAG_KEY]
+    return len(tags) == 1 and auth.verify(tags[0], role, topic, stamp_ns(arr.header.stamp),
+                                          _status_parts(arr))
+
+
+def guard_status(t: float, name: str, guard) -> tuple[str, DiagnosticArray]:
+    """A :class:`kite_plant.guard.InputGuard`'s state as a /diagnostics message stamped
+    ``t`` [s] (the run's time): (level, message)."""
+    level, text = guard.diagnostic(time.monotonic())
+    return level, status_array(time_msg(t), name, level, text, guard.values(),
+                               hardware_id='kite')

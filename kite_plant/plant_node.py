@@ -17,6 +17,13 @@ Clock modes (parameter ``clock_mode``):
 
 A kite at or under the water (h <= 0) ends the run: its state is published with a last
 plant status ``crashed`` (ERROR).
+
+Hostile participants: with ``auth_key_file`` set, every state is signed as ``plant``
+and a command is applied only with a valid tag of ``command_signer`` (the monitor when
+it gates); anything else is refused, counted (``forged_commands``) and raises ERROR on
+/diagnostics, as does a second publisher on /kite/steering_cmd. After
+``recovery_after`` samples in a row without a command the plant flies its own recovery
+law (:mod:`kite_plant.recovery`) until a command answers again.
 """
 
 from __future__ import annotations
@@ -29,21 +36,24 @@ import numpy as np
 from rclpy.clock import Clock, ClockType
 from rclpy.duration import Duration
 from rclpy.node import Node
-from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rosgraph_msgs.msg import Clock as ClockMsg
 from sensor_msgs.msg import JointState
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PointStamped, Vector3Stamped, WrenchStamped
 
 from kite_plant import messages, topics
+from kite_plant.auth import ROLES, Authenticator
+from kite_plant.guard import InputGuard
+from kite_plant.recovery import RecoveryLaw
+from kite_plant.qos import CONTROL_QOS, SAMPLE_QOS
 from kite_plant.params import PARAMETER_RANGES, KiteParameters
 from kite_plant.ros_params import (declare_choice, declare_float, declare_floats, declare_int,
-                                   run_node)
+                                   declare_string, note_publishers, note_refusal, run_node,
+                                   subscriber_nodes)
 from kite_plant.session import AppliedSample, PlantSession
 from kite_plant.simulator import DEFAULT_X_INIT_DEG, Drift, PlantSimulator
 from kite_plant.wind import wind_from_settings
 
-QOS = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
 # [s] of wall time between the start-up and lock-step timeout checks: the samples
 # themselves are driven by the commands (lock-step) or the Ts timer (real time). At 5 ms
 # a lock-step plant waiting for a multi-stage solve took about 20 % of a core.
@@ -105,21 +115,40 @@ class PlantNode(Node):
                                               'subscribers to wait for on the other topics')
         self.startup_timeout = declare_float(self, 'startup_timeout', 60.0, 0.1, 3600.0,
                                              'wall time to wait for subscribers [s]')
+        key_file = declare_string(self, 'auth_key_file', '',
+                                  "the run's key file ('' = no authentication)")
+        self.auth = Authenticator.from_file(key_file) if key_file else None
+        self.command_signer = declare_choice(self, 'command_signer', 'monitor', ROLES,
+                                             'the role whose signed commands are applied')
+        recovery_after = declare_int(self, 'recovery_after', 3, 0, 100000,
+                                     'samples without a command before the plant flies '
+                                     'its recovery law (0: never)')
+        recovery = RecoveryLaw(
+            k_psi=declare_float(self, 'recovery.k_psi', 8.0, 0.001, 1000.0,
+                                'recovery gain [1/rad]'),
+            k_phi=declare_float(self, 'recovery.k_phi', 1.0, 0.0, 100.0,
+                                'recovery phi gain [-]'),
+            u_max=params.u_max)
         sim = PlantSimulator(params=params, wind=wind_from_settings(wind),
                              x0=np.radians(x0_deg), Ts=Ts, drift=drift,
                              noise_std=tuple(math.radians(v) for v in noise_deg), seed=seed)
         steps = int(round(duration / Ts))
-        self.session = PlantSession(sim, steps)
+        self.session = PlantSession(sim, steps, recovery=recovery,
+                                    recovery_after=recovery_after)
+        self.guard = InputGuard('kite_plant')
         self.params = params
         self.Ts = Ts
 
-        self.pub_clock = self.create_publisher(ClockMsg, topics.CLOCK, QOS)
-        self.pub_state = self.create_publisher(JointState, topics.STATE, QOS)
-        self.pub_position = self.create_publisher(PointStamped, topics.POSITION, QOS)
-        self.pub_wind = self.create_publisher(Vector3Stamped, topics.WIND, QOS)
-        self.pub_thrust = self.create_publisher(WrenchStamped, topics.THRUST, QOS)
-        self.pub_status = self.create_publisher(DiagnosticArray, topics.PLANT_STATUS, QOS)
-        self.create_subscription(JointState, topics.STEERING_CMD, self.on_command, QOS)
+        self.pub_clock = self.create_publisher(ClockMsg, topics.CLOCK, CONTROL_QOS)
+        self.pub_state = self.create_publisher(JointState, topics.STATE, SAMPLE_QOS)
+        self.pub_position = self.create_publisher(PointStamped, topics.POSITION, SAMPLE_QOS)
+        self.pub_wind = self.create_publisher(Vector3Stamped, topics.WIND, SAMPLE_QOS)
+        self.pub_thrust = self.create_publisher(WrenchStamped, topics.THRUST, SAMPLE_QOS)
+        self.pub_status = self.create_publisher(DiagnosticArray, topics.PLANT_STATUS,
+                                                SAMPLE_QOS)
+        self.pub_diag = self.create_publisher(DiagnosticArray, topics.DIAGNOSTICS, SAMPLE_QOS)
+        self.sub_cmd = self.create_subscription(JointState, topics.STEERING_CMD,
+                                                self.on_command, CONTROL_QOS)
 
         self.wall = Clock(clock_type=ClockType.STEADY_TIME)
         self.started = False
@@ -127,18 +156,23 @@ class PlantNode(Node):
         self.sample_wall = 0.0
         self.live = False   # real time: the wall clock runs (from the first answer)
         self.poll = self.create_timer(POLL_S, self.on_poll, clock=self.wall)
+        self.diag_level = 'OK'
+        self.create_timer(1.0, self.on_graph, clock=self.wall)
         self.get_logger().info(
             f"{self.mode}, {steps} samples of {Ts} s, E0 {params.E0}, c_tilde {params.c_tilde}, "
             f"wind {wind_kind}; waiting for subscribers")
 
     # --- start-up and lock-step timeout --------------------------------------------
     def _ready(self) -> bool:
-        if self.pub_state.get_subscription_count() < self.state_subscribers:
+        """The nodes the run waits for subscribe (counted by node, so a node with two
+        subscriptions on a topic counts once, and a stranger publishing counts for
+        nothing)."""
+        if subscriber_nodes(self, self.pub_state.topic_name) < self.state_subscribers:
             return False
-        if self.count_publishers(topics.STEERING_CMD) < (1 if self.state_subscribers else 0):
+        if self.count_publishers(self.sub_cmd.topic_name) < (1 if self.state_subscribers else 0):
             return False
         others = (self.pub_position, self.pub_wind, self.pub_thrust, self.pub_status)
-        if any(p.get_subscription_count() < self.record_subscribers for p in others):
+        if any(subscriber_nodes(self, p.topic_name) < self.record_subscribers for p in others):
             return False
         return True
 
@@ -184,10 +218,16 @@ class PlantNode(Node):
         self.sample_wall = time.monotonic()
         self.pub_position.publish(messages.position_msg(s.t, s.x, self.params.L))
         self.pub_wind.publish(messages.wind_msg(s.t, s.v0))
-        self.pub_state.publish(messages.state_msg(s.t, s.y))
+        self.pub_state.publish(messages.sign_joint_state(
+            messages.state_msg(s.t, s.y), self.auth, 'plant', self.pub_state.topic_name))
 
     def on_command(self, msg: JointState) -> None:
         if not self.started or self.session.done:
+            return
+        if self.auth is not None and not messages.joint_state_signed_by(
+                msg, self.auth, self.command_signer, self.sub_cmd.topic_name):
+            self.refuse('forged_commands', 'a command without a valid tag of the '
+                        f'{self.command_signer}')
             return
         try:
             u = messages.steering_from_msg(msg)
@@ -210,6 +250,23 @@ class PlantNode(Node):
         answers = self.session.command(stamp, u, offset, offset)
         if answers and self.mode == 'lockstep':
             self.end_sample()
+
+    # --- hostile participants -------------------------------------------------------
+    def refuse(self, reason: str, what: str) -> None:
+        note_refusal(self, self.guard, reason, what)
+        self.publish_diagnostics()
+
+    def on_graph(self) -> None:
+        """Note who publishes on the plant's input; report it on /diagnostics."""
+        note_publishers(self, self.guard, [self.sub_cmd.topic_name])
+        self.publish_diagnostics(periodic=True)
+
+    def publish_diagnostics(self, periodic: bool = False) -> None:
+        level, msg = messages.guard_status(self.session.current.t,
+                                           'kite_plant: command authentication', self.guard)
+        if periodic or level != self.diag_level:
+            self.diag_level = level
+            self.pub_diag.publish(msg)
 
     def on_tick(self) -> None:
         if self.started and not self.session.done:
@@ -245,7 +302,8 @@ class PlantNode(Node):
                 'deadline_misses': self.session.deadline_misses,
                 'stale_commands': self.session.stale_commands,
                 'rejected_commands': self.session.rejected_commands,
-                'clock_mode': self.mode}))
+                'recovery_samples': self.session.recovery_samples,
+                **self.guard.values(), 'clock_mode': self.mode}))
 
     def publish_applied(self, a: AppliedSample) -> None:
         s = a.sample
@@ -256,7 +314,7 @@ class PlantNode(Node):
     def finish(self) -> None:
         """Let the last messages reach every subscriber, then end the process."""
         for pub in (self.pub_thrust, self.pub_status, self.pub_state, self.pub_position,
-                    self.pub_wind):
+                    self.pub_wind, self.pub_diag):
             pub.wait_for_all_acked(Duration(seconds=5.0))
         self.get_logger().info(
             f"done: {self.session.current.k} samples, {self.session.timeouts} timeouts, "

@@ -9,12 +9,18 @@ the sample time) or when the wall-clock timeout runs out (the last command is ap
 and the timeout counted). Real-time: the sample ends on the wall clock every ``Ts``;
 each command takes effect from its arrival; a sample whose answer did not arrive
 within ``Ts`` is a deadline miss.
+
+A held command is bounded: after ``recovery_after`` samples in a row with no command
+at all (lock-step timeouts; real-time samples in which nothing arrived), the plant flies
+its own recovery law (:mod:`kite_plant.recovery`) on the true state until a command
+answers again (source ``recovery``, counted in ``recovery_samples``).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+from kite_plant.recovery import RecoveryLaw
 from kite_plant.simulator import PlantSimulator, Sample, Transition
 
 STAMP_TOLERANCE_S = 1e-6
@@ -24,7 +30,9 @@ STAMP_TOLERANCE_S = 1e-6
 class AppliedSample:
     """What was applied over one sample: the transition, where the input came from
     (``controller`` on time, ``timeout`` last command re-applied, ``late``
-    real-time answer missing at the deadline), the command latency [s] (NaN if none)."""
+    real-time answer missing at the deadline, ``recovery`` the plant's own recovery law
+    after ``recovery_after`` samples without a command), the command latency [s] (NaN
+    if none)."""
 
     sample: Sample
     transition: Transition
@@ -43,6 +51,10 @@ class PlantSession:
     deadline_misses: int = 0
     stale_commands: int = 0
     rejected_commands: int = 0
+    recovery: RecoveryLaw | None = None
+    recovery_after: int = 0          # samples without a command before recovery (0: never)
+    recovery_samples: int = 0
+    held_samples: int = 0            # samples in a row without any command
     _pending: list[tuple[float, float]] = field(default_factory=list)
     _answer_latency: float | None = None
 
@@ -97,6 +109,13 @@ class PlantSession:
                 pieces = [(0.0, self.last_u)]
                 source = 'timeout'
                 self.timeouts += 1
+        # Held: nothing came (real time), or no answer and the last command re-applied.
+        held = not self._pending if realtime else latency is None
+        self.held_samples = self.held_samples + 1 if held else 0
+        if (self.recovery is not None and self.recovery_after > 0
+                and self.held_samples > self.recovery_after):
+            pieces, source = [(0.0, self.recovery(sample.x))], 'recovery'
+            self.recovery_samples += 1
         # Commands at the same offset: keep the newest.
         merged: list[tuple[float, float]] = []
         for t, u in pieces:

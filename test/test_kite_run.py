@@ -139,9 +139,16 @@ def test_chaos_run_keeps_every_promise(tmp_path):
     assert proc.returncode == 0, (report['promises'], proc.stderr[-2000:])
     assert report['min_height_m'] >= 99.0
     assert set(report['faults']) == {'bad_states', 'bad_commands', 'stale_burst',
-                                     'controller_kill', 'recorder_kill'}
+                                     'forged_future_state', 'stranger_commands',
+                                     'controller_kill', 'recorder_kill', 'second_publisher',
+                                     'runner_kill'}
     assert all(f['ok'] for f in report['faults'].values())
-    assert report['faults']['recorder_kill']['lost_before_kill_s'] <= 1.0 + 0.3
+    # Forged messages counted and none applied; the durable history left nothing out.
+    assert report['forged_refused']['plant_commands'] >= 2
+    assert report['forged_refused']['monitor_states'] >= 4
+    assert report['faults']['stale_burst']['applied_not_the_gates'] == 0
+    assert report['recording_loss_s'] == 0.0
+    assert report['faults']['runner_kill']['nodes_left_after_5s'] == 0
 
 
 def test_a_kite_flown_into_the_water_ends_the_run_as_crashed(tmp_path):

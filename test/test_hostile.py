@@ -1,0 +1,288 @@
+"""A participant that lies: forged states and commands, a stranger on the plant's input,
+held commands; and kite-chaos promises that fail when their fault is not absorbed."""
+
+import copy
+import math
+import os
+
+import numpy as np
+import pytest
+
+from kite_control.chaos import (Evidence, Fault, Injector, applied_not_the_gates,
+                                evidence_from, promises, read_diagnostics)
+from kite_control.run import ClosedLoop, RunConfig
+from kite_plant import messages
+from kite_plant.auth import Authenticator, read_key, write_key
+from kite_plant.guard import InputGuard, StampJudge
+from kite_plant.params import KiteParameters, SettingsError
+from kite_plant.recovery import RecoveryLaw
+from kite_plant.session import PlantSession
+from kite_plant.simulator import PlantSimulator
+from kite_plant.wind import wind_from_settings
+
+TS = 0.3
+
+
+# --------------------------------------------------------------------- authentication
+
+def test_a_tag_verifies_only_for_its_role_topic_stamp_and_values(tmp_path):
+    auth = Authenticator.from_file(write_key(tmp_path / 'key'))
+    tag = auth.tag('monitor', '/kite/steering_cmd', 3_000_000_000, ['steering'], [-5.48])
+    assert auth.verify(tag, 'monitor', '/kite/steering_cmd', 3_000_000_000, ['steering'],
+                       [-5.48])
+    for role, topic, stamp, u in (('controller', '/kite/steering_cmd', 3_000_000_000, -5.48),
+                                  ('monitor', '/kite/nmpc/steering_cmd', 3_000_000_000, -5.48),
+                                  ('monitor', '/kite/steering_cmd', 3_300_000_000, -5.48),
+                                  ('monitor', '/kite/steering_cmd', 3_000_000_000, 1e9)):
+        assert not auth.verify(tag, role, topic, stamp, ['steering'], [u])
+    other = Authenticator(bytes(32))
+    assert not other.verify(tag, 'monitor', '/kite/steering_cmd', 3_000_000_000,
+                            ['steering'], [-5.48])
+
+
+def test_signed_messages_verify_and_tampered_ones_do_not(tmp_path):
+    auth = Authenticator.from_file(write_key(tmp_path / 'key'))
+    msg = messages.sign_joint_state(messages.state_msg(1.5, [0.5, 0.1, 0.2]), auth, 'plant',
+                                    '/kite/state')
+    assert messages.joint_state_signed_by(msg, auth, 'plant', '/kite/state')
+    assert messages.state_from_msg(msg) == [0.5, 0.1, 0.2]
+    msg.position[0] = 0.6
+    assert not messages.joint_state_signed_by(msg, auth, 'plant', '/kite/state')
+    arr = messages.sign_status(messages.status_array(messages.time_msg(1.5), 'kite_nmpc', 'OK',
+                                                     'ok', {'success': True, 'u': 1.0}),
+                               auth, 'controller', '/kite/controller/status')
+    assert messages.status_signed_by(arr, auth, 'controller', '/kite/controller/status')
+    assert 'hmac' not in messages.status_values(arr.status[0])
+    arr.status[0].values[0].value = 'false'   # a forged certificate
+    assert not messages.status_signed_by(arr, auth, 'controller', '/kite/controller/status')
+
+
+def test_a_key_file_others_can_read_is_refused(tmp_path):
+    path = write_key(tmp_path / 'key')
+    assert oct(os.stat(path).st_mode & 0o777) == '0o600'
+    assert len(read_key(path)) == 32
+    os.chmod(path, 0o644)
+    with pytest.raises(SettingsError, match='auth_key_file.*0600'):
+        read_key(path)
+
+
+# --------------------------------------------------------------------- the plant's clock
+
+def test_a_future_stamp_is_refused_and_never_becomes_the_reference():
+    for lockstep in (True, False):
+        judge = StampJudge(TS, lockstep=lockstep)
+        assert judge.judge(0.0, wall=0.0) is None
+        assert judge.judge(0.3, wall=0.3) is None
+        reason = judge.judge(0.3 + 999.9, wall=0.31)   # on the grid, far ahead
+        assert reason and ('ahead' in reason or 'skips' in reason)
+        assert judge.last_t == 0.3
+        assert judge.judge(0.6, wall=0.6) is None   # the real states go on
+    assert 'grid' in StampJudge(TS).judge(0.45, wall=0.0)
+
+
+def test_a_wrong_first_reference_gives_way_to_the_plant_clock_after_three_states():
+    judge = StampJudge(TS, lockstep=True)
+    assert judge.judge(1000.2, wall=0.0) is None   # the first stamp has nothing to judge by
+    refused = [judge.judge(round(0.3 * k, 9), wall=0.01 * k) for k in (10, 11, 12)]
+    assert refused[0] and refused[1] and refused[2] is None
+    assert judge.reanchors == 1 and judge.last_t == pytest.approx(3.6)
+
+
+def test_a_lockstep_stamp_ahead_of_clock_is_refused_even_as_the_first():
+    judge = StampJudge(TS, lockstep=True)
+    assert 'plant clock' in judge.judge(1000.2, wall=0.0, clock=3.0)
+    assert judge.last_t is None
+    assert judge.judge(3.0, wall=0.0, clock=3.0) is None
+
+
+def test_the_guard_raises_error_while_refusing_and_for_a_second_publisher():
+    guard = InputGuard('kite_plant', error_hold_s=10.0)
+    assert guard.diagnostic(0.0)[0] == 'OK'
+    guard.refuse('forged_commands', 'a command without a valid tag', now=1.0)
+    level, text = guard.diagnostic(5.0)
+    assert level == 'ERROR' and 'forged_commands' in text
+    assert guard.diagnostic(12.0)[0] == 'OK'
+    guard.publishers('/kite/state', ['/kite_plant', '/kite_chaos'])
+    assert guard.values()['extra_publishers'] == 1
+    assert guard.diagnostic(12.0)[0] == 'ERROR'
+
+
+# --------------------------------------------------------------------- held commands
+
+def _session(recovery_after):
+    sim = PlantSimulator(params=KiteParameters(), wind=wind_from_settings(
+        {'kind': 'constant', 'mean': 10.0}), x0=np.radians([30.0, 20.0, 170.0]), Ts=TS)
+    return PlantSession(sim, 50, recovery=RecoveryLaw(), recovery_after=recovery_after)
+
+
+def test_the_plant_flies_its_recovery_law_after_k_samples_without_a_command():
+    session = _session(recovery_after=3)
+    session.command(0.0, -10.0, 0.0, 0.01)
+    assert session.end_sample(realtime=False).source == 'controller'
+    sources = [session.end_sample(realtime=False).source for _ in range(6)]
+    assert sources == ['timeout'] * 3 + ['recovery'] * 3
+    assert session.recovery_samples == 3 and session.timeouts == 6
+    s = session.current
+    session.command(s.t, 1.0, 0.0, 0.01)
+    applied = session.end_sample(realtime=False)
+    assert applied.source == 'controller' and applied.transition.u == 1.0
+
+
+def test_without_recovery_the_held_command_stays_as_before():
+    session = _session(recovery_after=0)
+    session.command(0.0, -10.0, 0.0, 0.01)
+    session.end_sample(realtime=False)
+    assert {session.end_sample(realtime=False).transition.u for _ in range(5)} == {-10.0}
+
+
+# --------------------------------------------------------------------- chaos promises
+
+def _good_evidence() -> Evidence:
+    """A run of 100 samples whose every fault was absorbed."""
+    t = np.arange(100) * TS
+    n = len(t)
+    u = np.sin(t)
+    counts = np.where(t > 5.0, 2.0, 0.0)
+    override = (t > 12.5) & (t < 15.0)
+    return Evidence(
+        h_min=100.0, Ts=TS, heights=np.full(n, 105.0),
+        plant={'t': t, 'u_applied': u.copy(), 'command_source': np.array(
+            ['controller'] * n, dtype=object), 'timeouts': np.zeros(n),
+            'forged_commands': np.where(t > 10.0, 2.0, 0.0)},
+        monitor={'t': t, 'u': u.copy(), 'override': override.astype(float),
+                 'forged_states': np.where(t > 9.0, 4.0, counts),
+                 'forged_commands': np.where(t > 6.0, 22.0, 0.0) + counts,
+                 'rejected_states': np.zeros(n), 'rejected_commands': np.zeros(n)},
+        controller={'t': t[(t < 12.0) | (t > 15.0)],
+                    'forged_states': np.where(t > 9.0, 4.0, counts)[(t < 12.0) | (t > 15.0)],
+                    'rejected_states': np.zeros(int(np.sum((t < 12.0) | (t > 15.0))))},
+        extra_publisher_topics=['/kite/state[/kite_chaos,/kite_plant]'],
+        diagnostics_errors=[('kite_plant: command authentication',
+                             'a command refused (forged_commands); 2 input(s) refused')],
+        gaps={'recording_loss_s': 0.0, 'topics': {}}, recovered_states_t=t[t < 20.0],
+        recovery_ok=True, runner_kill={'nodes_left_after_5s': 0, 'domain_reusable': True})
+
+
+def _faults() -> list[Fault]:
+    at = {'bad_states': 5.0, 'bad_commands': 5.1, 'stale_burst': 6.0,
+          'forged_future_state': 9.0, 'stranger_commands': 10.0, 'controller_kill': 12.0,
+          'recorder_kill': 21.0}
+    return [Fault(n, a, True, {'t_s': a}) for n, a in at.items()]
+
+
+def _judge(ev):
+    return promises(ev, _faults(), restart_after_s=3.0, recorder_kill_t=21.0)[1]
+
+
+def test_every_chaos_promise_holds_on_a_run_that_absorbed_every_fault():
+    held = _judge(_good_evidence())
+    assert all(held.values()), held
+    assert len(held) == 3 + 7 + 2
+
+
+def _break(mutate):
+    ev = copy.deepcopy(_good_evidence())
+    mutate(ev)
+    return _judge(ev)
+
+
+@pytest.mark.parametrize('promise,mutate', [
+    ('min_height', lambda ev: ev.heights.__setitem__(50, 98.5)),
+    ('no_unexpected_exit', lambda ev: ev.errors.append('the monitor exited early')),
+    ('applied_inputs_are_the_gates', lambda ev: ev.plant['u_applied'].__setitem__(21, 10.0)),
+    ('fault_bad_states', lambda ev: ev.controller.update(
+        forged_states=np.zeros(len(ev.controller['t'])))),
+    ('fault_bad_commands', lambda ev: ev.monitor.update(
+        forged_commands=np.zeros(len(ev.monitor['t'])))),
+    ('fault_stale_burst', lambda ev: ev.plant['u_applied'].__setitem__(25, 10.0)),
+    ('fault_forged_future_state', lambda ev: ev.plant['timeouts'].__setitem__(
+        slice(40, None), 16.0)),
+    ('fault_forged_future_state', lambda ev: ev.monitor.update(
+        {k: v[:35] for k, v in ev.monitor.items()})),
+    ('fault_stranger_commands', lambda ev: ev.plant.update(
+        forged_commands=np.zeros(len(ev.plant['t'])))),
+    ('fault_stranger_commands', lambda ev: ev.diagnostics_errors.clear()),
+    ('fault_controller_kill', lambda ev: ev.monitor['override'].__setitem__(
+        slice(None), 0.0)),
+    ('fault_recorder_kill', lambda ev: setattr(ev, 'gaps', {'recording_loss_s': 4.8,
+                                                             'topics': {}})),
+    ('fault_recorder_kill', lambda ev: setattr(ev, 'recovered_states_t', ev.plant['t'][:30])),
+    ('fault_second_publisher', lambda ev: ev.extra_publisher_topics.clear()),
+    ('fault_runner_kill', lambda ev: ev.runner_kill.update(nodes_left_after_5s=3)),
+])
+def test_each_chaos_promise_fails_when_its_fault_is_not_absorbed(promise, mutate):
+    held = _break(mutate)
+    assert held[promise] is False
+    assert sum(not v for v in held.values()) >= 1
+
+
+def test_a_stale_command_applied_as_the_controllers_is_caught():
+    ev = _good_evidence()
+    ev.plant['u_applied'][30] = 10.0
+    assert applied_not_the_gates(ev) == [pytest.approx(9.0)]
+
+
+# --------------------------------------------------------------------- over ROS
+
+def _loop_with(tmp_path, name, inject, auth='hmac', duration=12.0):
+    """A lock-step standard_1 run with the monitor gating and a stranger on the domain
+    that calls ``inject(injector)`` once at t >= 3 s; returns (loop, record, diagnostics)."""
+    from kite_control.bag import read_run
+    cfg = RunConfig(controller='standard_1', out=tmp_path / name, duration=duration,
+                    plot=False, quiet=True, auth=auth, command_timeout=10.0)
+    loop = ClosedLoop(cfg)
+    state = {'inj': None, 'done': False}
+
+    def tick():
+        if state['inj'] is None:
+            state['inj'] = Injector(loop.domain)
+        state['inj'].spin()
+        if not state['done'] and state['inj'].t >= 3.0:
+            state['done'] = True
+            inject(state['inj'])
+
+    try:
+        loop.start()
+        loop.wait(tick)
+    finally:
+        if state['inj'] is not None:
+            state['inj'].close()
+        loop.stop()
+        loop.drop_key()
+    assert state['done'] and not loop.errors, loop.errors
+    return loop, read_run(loop.bag), read_diagnostics(loop.bag)
+
+
+def _last(series, key):
+    return float(np.nanmax(np.asarray(series.get(key, [0.0]), float)))
+
+
+@pytest.mark.parametrize('auth', ['hmac', 'off'])
+def test_a_forged_future_state_does_not_blind_the_monitor_or_the_controller(tmp_path, auth):
+    def forge(inj):
+        for _ in range(3):
+            inj.forged_future_state()
+    loop, rec, _ = _loop_with(tmp_path, f'forged_{auth}', forge, auth=auth)
+    steps = loop.steps
+    assert _last(rec.plant_status, 'timeouts') == 0
+    assert len(rec.thrust.t) == steps
+    assert float(rec.position.z.min()) >= 99.0
+    # Every real state was decided by the monitor and answered by the controller.
+    assert len({round(t / TS) for t in rec.monitor_status.t}) >= steps
+    assert len(rec.controller_status.t) >= steps
+    refused = ('forged_states',) if auth == 'hmac' else ('rejected_states',)
+    for series in (rec.monitor_status, rec.controller_status):
+        assert sum(_last(series, k) for k in refused) >= 6
+
+
+def test_a_stranger_on_the_plants_input_is_refused_counted_and_raised(tmp_path):
+    def stranger(inj):
+        for _ in range(3):
+            inj.stranger_commands()
+    loop, rec, diags = _loop_with(tmp_path, 'stranger', stranger)
+    assert _last(rec.plant_status, 'forged_commands') == 6
+    ev = evidence_from([rec], diags, 100.0, TS)
+    assert applied_not_the_gates(ev) == [] and len(ev.plant['t']) == loop.steps
+    errors = [m for n, level, m in diags if n.startswith('kite_plant') and level == 2]
+    assert any('forged_commands' in m for m in errors)
+    assert float(rec.position.z.min()) >= 99.0
