@@ -3,14 +3,15 @@ console scripts of the same names in a venv."""
 
 from glob import glob
 
-from setuptools import setup
+from setuptools import find_packages, setup
 
 PACKAGE = 'kite_towing'
 
 setup(
     name=PACKAGE,
     version='0.1.0',
-    packages=['kite_plant', 'kite_control'],
+    packages=find_packages(include=['kite_plant', 'kite_plant.*', 'kite_control',
+                                    'kite_control.*']),
     data_files=[
         ('share/ament_index/resource_index/packages', [f'resource/{PACKAGE}']),
         (f'share/{PACKAGE}', ['package.xml']),
@@ -27,20 +28,20 @@ setup(
     entry_points={
         'console_scripts': [
             # Nodes (ros2 run kite_towing <exe>)
-            'plant_node = kite_plant.plant_node:main',
-            'nmpc_node = kite_control.nmpc_node:main',
-            'recorder_node = kite_control.recorder_node:main',
-            'monitor_node = kite_control.monitor_node:main',
-            'replay_node = kite_control.replay_node:main',
+            'plant_node = kite_plant.ros.plant_node:main',
+            'nmpc_node = kite_control.nodes.nmpc_node:main',
+            'recorder_node = kite_control.nodes.recorder_node:main',
+            'monitor_node = kite_control.nodes.monitor_node:main',
+            'replay_node = kite_control.nodes.replay_node:main',
             # Commands
-            'kite-run = kite_control.run:main',
-            'kite-periodic = kite_control.periodic_cli:main',
-            'kite-study = kite_control.study:main',
-            'kite-bench = kite_control.bench:main',
-            'kite-chaos = kite_control.chaos:main',
-            'kite-replay = kite_control.replay_node:main',
-            'kite-analyze = kite_control.analyze_cli:main',
-            'kite-bag = kite_control.bag_cli:main',
+            'kite-run = kite_control.tools.run:main',
+            'kite-periodic = kite_control.tools.periodic_cli:main',
+            'kite-study = kite_control.experiments.study:main',
+            'kite-bench = kite_control.experiments.bench:main',
+            'kite-chaos = kite_control.experiments.chaos:main',
+            'kite-replay = kite_control.nodes.replay_node:main',
+            'kite-analyze = kite_control.tools.analyze_cli:main',
+            'kite-bag = kite_control.tools.bag_cli:main',
         ],
     },
 )

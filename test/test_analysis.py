@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 from matplotlib.figure import Figure
 
-from kite_control.analysis import hmin_boundary_deg, phi_theta_axes, plot_trajectory, summarize
-from kite_control.bag import (PositionSeries, RunRecord, StateSeries, StatusSeries,
+from kite_control.analysis.figures import hmin_boundary_deg, phi_theta_axes, plot_trajectory, summarize
+from kite_control.bags.reader import (PositionSeries, RunRecord, StateSeries, StatusSeries,
                               SteeringSeries, ThrustSeries, WindSeries, read_run)
 
 KEYS = {'avg_thrust_kN', 'min_height_m', 'time_below_hmin_s', 'infeasible_steps',

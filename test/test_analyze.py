@@ -14,14 +14,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from kite_control.analysis import bag_figures, summarize
-from kite_control.analysis_plots import SERIES, plot_runs
-from kite_control.analyze_cli import analyze, main
-from kite_control.bag import RunRecord, read_run
-from kite_control.bag_stats import gap_report, solver_stats
-from kite_control.nmpc import softened_status
-from kite_control.recording import BagWriter
-from kite_plant import messages as m
+from kite_control.analysis.figures import bag_figures, summarize
+from kite_control.analysis.plots import SERIES, plot_runs
+from kite_control.tools.analyze_cli import analyze, main
+from kite_control.bags.reader import RunRecord, read_run
+from kite_control.bags.info import gap_report, solver_stats
+from kite_control.solvers.nmpc import softened_status
+from kite_control.bags.writer import BagWriter
+from kite_plant.ros import messages as m
 from kite_plant import topics as T
 from test_recording import run_messages, to_cdr, write_run
 
@@ -62,7 +62,7 @@ def kite_run(tmp_path_factory):
     processes)."""
     out = tmp_path_factory.mktemp('kite_run') / 'run'
     env = dict(os.environ, PYTHONPATH=str(REPO))
-    proc = subprocess.run([sys.executable, '-m', 'kite_control.run', '--controller', 'standard_1',
+    proc = subprocess.run([sys.executable, '-m', 'kite_control.tools.run', '--controller', 'standard_1',
                            '--duration', '3', '--out', str(out), '--no-plot', '--quiet'],
                           cwd=REPO, env=env, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr[-3000:]
@@ -321,7 +321,7 @@ def test_csv_export_writes_one_file_per_topic_with_the_values(tmp_path, capsys):
 def test_csv_export_flattens_any_other_message_type(tmp_path):
     from rosbags.typesys import Stores, get_typestore
 
-    from kite_control.bag_csv import export_csv
+    from kite_control.bags.to_csv import export_csv
     store = get_typestore(Stores.ROS2_JAZZY)
     Arr = store.types['std_msgs/msg/Float64MultiArray']
     Layout, Dim = store.types['std_msgs/msg/MultiArrayLayout'], store.types[

@@ -13,11 +13,11 @@ from pathlib import Path
 import pytest
 import yaml
 
-from kite_control import recording
-from kite_control.bag_cli import main as bag_main
-from kite_control.controllers import check_design
-from kite_control.ipopt_options import check_ipopt_options, ipopt_option_list
-from kite_control.settings import ControllerSettings, design_mapping, load_controller_settings
+from kite_control.bags import writer as recording
+from kite_control.tools.bag_cli import main as bag_main
+from kite_control.design.factory import check_design
+from kite_control.design.ipopt_options import check_ipopt_options, ipopt_option_list
+from kite_control.design.settings import ControllerSettings, design_mapping, load_controller_settings
 from kite_plant.params import SettingsError
 from test_recording import write_run
 
@@ -78,13 +78,13 @@ RUN_CASES = [
 @pytest.mark.parametrize('args,texts', RUN_CASES, ids=[' '.join(a) for a, _ in RUN_CASES])
 def test_kite_run_refuses_bad_numbers_before_starting(tmp_path, args, texts):
     out = tmp_path / 'run'
-    assert_refused(call('kite_control.run', '--out', str(out), *args, cwd=tmp_path), *texts)
+    assert_refused(call('kite_control.tools.run', '--out', str(out), *args, cwd=tmp_path), *texts)
     assert not out.exists()
 
 
 @pytest.mark.parametrize('module,args', [
-    ('kite_control.run', []), ('kite_control.chaos', []),
-    ('kite_control.study', ['table2']), ('kite_control.periodic_cli', [])])
+    ('kite_control.tools.run', []), ('kite_control.experiments.chaos', []),
+    ('kite_control.experiments.study', ['table2']), ('kite_control.tools.periodic_cli', [])])
 def test_an_out_that_is_an_existing_file_is_refused(tmp_path, module, args):
     (tmp_path / 'afile').write_text('x')
     for out in ('afile', 'afile/sub'):
@@ -95,13 +95,13 @@ def test_an_out_that_is_an_existing_file_is_refused(tmp_path, module, args):
 
 def test_kite_bench_out_that_is_a_folder_is_refused(tmp_path):
     (tmp_path / 'adir').mkdir()
-    assert_refused(call('kite_control.bench', '--out', 'adir', cwd=tmp_path),
+    assert_refused(call('kite_control.experiments.bench', '--out', 'adir', cwd=tmp_path),
                    'out', 'a file path')
 
 
 def test_kite_run_domain_id_out_of_range(tmp_path):
     out = tmp_path / 'run'
-    line = assert_refused(call('kite_control.run', '--out', str(out), '--domain-id', '300',
+    line = assert_refused(call('kite_control.tools.run', '--out', str(out), '--domain-id', '300',
                                cwd=tmp_path), 'domain_id')
     assert '232' in line
     assert not out.exists()
@@ -118,19 +118,19 @@ def test_kite_run_domain_id_out_of_range(tmp_path):
 def test_kite_run_refuses_a_bad_design_file_before_starting(tmp_path, changes, texts):
     path = design_file(tmp_path, 'multistage_1', **changes)
     out = tmp_path / 'run'
-    assert_refused(call('kite_control.run', '--controller', str(path), '--out', str(out),
+    assert_refused(call('kite_control.tools.run', '--controller', str(path), '--out', str(out),
                         cwd=tmp_path), *texts)
     assert not out.exists()
 
 
 def test_the_other_commands_refuse_bad_numbers(tmp_path):
     cases = [
-        ('kite_control.study', ['table2', '--out', 'o', '--horizons', '20,x'], 'horizons'),
-        ('kite_control.study', ['table4', '--out', 'o', '--duration', 'nan'], 'duration'),
-        ('kite_control.study', ['table2', '--out', 'o', '--jobs', '0'], 'jobs'),
-        ('kite_control.periodic_cli', ['--Ts', 'nan'], 'Ts'),
-        ('kite_control.periodic_cli', ['--samples', 'x'], '--samples'),
-        ('kite_control.bench', ['--steps', '0'], '--steps'),
+        ('kite_control.experiments.study', ['table2', '--out', 'o', '--horizons', '20,x'], 'horizons'),
+        ('kite_control.experiments.study', ['table4', '--out', 'o', '--duration', 'nan'], 'duration'),
+        ('kite_control.experiments.study', ['table2', '--out', 'o', '--jobs', '0'], 'jobs'),
+        ('kite_control.tools.periodic_cli', ['--Ts', 'nan'], 'Ts'),
+        ('kite_control.tools.periodic_cli', ['--samples', 'x'], '--samples'),
+        ('kite_control.experiments.bench', ['--steps', '0'], '--steps'),
     ]
     for module, args, field in cases:
         assert_refused(call(module, *args, cwd=tmp_path), field)

@@ -14,10 +14,10 @@ import time
 import numpy as np
 import pytest
 
-from kite_control import bench
-from kite_control.bench import benchmark, format_report, main
-from kite_control.controllers import build_controller
-from kite_control.settings import load_controller_settings
+from kite_control.experiments import bench
+from kite_control.experiments.bench import benchmark, format_report, main
+from kite_control.design.factory import build_controller
+from kite_control.design.settings import load_controller_settings
 
 STEPS = 3
 SUMMARY_KEYS = {'median_s', 'p95_s', 'max_s', 'avg_thrust_kN', 'min_height_m',
@@ -33,7 +33,7 @@ def report():
     out = io.StringIO()
     with pytest.MonkeyPatch.context() as mp, contextlib.redirect_stdout(out):
         mp.setitem(sys.modules, 'do_mpc', None)          # import do_mpc -> ImportError
-        mp.delitem(sys.modules, 'kite_control.dompc_peer', raising=False)
+        mp.delitem(sys.modules, 'kite_control.experiments.dompc_peer', raising=False)
         main(['--json', '--steps', str(STEPS), '--no-fast', '--quiet'])
     return json.loads(out.getvalue())
 
@@ -89,7 +89,7 @@ def test_fast_contender_prepares_after_its_step_and_waits_are_not_counted():
     """As in the controller node: step (command out), plant sample, then the
     preparation for the next sample; time spent waiting for the background solve in
     either is left out of the controller's work per sample."""
-    from kite_control.nmpc import StepResult
+    from kite_control.solvers.nmpc import StepResult
     calls, took = [], []
 
     class Controller:
@@ -130,7 +130,7 @@ def test_realtime_fast_steps_are_paced_at_Ts_and_the_sleep_is_not_work():
     """On the real clock a sample's step starts Ts after the previous one, so the
     background solve gets the wall time it would get there; the time slept before a
     step is reported apart and not counted as the controller's work."""
-    from kite_control.nmpc import StepResult
+    from kite_control.solvers.nmpc import StepResult
     starts = []
 
     class Controller:
@@ -202,7 +202,7 @@ def test_json_ready_replaces_nan_so_the_report_is_strict_json():
 @pytest.fixture(scope='module')
 def standard_pair():
     pytest.importorskip('do_mpc')
-    from kite_control.dompc_peer import DompcNMPC
+    from kite_control.experiments.dompc_peer import DompcNMPC
     settings = load_controller_settings('standard_1')
     return build_controller(settings), DompcNMPC.from_settings(settings)
 
@@ -248,7 +248,7 @@ def test_dompc_after_warm_up_reaches_our_optimum_at_x_init(standard_pair):
 @pytest.mark.parametrize('glide', [None, 2.0], ids=['u_max', 'min_glide_ratio'])
 def test_dompc_multistage_tree_maps_onto_ours(glide):
     pytest.importorskip('do_mpc')
-    from kite_control.dompc_peer import DompcNMPC
+    from kite_control.experiments.dompc_peer import DompcNMPC
     settings = dataclasses.replace(load_controller_settings('multistage_1'),
                                    min_glide_ratio=glide)
     ours, peer = build_controller(settings), DompcNMPC.from_settings(settings)
@@ -277,7 +277,7 @@ def test_dompc_multistage_tree_maps_onto_ours(glide):
 
 def test_dompc_refuses_unequal_weights_beyond_robust_horizon_1():
     pytest.importorskip('do_mpc')
-    from kite_control.dompc_peer import DompcNMPC, UnsupportedByDompc
+    from kite_control.experiments.dompc_peer import DompcNMPC, UnsupportedByDompc
     settings = dataclasses.replace(load_controller_settings('multistage_1'), horizon=4,
                                    robust_horizon=2, weights=list(range(1, 65)))
     with pytest.raises(UnsupportedByDompc, match='robust horizon 1'):

@@ -12,14 +12,14 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from kite_control.fast_codegen import CompiledFunction
-from kite_control.fast_hpipm import HpipmOptions, ScenarioTreeQPStructure, TreeOcpQp
-from kite_control import fast_nmpc
-from kite_control.fast_nmpc import THETA_FLOOR, FastEconomicNMPC, FastNMPCOptions
-from kite_control.nmpc import EconomicNMPC, IpoptOptions
-from kite_control.settings import load_controller_settings
-from kite_control.transcription import OCPDescription
-from kite_control.tree import ScenarioTree
+from kite_control.solvers.fast.codegen import CompiledFunction
+from kite_control.solvers.fast.hpipm import HpipmOptions, ScenarioTreeQPStructure, TreeOcpQp
+from kite_control.solvers.fast import nmpc as fast_nmpc
+from kite_control.solvers.fast.nmpc import THETA_FLOOR, FastEconomicNMPC, FastNMPCOptions
+from kite_control.solvers.nmpc import EconomicNMPC, IpoptOptions
+from kite_control.design.settings import load_controller_settings
+from kite_control.ocp.transcription import OCPDescription
+from kite_control.ocp.tree import ScenarioTree
 from kite_plant.model import KiteModel
 from kite_plant.params import KiteParameters, SettingsError
 from kite_plant.simulator import PlantSimulator
@@ -656,7 +656,7 @@ def test_collocation_shooting_map_solves_the_collocation_equations_with_exact_de
     """integrator='collocation': the end state is the design's Radau collocation step
     (checked against casadi's Newton rootfinder on the same equations, to 1e-10), A and
     B are its Jacobians and H the Hessian of c + pi' F (central differences, 1e-6)."""
-    from kite_control.transcription import collocation_coefficients
+    from kite_control.ocp.transcription import collocation_coefficients
     desc = nominal_desc(N=2)
     fast = FastEconomicNMPC(desc, FastNMPCOptions(integrator='collocation', compile=False))
     f = fast._edge_map

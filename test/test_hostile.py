@@ -8,10 +8,10 @@ import os
 import numpy as np
 import pytest
 
-from kite_control.chaos import (Evidence, Fault, Injector, applied_not_the_gates,
+from kite_control.experiments.chaos import (Evidence, Fault, Injector, applied_not_the_gates,
                                 evidence_from, promises, read_diagnostics)
-from kite_control.run import ClosedLoop, RunConfig
-from kite_plant import messages
+from kite_control.tools.run import ClosedLoop, RunConfig
+from kite_plant.ros import messages
 from kite_plant.auth import Authenticator, read_key, write_key
 from kite_plant.guard import InputGuard, StampJudge
 from kite_plant.params import KiteParameters, SettingsError
@@ -227,7 +227,7 @@ def test_a_stale_command_applied_as_the_controllers_is_caught():
 def _loop_with(tmp_path, name, inject, auth='hmac', duration=12.0):
     """A lock-step standard_1 run with the monitor gating and a stranger on the domain
     that calls ``inject(injector)`` once at t >= 3 s; returns (loop, record, diagnostics)."""
-    from kite_control.bag import read_run
+    from kite_control.bags.reader import read_run
     cfg = RunConfig(controller='standard_1', out=tmp_path / name, duration=duration,
                     plot=False, quiet=True, auth=auth, command_timeout=10.0)
     loop = ClosedLoop(cfg)

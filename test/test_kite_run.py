@@ -7,12 +7,12 @@ import sys
 
 import pytest
 
-from kite_control.analysis import summarize
-from kite_control.bag import read_run
-from kite_control.run import solver_design, stop_problem
+from kite_control.analysis.figures import summarize
+from kite_control.bags.reader import read_run
+from kite_control.tools.run import solver_design, stop_problem
 from kite_plant.params import SettingsError
 
-RUN = [sys.executable, '-m', 'kite_control.run']
+RUN = [sys.executable, '-m', 'kite_control.tools.run']
 
 
 def kite_run(tmp_path, name, *args, timeout=300):
@@ -132,7 +132,7 @@ def test_bad_input_is_refused_with_the_field_before_anything_starts(tmp_path, ar
 
 def test_chaos_run_keeps_every_promise(tmp_path):
     out = tmp_path / 'chaos'
-    proc = subprocess.run([sys.executable, '-m', 'kite_control.chaos', '--controller',
+    proc = subprocess.run([sys.executable, '-m', 'kite_control.experiments.chaos', '--controller',
                            'standard_1', '--duration', '30', '--out', str(out), '--json'],
                           capture_output=True, text=True, timeout=600)
     report = json.loads(proc.stdout)
@@ -186,7 +186,7 @@ def test_a_study_stopped_by_sigterm_stops_every_run_and_node(tmp_path):
     out = tmp_path / 'study'
     # Started as a non-interactive shell starts a background job: SIGINT ignored, which
     # its children inherit.
-    proc = subprocess.Popen([sys.executable, '-m', 'kite_control.study', 'grid', str(grid),
+    proc = subprocess.Popen([sys.executable, '-m', 'kite_control.experiments.study', 'grid', str(grid),
                              '--out', str(out)], stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT, text=True,
                             preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))

@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from kite_control.monitor import ERROR, OK, WARN, HeightMonitor, MonitorSettings
+from kite_control.safety.monitor import ERROR, OK, WARN, HeightMonitor, MonitorSettings
 from kite_plant.params import KiteParameters, SettingsError
 from kite_plant.simulator import PlantSimulator
 from kite_plant.wind import ConstantWind

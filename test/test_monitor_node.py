@@ -6,8 +6,8 @@ import pytest
 import rclpy
 from rclpy.parameter import Parameter
 
-from kite_control.monitor_node import MonitorNode
-from kite_plant import messages
+from kite_control.nodes.monitor_node import MonitorNode
+from kite_plant.ros import messages
 
 # 257 m high, flying up: safe under every parameter of the box.
 SAFE = [math.radians(40.0), 0.0, 0.0]

@@ -7,13 +7,13 @@ import pytest
 
 
 @pytest.mark.parametrize('module,param,expected', [
-    ('kite_plant.plant_node', 'E0:=50.0', 'E0 out of range Min: 0.5, Max: 30.0, value: 50.0'),
-    ('kite_plant.plant_node', 'Ts:=5', "'Ts' to '5' of type 'INTEGER', expecting type 'DOUBLE'"),
-    ('kite_plant.plant_node', 'clock_mode:=fast', "clock_mode = 'fast' is invalid"),
-    ('kite_plant.plant_node', 'x0_deg:=[1.0,2.0]', 'x0_deg = [1.0, 2.0] is invalid'),
-    ('kite_control.nmpc_node', 'design:=nope', "design = 'nope' is invalid: allowed one of"),
-    ('kite_control.monitor_node', 'E0_range:=[7.0,3.0]', 'E0_range'),
-    ('kite_control.monitor_node', 'h_min:=-5.0', 'h_min out of range'),
+    ('kite_plant.ros.plant_node', 'E0:=50.0', 'E0 out of range Min: 0.5, Max: 30.0, value: 50.0'),
+    ('kite_plant.ros.plant_node', 'Ts:=5', "'Ts' to '5' of type 'INTEGER', expecting type 'DOUBLE'"),
+    ('kite_plant.ros.plant_node', 'clock_mode:=fast', "clock_mode = 'fast' is invalid"),
+    ('kite_plant.ros.plant_node', 'x0_deg:=[1.0,2.0]', 'x0_deg = [1.0, 2.0] is invalid'),
+    ('kite_control.nodes.nmpc_node', 'design:=nope', "design = 'nope' is invalid: allowed one of"),
+    ('kite_control.nodes.monitor_node', 'E0_range:=[7.0,3.0]', 'E0_range'),
+    ('kite_control.nodes.monitor_node', 'h_min:=-5.0', 'h_min out of range'),
 ])
 def test_bad_parameter_stops_the_node_with_one_line(module, param, expected):
     proc = subprocess.run([sys.executable, '-m', module, '--ros-args', '-p', param],

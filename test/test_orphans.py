@@ -21,8 +21,8 @@ from pathlib import Path
 import pytest
 import yaml
 
-from kite_control.launch import DomainLock, check_domain_id, domain_in_use
-from kite_control.orphans import (FLYING_LINE, kill_runner_check, kite_run_argv,
+from kite_control.tools.launch import DomainLock, check_domain_id, domain_in_use
+from kite_control.tools.orphans import (FLYING_LINE, kill_runner_check, kite_run_argv,
                                   processes_with, wait_for_log_line, wait_until_gone)
 from kite_plant.params import SettingsError
 
@@ -183,7 +183,7 @@ def start_study(tmp_path: Path, duration: float) -> tuple[subprocess.Popen, Path
     grid.write_text(yaml.safe_dump({'controllers': ['standard_1'], 'duration': duration,
                                     'cases': [{'E0': 5.0, 'c_tilde': 0.028, 'id': 'one'}]}))
     out = tmp_path / 'study'
-    proc = subprocess.Popen([sys.executable, '-m', 'kite_control.study', 'grid', str(grid),
+    proc = subprocess.Popen([sys.executable, '-m', 'kite_control.experiments.study', 'grid', str(grid),
                              '--out', str(out)], stdout=subprocess.DEVNULL,
                             stderr=subprocess.DEVNULL, stdin=subprocess.DEVNULL)
     plant_log = out / 'runs' / 'standard_1__one' / 'logs' / 'plant.log'

@@ -21,11 +21,11 @@ from mcap_ros2.decoder import DecoderFactory
 from rosbags.highlevel import AnyReader
 from rosbags.typesys import Stores, get_typestore
 
-from kite_control.bag import BagReadError, read_run
-from kite_control.recording import (BagWriter, OutputExistsError, OutputNotWritableError,
+from kite_control.bags.reader import BagReadError, read_run
+from kite_control.bags.writer import (BagWriter, OutputExistsError, OutputNotWritableError,
                                     UnknownMessageTypeError, UnknownTopicError,
                                     parse_topic_specs, recover)
-from kite_plant import messages as m
+from kite_plant.ros import messages as m
 from kite_plant import topics as T
 
 STORE = get_typestore(Stores.ROS2_JAZZY)
@@ -209,7 +209,7 @@ def test_chunks_span_less_than_max_chunk_seconds_of_message_time(tmp_path):
 
 KILLED_WRITER = textwrap.dedent('''
     import sys, time
-    from kite_control.recording import BagWriter
+    from kite_control.bags.writer import BagWriter
     from rosbags.typesys import Stores, get_typestore
     store = get_typestore(Stores.ROS2_JAZZY)
     W = store.types['geometry_msgs/msg/WrenchStamped']
@@ -330,7 +330,7 @@ def test_recorder_node_records_published_messages(tmp_path):
     from rosgraph_msgs.msg import Clock
     from sensor_msgs.msg import JointState
 
-    from kite_control.recorder_node import RecorderNode
+    from kite_control.nodes.recorder_node import RecorderNode
 
     bag = tmp_path / 'node_bag'
     context = rclpy.Context()
@@ -390,7 +390,7 @@ def test_recorder_process_closes_the_bag_on_signal(tmp_path, sig):
     bag = tmp_path / 'sig_bag'
     env = dict(os.environ, ROS_DOMAIN_ID=str(101 + (os.getpid() + 1) % 100))
     proc = subprocess.Popen(
-        [sys.executable, '-m', 'kite_control.recorder_node', '--ros-args',
+        [sys.executable, '-m', 'kite_control.nodes.recorder_node', '--ros-args',
          '-p', f'output:={bag}'], cwd=REPO, env=env, stdout=subprocess.PIPE,
         stderr=subprocess.PIPE, text=True)
     try:

@@ -13,10 +13,10 @@ import numpy as np
 import pytest
 import yaml
 
-from kite_control.bag import (PositionSeries, RunRecord, StateSeries, StatusSeries,
+from kite_control.bags.reader import (PositionSeries, RunRecord, StateSeries, StatusSeries,
                               ThrustSeries, WindSeries, merge_runs, read_run)
-from kite_control.bag_stats import offered_qos
-from kite_control.recording_gaps import index_ranges, recording_gaps
+from kite_control.bags.info import offered_qos
+from kite_control.bags.gaps import index_ranges, recording_gaps
 from kite_plant import topics as T
 from test_recording import write_run
 
@@ -98,9 +98,9 @@ def test_merge_runs_sorts_by_stamp_and_keeps_a_message_in_both_bags_once(tmp_pat
 
 
 def test_a_history_message_is_logged_at_its_publication_never_after_now():
-    from kite_control.recorder_node import cdr_stamp_ns, log_time_ns
+    from kite_control.nodes.recorder_node import cdr_stamp_ns, log_time_ns
     from test_recording import to_cdr
-    from kite_plant import messages as m
+    from kite_plant.ros import messages as m
     assert cdr_stamp_ns(to_cdr(m.state_msg(40.5, [0.1, 0.2, 0.3]))) == 40_500_000_000
     live = {'source_timestamp': 1_000_000, 'received_timestamp': 2_000_000}
     late = {'source_timestamp': 1_000_000, 'received_timestamp': 3_000_000_000}
@@ -132,8 +132,8 @@ def killed_recorder_run(tmp_path_factory):
     """A lock-step closed loop (standard_1, 60 s: about 6 s of wall time in flight) whose
     recorder is SIGKILLed at t = 6 s; 2 s of wall time later a durable recorder
     (``recorder_2``) and a volatile one (``recorder_3``, ``durable: false``) start."""
-    from kite_control.recording import recover
-    from kite_control.run import ClosedLoop, RunConfig
+    from kite_control.bags.writer import recover
+    from kite_control.tools.run import ClosedLoop, RunConfig
     out = tmp_path_factory.mktemp('loss') / 'run'
     loop = ClosedLoop(RunConfig(controller='standard_1', out=out, duration=60.0, quiet=True,
                                 plot=False))
@@ -196,7 +196,7 @@ def test_a_restarted_durable_recorder_gets_every_sample_it_missed(killed_recorde
 
 def test_a_recorder_without_history_leaves_a_hole_that_is_reported(killed_recorder_run):
     loop, bags, _, _ = killed_recorder_run
-    from kite_control.run import run_summary
+    from kite_control.tools.run import run_summary
     first, third = read_run(loop.bag), read_run(bags['volatile'])
     gaps = recording_gaps([first, third], loop.cfg.Ts, loop.steps)
     g = gaps.topics[T.STATE]
@@ -215,7 +215,7 @@ def test_a_recorder_without_history_leaves_a_hole_that_is_reported(killed_record
 def test_kite_analyze_reports_the_samples_a_run_folder_bag_lacks(tmp_path, capsys):
     import json
 
-    from kite_control.analyze_cli import main
+    from kite_control.tools.analyze_cli import main
     from test_analyze import write_steps
     run = tmp_path / 'run'
     write_steps(run / 'bag', 12, skip={4, 5})  # the run had 15 samples: 12..14 lost too

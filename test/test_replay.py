@@ -18,11 +18,11 @@ from rosbags.highlevel import AnyReader
 from rosbags.interfaces import Qos, QosDurability, QosHistory, QosLiveliness, QosReliability, \
     QosTime
 
-from kite_control.recording import DEFAULT_QOS, BagWriter
-from kite_control.replay import (DEFAULT_DEPTH, BagMessage, Playback, Recording, ReplayOptions,
+from kite_control.bags.writer import DEFAULT_QOS, BagWriter
+from kite_control.bags.replay import (DEFAULT_DEPTH, BagMessage, Playback, Recording, ReplayOptions,
                                  TopicInfo, adapt_qos, build_schedule, load_recording,
                                  parse_remap)
-from kite_plant import messages as m
+from kite_plant.ros import messages as m
 from kite_plant import topics as T
 from kite_plant.params import SettingsError
 from test_recording import run_messages, to_cdr
@@ -192,7 +192,7 @@ def _env(offset: int) -> dict[str, str]:
 
 
 def replay(bag: Path, *args: str, offset: int) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, '-m', 'kite_control.replay_node', str(bag), *args],
+    return subprocess.Popen([sys.executable, '-m', 'kite_control.nodes.replay_node', str(bag), *args],
                             cwd=REPO, env=_env(offset), stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
 
@@ -300,7 +300,7 @@ def test_replay_clock_drives_a_sim_time_recorder_to_the_bag_time(tmp_path):
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.parameter import Parameter
 
-    from kite_control.recorder_node import RecorderNode
+    from kite_control.nodes.recorder_node import RecorderNode
 
     topics = (T.STATE, T.WIND, T.THRUST)
     bag, again = tmp_path / 'bag', tmp_path / 'again'
@@ -445,7 +445,7 @@ def test_kite_replay_gives_one_line_errors_for_bad_input(tmp_path, capsys):
         ([str(tmp_path / 'empty')], 'is not a rosbag2 directory: no metadata.yaml'),
         ([str(killed)], "kite-bag recover"),
     ]
-    from kite_control.replay_node import main
+    from kite_control.nodes.replay_node import main
     for argv, message in cases:
         with pytest.raises(SystemExit) as exit_info:
             main(argv)  # each fails before ROS starts

@@ -2,8 +2,8 @@
 
 import pytest
 
-from kite_control.controllers import build_controller, fast_options
-from kite_control.settings import ControllerSettings, load_controller_settings
+from kite_control.design.factory import build_controller, fast_options
+from kite_control.design.settings import ControllerSettings, load_controller_settings
 from kite_plant.params import SettingsError
 
 SPEC_DESIGNS = {

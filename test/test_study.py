@@ -7,11 +7,11 @@ from pathlib import Path
 
 import pytest
 
-from kite_control.run import RunConfig
-from kite_control import study
-from kite_control.study import clean
+from kite_control.tools.run import RunConfig
+from kite_control.experiments import study
+from kite_control.experiments.study import clean
 
-STUDY = [sys.executable, '-m', 'kite_control.study']
+STUDY = [sys.executable, '-m', 'kite_control.experiments.study']
 
 
 def test_grid_study_runs_each_case_once_writes_the_tables_and_resumes(tmp_path):
@@ -41,7 +41,7 @@ def test_grid_study_runs_each_case_once_writes_the_tables_and_resumes(tmp_path):
     assert json.loads((out / 'grid.json').read_text())['runs'] == table['runs']
     # Each run records the code that made it; a run made by other code is reported as
     # such on resume, and run again with --rerun-other-code.
-    from kite_control.provenance import code_fingerprint
+    from kite_control.tools.provenance import code_fingerprint
     first_run = out / 'runs' / table['runs'][0]['run_id'] / 'run.json'
     recorded = json.loads(first_run.read_text())
     assert recorded['code'] == code_fingerprint() and len(recorded['code']['sources_sha256']) == 64
@@ -99,7 +99,7 @@ def test_a_run_with_a_command_timeout_is_not_kept():
 def test_table4_average_rows_follow_the_rule_and_the_published_cases(tmp_path):
     """The average-performance row is over the cases where no controller went
     infeasible; the second row over the published study's seven cases, inf. or not."""
-    from kite_control.study import (TABLE4_CASES, TABLE4_PUBLISHED_EXCLUDED, StudyRun,
+    from kite_control.experiments.study import (TABLE4_CASES, TABLE4_PUBLISHED_EXCLUDED, StudyRun,
                                     tabulate)
     runs, summaries = [], []
     for E0, c in TABLE4_CASES:
@@ -159,7 +159,7 @@ def test_the_run_files_kept_in_docs_are_not_ignored_by_git():
 def test_grid_cases_that_differ_in_the_initial_state_alone_get_their_own_runs_and_rows(tmp_path):
     """An ensemble over initial states: two cases with the same plant need their own
     ids (else they would share run folders), and each keeps its own row in the table."""
-    from kite_control.study import StudyRun, load_grid, tabulate
+    from kite_control.experiments.study import StudyRun, load_grid, tabulate
     from kite_plant.params import SettingsError
     grid = tmp_path / 'grid.yaml'
     cases = ('  - {E0: 5.0, c_tilde: 0.028, x0_deg: [19.95, 30, 0]}\n'

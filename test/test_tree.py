@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from kite_control.tree import ScenarioTree
+from kite_control.ocp.tree import ScenarioTree
 from kite_plant.params import SettingsError
 
 CORNERS = {'E0': [3.0, 7.0], 'c_tilde': [0.005, 0.04], 'v0': [5.0, 15.0]}

@@ -2,9 +2,9 @@
 against IPOPT from the same plan, at given samples of a multistage_1_fast loop on E0 = 7,
 c_tilde = 0.005. `python conv.py 43 56`."""
 import sys, json, numpy as np
-from kite_control.controllers import build_controller
-from kite_control.settings import load_controller_settings
-from kite_control.transcription import THRUST_SCALE
+from kite_control.design.factory import build_controller
+from kite_control.design.settings import load_controller_settings
+from kite_control.ocp.transcription import THRUST_SCALE
 from kite_plant.params import KiteParameters
 from kite_plant.simulator import PlantSimulator
 from kite_plant.wind import SinusoidWind

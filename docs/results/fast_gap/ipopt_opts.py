@@ -3,8 +3,8 @@ L_multistage_1_7_0.005.json) with IPOPT option variants: iterations, time and th
 difference of the first input from the design's own settings. `python ipopt_opts.py`."""
 from pathlib import Path
 import sys, json, time, dataclasses, numpy as np
-from kite_control.controllers import build_controller
-from kite_control.settings import load_controller_settings
+from kite_control.design.factory import build_controller
+from kite_control.design.settings import load_controller_settings
 a = json.load(open(Path(__file__).with_name('L_multistage_1_7_0.005.json')))
 X = [np.array(x) for x in a['x'][:40]]
 base = load_controller_settings('multistage_1')

@@ -2,8 +2,8 @@
 step, plant, prepare. `python loop.py DESIGN E0 C_TILDE STEPS OUT.json` prints the running
 average thrust and writes u, thrust, height, status and states per step."""
 import sys, json, time, numpy as np
-from kite_control.controllers import build_controller
-from kite_control.settings import load_controller_settings
+from kite_control.design.factory import build_controller
+from kite_control.design.settings import load_controller_settings
 from kite_plant.params import KiteParameters
 from kite_plant.simulator import PlantSimulator
 from kite_plant.wind import SinusoidWind

@@ -2,9 +2,9 @@
 measured state from the plan the fast step started from: first inputs and objectives side by
 side. `python shadow.py multistage_1_fast 7 0.005 60` (shadow_E0-7_c_tilde-0.005.log)."""
 import sys, json, numpy as np
-from kite_control.controllers import build_controller
-from kite_control.settings import load_controller_settings
-from kite_control.nmpc import EconomicNMPC
+from kite_control.design.factory import build_controller
+from kite_control.design.settings import load_controller_settings
+from kite_control.solvers.nmpc import EconomicNMPC
 from kite_plant.params import KiteParameters
 from kite_plant.simulator import PlantSimulator
 from kite_plant.wind import SinusoidWind

@@ -7,11 +7,11 @@ predicted thrust (by more than 1 N) is flown. `mode` two: both starts; one: the 
     PYTHONPATH=. python docs/results/two_start/two_start.py multistage_1 E0 C_TILDE STEPS OUT.json two|one
 """
 import sys, json, time, dataclasses, numpy as np
-from kite_control.controllers import build_controller
-from kite_control.settings import load_controller_settings
-from kite_control.nmpc import EconomicNMPC, tree_guess_from, SOFT_VIOLATION_TOL_M
-from kite_control.tree import ScenarioTree
-from kite_control.transcription import trajectories
+from kite_control.design.factory import build_controller
+from kite_control.design.settings import load_controller_settings
+from kite_control.solvers.nmpc import EconomicNMPC, tree_guess_from, SOFT_VIOLATION_TOL_M
+from kite_control.ocp.tree import ScenarioTree
+from kite_control.ocp.transcription import trajectories
 from kite_plant.params import KiteParameters
 from kite_plant.simulator import PlantSimulator
 from kite_plant.wind import SinusoidWind

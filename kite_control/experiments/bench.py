@@ -1,0 +1,651 @@
+"""``kite-bench``: this project's per-step NMPC solve beside do-mpc's, on one problem, in one run.
+
+For each design (``standard_1``, ``multistage_1``) every available implementation flies
+its own closed loop against its own copy of the same plant:
+
+- **ours, IPOPT path** (always): ``build_controller(settings)``, the design as configured;
+- **ours, fast path** (when :mod:`kite_control.solvers.fast.nmpc` imports and builds): the
+  design's ``<name>_fast`` variant when one is shipped (``standard_1_fast``,
+  ``multistage_1_fast``: real-time iterations with the full IPOPT solve in a background
+  thread), else the design with ``solver: {backend: fast}``; its ``prepare()`` (no
+  measurement needed) is timed apart from ``step()``. By default it runs as under
+  ``kite-run --clock realtime`` (``--fast-clock realtime``): no step waits for IPOPT, a
+  step outside the fast path's tolerances flies the fast iterate, and its steps are paced
+  at Ts (a step starts no sooner than Ts after the previous one), so the background solve
+  gets the wall time it gets on the real clock. With
+  ``--fast-clock lockstep`` such steps are re-solved by IPOPT, and the time a step or a
+  preparation waits for the background solve (work done on another core, reported on
+  its own) is not counted as the controller's work per sample. As in the controller
+  node, the preparation for the next sample runs after the step's command is out;
+- **do-mpc** (when installed): :class:`kite_control.experiments.dompc_peer.DompcNMPC`, do-mpc's MPC
+  built to the same formulation (model, horizon, Radau degree and elements, scenarios,
+  stage cost, height constraint on samples 1..N, bounds, IPOPT tol and MUMPS).
+
+The plant is :class:`kite_plant.simulator.PlantSimulator` (CVODES) for all: true
+E0 = 5, c_tilde = 0.028, wind v0(t) = 10 + 5 sin(0.2 pi t) m/s, x_init = [20, 30, 0] deg,
+Ts = 0.3 s, 500 steps (150 s) by default. Every controller solves t = 0 once, untimed,
+before its timed loop starts at t = 0 (do-mpc's cold start from its constant guess is
+the slow, often failing one; its iterations and status are printed). The implementations
+take their steps in turn, the order rotating each step, so machine load hits them alike:
+compare the ratios, not the absolute times.
+
+Per implementation: the wall time of the controller's work per sample [s] (``step()``, plus
+``prepare()`` on the fast path; median, p95, max), the solver's own time, iterations, the
+closed loop's average thrust [kN], minimum height [m], time below h_min [s] and the
+failed, infeasible and fallback steps. ``--json`` prints::
+
+    {"ours": {"standard_1": {"median_s", "p95_s", "max_s", "avg_thrust_kN", ...,
+                             "path": "ipopt" | "fast"}, "multistage_1": {...}},
+     "do_mpc": {...same...} or null,
+     "ratio_do_mpc_over_ours": {"standard_1": median ratio or null, "multistage_1": ...},
+     "ours_paths": {"ipopt": {...}, "fast": {...} or null}, "ratios": {...}, "notes": {...},
+     "config": {...}}
+
+``ours`` holds, per design, the fastest (lowest median) of our paths that ran.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import importlib
+import json
+import math
+import signal
+import sys
+import time
+import traceback
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from kite_control.analysis.figures import HEIGHT_TOLERANCE_M
+from kite_control.tools.cli import OneLineParser, check_out_file
+from kite_control.design.factory import build_controller
+from kite_control.solvers.nmpc import StepResult
+from kite_control.design.settings import ControllerSettings, available_designs, load_controller_settings
+from kite_plant.params import KiteParameters, SettingsError
+from kite_plant.simulator import DEFAULT_X_INIT_DEG, PlantSimulator
+from kite_plant.wind import SinusoidWind
+
+DESIGNS = ('standard_1', 'multistage_1')
+DEFAULT_STEPS = 500
+MAX_STEPS = 100_000
+INSTALL_HINT = ('pip install .[bench]  (or: pip install -r requirements-bench.txt)')
+TRUE_E0 = 5.0
+TRUE_C_TILDE = 0.028
+WIND = SinusoidWind(mean=10.0, amplitude=5.0, frequency=0.1)
+PATHS = ('ipopt', 'fast')
+#: How the fast path runs: as in real time (a step outside its tolerances flies the fast
+#: iterate, a late background solve is dropped) or in lock-step (such a step
+#: is re-solved by IPOPT, the preparation waits for the background solve).
+FAST_CLOCKS = ('realtime', 'lockstep')
+PROGRESS_EVERY_S = 30.0  # a progress line at least this often [s]
+
+
+# ---------------------------------------------------------------------------- contenders
+@dataclass
+class Contender:
+    """One implementation flying one closed loop.
+
+    ``key``: ``ours_ipopt``, ``ours_fast`` or ``do_mpc``. ``solver_time`` gives the
+    solver's own time of the last step [s]. ``prepare`` is the fast path's
+    measurement-free preparation, called (and timed) before each ``step``.
+    """
+
+    key: str
+    label: str
+    controller: Any
+    plant: PlantSimulator
+    setup_s: float
+    solver_time: Callable[[StepResult], float]
+    prepare: Callable[[], None] | None = None
+    #: Real-time pacing [s]: a step starts no sooner than this after the previous one, as
+    #: on the wall clock (the background IPOPT solve gets the sample it would get there).
+    pace_s: float | None = None
+    size: dict = field(default_factory=dict)
+    warmup: dict = field(default_factory=dict)
+    error: str | None = None
+    results: list[StepResult] = field(default_factory=list)
+    step_s: list[float] = field(default_factory=list)       # prepare + step [s]
+    wait_s: list[float] = field(default_factory=list)       # of prepare: background wait
+    feedback_s: list[float] = field(default_factory=list)   # step() alone [s]
+    solver_s: list[float] = field(default_factory=list)
+    thrust_N: list[float] = field(default_factory=list)
+    heights_m: list[float] = field(default_factory=list)
+    paced_s: list[float] = field(default_factory=list)      # time slept before each step
+    _last_start: float | None = field(default=None, init=False, repr=False)  # of the last step
+
+    def take_step(self) -> None:
+        """One timed step of the controller, one plant sample, then (fast path) the
+        timed preparation for the next sample, in the order the controller node keeps:
+        the command goes out first, the preparation runs while the plant flies."""
+        slept = 0.0
+        if self.pace_s is not None and self._last_start is not None:
+            slept = max(self._last_start + self.pace_s - time.perf_counter(), 0.0)
+            if slept > 0.0:
+                time.sleep(slept)
+        self._last_start = time.perf_counter()
+        self.paced_s.append(slept)
+        x = self.plant.current.y
+        t0 = time.perf_counter()
+        r = self.controller.step(x)
+        t_step = time.perf_counter() - t0
+        # In lock-step the step or the preparation may wait for the background IPOPT
+        # solve (another core's work, timed on its own): the foreground work excludes it.
+        wait_step = float(getattr(self.controller, 'last_wait_s', 0.0)) if self.prepare else 0.0
+        tr = self.plant.step(r.u)
+        t_prep = wait_prep = 0.0
+        if self.prepare is not None:
+            t0 = time.perf_counter()
+            self.prepare()
+            t_prep = time.perf_counter() - t0
+            wait_prep = float(getattr(self.controller, 'last_wait_s', 0.0))
+        self.results.append(r)
+        self.feedback_s.append(t_step - wait_step)
+        self.wait_s.append(wait_step + wait_prep)
+        self.step_s.append(t_step - wait_step + t_prep - wait_prep)
+        self.solver_s.append(float(self.solver_time(r)))
+        self.thrust_N.append(tr.thrust)
+        self.heights_m.append(tr.next.height)
+
+
+def make_plant(Ts: float) -> PlantSimulator:
+    """The true plant of the benchmark (the same for every implementation)."""
+    return PlantSimulator(params=KiteParameters(E0=TRUE_E0, c_tilde=TRUE_C_TILDE), wind=WIND,
+                          x0=np.radians(DEFAULT_X_INIT_DEG), Ts=Ts)
+
+
+def fast_settings(settings: ControllerSettings) -> ControllerSettings:
+    """The design on the fast path: its ``<name>_fast`` design when one is shipped
+    (e.g. ``multistage_1_fast``), else the design with ``solver: {backend: fast}``."""
+    if f'{settings.name}_fast' in available_designs():
+        return load_controller_settings(f'{settings.name}_fast')
+    return dataclasses.replace(settings, solver=dataclasses.replace(
+        settings.solver, backend='fast', options={**settings.solver.options, 'fast': {}}))
+
+
+def _reason(err: BaseException) -> str:
+    return f'{type(err).__name__}: {err}'
+
+
+def _nlp_size(controller: Any) -> dict:
+    nlp = getattr(controller, 'nlp', None)
+    if nlp is not None and hasattr(nlp, 'lbw'):
+        return {'n_variables': int(nlp.lbw.size), 'n_constraints': int(nlp.lbg.size)}
+    if hasattr(controller, 'n_variables'):
+        return {'n_variables': controller.n_variables, 'n_constraints': controller.n_constraints}
+    return {}
+
+
+def build_contenders(settings: ControllerSettings, use_fast: bool, use_dompc: bool,
+                     notes: dict[str, str], log: Callable[[str], None],
+                     fast_clock: str = 'realtime') -> list[Contender]:
+    """The implementations available for ``settings``; why others are missing goes to
+    ``notes`` (keys ``fast``, ``do_mpc``). ``fast_clock``: the fast path runs as under
+    ``kite-run --clock`` (``realtime``: no step or preparation waits for IPOPT)."""
+    out: list[Contender] = []
+    name = settings.name
+    ipopt_settings = dataclasses.replace(
+        settings, solver=dataclasses.replace(settings.solver, backend='ipopt'))
+    t0 = time.perf_counter()
+    ctrl = build_controller(ipopt_settings)
+    out.append(Contender('ours_ipopt', 'ours (IPOPT)', ctrl, make_plant(settings.Ts),
+                         time.perf_counter() - t0, lambda r: r.solve_time_s,
+                         size=_nlp_size(ctrl)))
+    log(f'[{name}] ours (IPOPT) built in {out[-1].setup_s:.1f} s')
+
+    if use_fast:
+        try:
+            importlib.import_module('kite_control.solvers.fast.nmpc')  # the optional path
+        except Exception as err:  # noqa: BLE001 (any import failure means "not available")
+            notes['fast'] = f'kite_control.solvers.fast.nmpc does not import ({_reason(err)})'
+        else:
+            try:
+                t0 = time.perf_counter()
+                fast = build_controller(fast_settings(settings),
+                                        realtime=fast_clock == 'realtime')
+                setup = time.perf_counter() - t0
+            except Exception as err:  # noqa: BLE001
+                notes[f'fast.{name}'] = f'the fast path does not build ({_reason(err)})'
+            else:
+                prepare = getattr(fast, 'prepare', None)
+                out.append(Contender('ours_fast', 'ours (fast)', fast, make_plant(settings.Ts),
+                                     setup, lambda r: r.solve_time_s,
+                                     prepare=prepare if callable(prepare) else None,
+                                     pace_s=settings.Ts if fast_clock == 'realtime' else None,
+                                     size=_nlp_size(fast)))
+                log(f'[{name}] ours (fast) built in {setup:.1f} s')
+    else:
+        notes['fast'] = 'skipped (--no-fast)'
+
+    if use_dompc:
+        try:
+            from kite_control.experiments.dompc_peer import DOMPC_VERSION, DompcNMPC  # noqa: PLC0415
+        except ImportError as err:
+            notes['do_mpc'] = (f'do-mpc is not installed ({_reason(err)}); install it with '
+                               f'{INSTALL_HINT}')
+        else:
+            try:
+                log(f'[{name}] building do-mpc {DOMPC_VERSION} (multi-stage takes a while) ...')
+                peer = DompcNMPC.from_settings(settings)
+            except Exception as err:  # noqa: BLE001
+                notes[f'do_mpc.{name}'] = f'do-mpc could not build this design ({_reason(err)})'
+            else:
+                out.append(Contender('do_mpc', f'do-mpc {DOMPC_VERSION}', peer,
+                                     make_plant(settings.Ts), peer.setup_time_s,
+                                     lambda r, p=peer: p.last_solver_time_s,
+                                     size=_nlp_size(peer)))
+                log(f'[{name}] do-mpc built in {peer.setup_time_s:.1f} s')
+    else:
+        notes['do_mpc'] = 'skipped (--no-dompc)'
+    return out
+
+
+# ---------------------------------------------------------------------------- running
+def warm_up(c: Contender) -> None:
+    """Solve t = 0 once, untimed (the cold start), and keep what it took."""
+    x = c.plant.current.y
+    t0 = time.perf_counter()
+    try:
+        r = c.controller.step(x)
+        if c.prepare is not None:
+            c.prepare()
+    except Exception as err:  # noqa: BLE001 (one contender failing must not end the run)
+        c.error = f'warm-up: {_reason(err)}'
+        c.warmup = {'error': c.error, 'traceback': traceback.format_exc(limit=3)}
+        return
+    c.warmup = {'time_s': time.perf_counter() - t0, 'iterations': r.iterations,
+                'status': r.status, 'success': r.success}
+
+
+def run_design(settings: ControllerSettings, steps: int, use_fast: bool, use_dompc: bool,
+               notes: dict[str, str], log: Callable[[str], None],
+               fast_clock: str = 'realtime') -> list[Contender]:
+    """Build, warm up and run every contender of one design, steps interleaved."""
+    contenders = build_contenders(settings, use_fast, use_dompc, notes, log, fast_clock)
+    for c in contenders:
+        warm_up(c)
+        w = c.warmup
+        if c.error:
+            log(f'[{settings.name}] {c.label}: {c.error}')
+        else:
+            log(f"[{settings.name}] {c.label}: warm-up solve at t = 0 (untimed): "
+                f"{w['iterations']} iterations, {w['time_s']:.2f} s, {w['status']}")
+    t_start = t_last = time.perf_counter()
+    every = max(1, steps // 10)
+    try:
+        for k in range(steps):
+            live = [c for c in contenders if c.error is None]
+            if not live:
+                break
+            if StopRequest.requested:
+                raise KeyboardInterrupt
+            shift = k % len(live)
+            for c in live[shift:] + live[:shift]:
+                try:
+                    c.take_step()
+                except Exception as err:  # noqa: BLE001
+                    c.error = f'step {k}: {_reason(err)}'
+                    log(f'[{settings.name}] {c.label} stopped: {c.error}')
+            now = time.perf_counter()
+            if (k + 1) % every == 0 or k + 1 == steps or now - t_last > PROGRESS_EVERY_S:
+                t_last = now
+                parts = ', '.join(f'{c.label} {np.median(c.step_s):.3f} s'
+                                  for c in live if c.step_s)
+                log(f'[{settings.name}] step {k + 1}/{steps} '
+                    f'({time.perf_counter() - t_start:.0f} s): median so far {parts}')
+    except KeyboardInterrupt:
+        # Ctrl-C / SIGTERM: report the steps taken so far.
+        done = min((len(c.results) for c in contenders), default=0)
+        log(f'[{settings.name}] interrupted after {done} steps: reporting what ran')
+        raise BenchInterrupted(contenders) from None
+    return contenders
+
+
+class StopRequest:
+    """Set by SIGINT / SIGTERM during the timed loop; checked between steps (a signal must
+    not raise inside IPOPT: casadi would turn it into a failed solve)."""
+
+    requested = False
+
+    @classmethod
+    def handler(cls, signum: int, frame: Any) -> None:
+        cls.requested = True
+
+
+class BenchInterrupted(Exception):
+    """The run was interrupted inside a design's loop; ``contenders`` hold its steps."""
+
+    def __init__(self, contenders: list[Contender]) -> None:
+        super().__init__('interrupted')
+        self.contenders = contenders
+
+
+def _stats(values: list[float]) -> dict[str, float | None]:
+    v = np.asarray(values, dtype=float)
+    v = v[np.isfinite(v)]
+    if not v.size:
+        return {'median': None, 'p95': None, 'max': None, 'mean': None}
+    return {'median': float(np.median(v)), 'p95': float(np.percentile(v, 95)),
+            'max': float(np.max(v)), 'mean': float(np.mean(v))}
+
+
+def summarize(c: Contender, h_min: float, Ts: float) -> dict[str, Any]:
+    """The figures of one contender's closed loop (plain Python numbers)."""
+    total, fb, solver = _stats(c.step_s), _stats(c.feedback_s), _stats(c.solver_s)
+    res = c.results
+    n = len(res)
+    heights = np.asarray([c.plant.model.height_value(c.plant.x0)] + c.heights_m, dtype=float)
+    infeasible = sum(r.infeasible for r in res)
+    out: dict[str, Any] = {
+        'implementation': c.label,
+        'path': {'ours_ipopt': 'ipopt', 'ours_fast': 'fast', 'do_mpc': 'do-mpc'}[c.key],
+        'steps': n,
+        'median_s': total['median'], 'p95_s': total['p95'], 'max_s': total['max'],
+        'mean_s': total['mean'],
+        'feedback_median_s': fb['median'], 'feedback_p95_s': fb['p95'],
+        'feedback_max_s': fb['max'],
+        'solver_median_s': solver['median'], 'solver_p95_s': solver['p95'],
+        'solver_max_s': solver['max'],
+        'iterations_median': float(np.median([r.iterations for r in res])) if n else None,
+        'iterations_max': int(max(r.iterations for r in res)) if n else None,
+        'avg_thrust_kN': float(np.mean(c.thrust_N)) / 1e3 if n else None,
+        'min_height_m': float(np.min(heights)) if heights.size else None,
+        'time_below_h_min_s': Ts * int(np.count_nonzero(
+            np.asarray(c.heights_m) < h_min - HEIGHT_TOLERANCE_M)),
+        'failed_steps': sum((not r.success) and not r.infeasible for r in res),
+        'infeasible_steps': int(infeasible),
+        'fallback_steps': sum(r.fallback for r in res),
+        'setup_s': c.setup_s,
+        'warmup': c.warmup,
+        **c.size,
+    }
+    bg = getattr(c.controller, 'background_stats', None)
+    if bg and (bg['solve_s'] or bg['merged'] or bg['discarded']):
+        solve, wait = _stats(bg['solve_s']), _stats(c.wait_s)
+        out['background'] = {
+            'merged': bg['merged'], 'late': bg['late'], 'discarded': bg['discarded'],
+            'solve_median_s': solve['median'], 'solve_p95_s': solve['p95'],
+            'solve_max_s': solve['max'], 'wait_median_s': wait['median'],
+            'wait_max_s': wait['max'],
+            'lead_s': float(np.median(bg['leads'])) * Ts if bg['leads']
+            else c.controller.options.background_lead * Ts}
+    if c.pace_s is not None:
+        # steps_past_Ts: steps that found Ts already gone (the other contenders' steps
+        # took longer), so the background solve had more than a sample.
+        out['paced'] = {'Ts_s': c.pace_s, 'slept_median_s': _stats(c.paced_s[1:])['median'],
+                        'steps_past_Ts': sum(1 for a in c.paced_s[1:] if a <= 0.0)}
+    if c.error:
+        out['error'] = c.error
+    return out
+
+
+def _ratio(a: float | None, b: float | None) -> float | None:
+    if a is None or b is None or not b > 0:
+        return None
+    return a / b
+
+
+def benchmark(designs: list[str], steps: int, use_fast: bool = True, use_dompc: bool = True,
+              log: Callable[[str], None] = lambda s: None,
+              fast_clock: str = 'realtime') -> dict[str, Any]:
+    """Run the benchmark; the JSON-ready report (see the module docstring)."""
+    if fast_clock not in FAST_CLOCKS:
+        raise SettingsError('fast_clock', fast_clock, f'one of {list(FAST_CLOCKS)}')
+    notes: dict[str, str] = {}
+    ours: dict[str, Any] = {}
+    paths: dict[str, dict[str, Any]] = {p: {} for p in PATHS}
+    peer: dict[str, Any] = {}
+    ratios: dict[str, Any] = {}
+    config: dict[str, Any] = {
+        'steps': steps, 'x_init_deg': list(DEFAULT_X_INIT_DEG),
+        'true': {'E0': TRUE_E0, 'c_tilde': TRUE_C_TILDE},
+        'wind': {'kind': 'sinusoid', 'mean': WIND.mean, 'amplitude': WIND.amplitude,
+                 'frequency': WIND.frequency},
+        'plant': 'PlantSimulator (CVODES, abstol = reltol = 1e-10) for every implementation',
+        'warm_up': 't = 0 solved once per controller before timing, untimed',
+        'fast_clock': fast_clock,
+        'designs': {},
+    }
+    interrupted = None
+    for name in designs:
+        settings = load_controller_settings(name)
+        config['designs'][settings.name] = settings.as_dict()
+        config['Ts'] = settings.Ts
+        try:
+            contenders = run_design(settings, steps, use_fast, use_dompc, notes, log,
+                                    fast_clock)
+        except BenchInterrupted as stop:
+            contenders = stop.contenders
+            interrupted = settings.name
+        summaries = {c.key: summarize(c, settings.model.h_min, settings.Ts) for c in contenders}
+        for c in contenders:
+            close = getattr(c.controller, 'close', None)
+            if callable(close):
+                close()   # a background solve still running ends first
+        for key, path in (('ours_ipopt', 'ipopt'), ('ours_fast', 'fast')):
+            if key in summaries:
+                paths[path][settings.name] = summaries[key]
+        candidates = [summaries[k] for k in ('ours_ipopt', 'ours_fast')
+                      if k in summaries and summaries[k]['median_s'] is not None]
+        best = (min(candidates, key=lambda s: s['median_s']) if candidates
+                else summaries['ours_ipopt'])
+        ours[settings.name] = best
+        if 'do_mpc' in summaries:
+            peer[settings.name] = summaries['do_mpc']
+        d = summaries.get('do_mpc')
+        ratios[settings.name] = {
+            f'{stat}_{base}': _ratio(d and d[f'{stat}_s'], s and s[f'{stat}_s'])
+            for stat in ('median', 'p95', 'max')
+            for base, s in (('best', best), ('ipopt', summaries.get('ours_ipopt')),
+                            ('fast', summaries.get('ours_fast')))
+        }
+        if interrupted:
+            notes['interrupted'] = (f'the run was interrupted during {interrupted}: its figures '
+                                    'cover the steps taken; later designs did not run')
+            break
+    if 'do_mpc' not in notes and not peer:
+        notes['do_mpc'] = 'no design could be built with do-mpc'
+    return json_ready({
+        'ours': ours,
+        'do_mpc': peer or None,
+        'ratio_do_mpc_over_ours': {n: ratios[n]['median_best'] for n in ratios},
+        'ours_paths': {p: (paths[p] or None) for p in PATHS},
+        'ratios': ratios,
+        'notes': notes,
+        'config': config,
+    })
+
+
+# ---------------------------------------------------------------------------- report
+def json_ready(value: Any) -> Any:
+    """``value`` with NaN and infinities replaced by None (strict JSON)."""
+    if isinstance(value, dict):
+        return {k: json_ready(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [json_ready(v) for v in value]
+    if isinstance(value, (float, np.floating)):
+        return float(value) if math.isfinite(value) else None
+    if isinstance(value, (np.integer, np.bool_)):
+        return value.item()
+    return value
+
+
+def _fmt(v: Any, spec: str) -> str:
+    return '-' if v is None else format(v, spec)
+
+
+def format_report(report: dict[str, Any]) -> str:
+    """The human-readable tables of a report."""
+    cfg = report['config']
+    lines = [
+        f"kite-bench: {cfg['steps']} steps of Ts = {cfg.get('Ts', 0.3):g} s per closed loop, "
+        f"x_init = {cfg['x_init_deg']} deg, true E0 = {cfg['true']['E0']:g}, "
+        f"c_tilde = {cfg['true']['c_tilde']:g}, wind 10 + 5 sin(0.2 pi t) m/s;",
+        'plant: PlantSimulator (CVODES) for every implementation; times are the wall time of '
+        'the controller per sample (prepare + step on the fast path, which runs as with '
+        f"--clock {cfg.get('fast_clock', 'realtime')}).",
+        'Each controller solved t = 0 once before its timed loop (untimed warm-up; do-mpc starts '
+        'cold from its constant guess, every state at x_init and u = 0).',
+        '',
+    ]
+    head = (f"{'design':<13} {'implementation':<15} {'median s':>9} {'p95 s':>8} {'max s':>8} "
+            f"{'solver med':>10} {'iter':>5} {'thrust kN':>9} {'min h m':>8} {'<h_min s':>8} "
+            f"{'failed':>6} {'infeas':>6} {'fallbk':>6}")
+    lines += [head, '-' * len(head)]
+    rows: list[tuple[str, dict]] = []
+    for name in report['ratios']:
+        for path in PATHS:
+            s = (report['ours_paths'].get(path) or {}).get(name)
+            if s:
+                rows.append((name, s))
+        s = (report['do_mpc'] or {}).get(name)
+        if s:
+            rows.append((name, s))
+    for name, s in rows:
+        lines.append(
+            f"{name:<13} {s['implementation']:<15} {_fmt(s['median_s'], '9.4f')} "
+            f"{_fmt(s['p95_s'], '8.4f')} {_fmt(s['max_s'], '8.3f')} "
+            f"{_fmt(s['solver_median_s'], '10.4f')} {_fmt(s['iterations_median'], '5.0f')} "
+            f"{_fmt(s['avg_thrust_kN'], '9.2f')} {_fmt(s['min_height_m'], '8.2f')} "
+            f"{_fmt(s['time_below_h_min_s'], '8.1f')} {s['failed_steps']:>6} "
+            f"{s['infeasible_steps']:>6} {s['fallback_steps']:>6}"
+            + (f"  ({s['error']})" if s.get('error') else ''))
+    for name, s in rows:
+        b = s.get('background')
+        if b:
+            text = (f"  {name} {s['implementation']}: background IPOPT solves {b['merged']} "
+                    f"merged, {b['discarded']} discarded ({b['late']} ended late); solve median "
+                    f"{_fmt(b['solve_median_s'], '.3f')} s, p95 "
+                    f"{_fmt(b['solve_p95_s'], '.3f')} s against a lead of "
+                    f"{b['lead_s']:.2f} s (median)")
+            if cfg.get('fast_clock') == 'lockstep':
+                text += (f"; lock-step wait for it (not counted above) median "
+                         f"{_fmt(b['wait_median_s'], '.3f')} s, max "
+                         f"{_fmt(b['wait_max_s'], '.3f')} s")
+            lines.append(text)
+        pace = s.get('paced')
+        if pace:
+            lines.append(f"  {name} {s['implementation']}: steps paced at Ts = "
+                         f"{pace['Ts_s']:g} s as on the wall clock (slept "
+                         f"{_fmt(pace['slept_median_s'], '.3f')} s median, not counted); "
+                         f"{pace['steps_past_Ts']} of {max(s['steps'] - 1, 0)} steps found "
+                         f"Ts already gone (the other implementations' steps took longer)")
+    lines.append('')
+    lines.append('warm-up solve at t = 0 (untimed):')
+    for name, s in rows:
+        w = s['warmup']
+        if 'error' in w:
+            lines.append(f"  {name:<13} {s['implementation']:<15} {w['error']}")
+        else:
+            lines.append(f"  {name:<13} {s['implementation']:<15} {w['iterations']:>5} iterations, "
+                         f"{w['time_s']:7.2f} s, {w['status']}")
+    lines.append('')
+    for name, r in report['ratios'].items():
+        best = report['ours'][name]
+        if r['median_best'] is None:
+            lines.append(f'{name}: no do-mpc ratio (do-mpc not run)')
+            continue
+        text = (f"{name}: do-mpc / ours ({best['path']} path, our fastest): median "
+                f"{r['median_best']:.2f}x, p95 {_fmt(r['p95_best'], '.2f')}x, max "
+                f"{_fmt(r['max_best'], '.2f')}x")
+        if best['path'] != 'ipopt' and r['median_ipopt'] is not None:
+            text += (f"; over our IPOPT path: median {r['median_ipopt']:.2f}x, "
+                     f"p95 {_fmt(r['p95_ipopt'], '.2f')}x")
+        lines.append(text)
+    for key, note in report['notes'].items():
+        lines.append(f'note ({key}): {note}')
+    return '\n'.join(lines)
+
+
+# ---------------------------------------------------------------------------- CLI
+def _positive_steps(text: str) -> int:
+    try:
+        n = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f'an integer in [1, {MAX_STEPS}], got {text!r}') from None
+    if not 1 <= n <= MAX_STEPS:
+        raise argparse.ArgumentTypeError(f'an integer in [1, {MAX_STEPS}], got {n}')
+    return n
+
+
+def _designs(text: str) -> list[str]:
+    names = [t.strip() for t in text.split(',') if t.strip()]
+    if not names:
+        raise argparse.ArgumentTypeError('one or more design names separated by commas')
+    return names
+
+
+def parser() -> argparse.ArgumentParser:
+    ap = OneLineParser(
+        prog='kite-bench',
+        description='Time the per-step NMPC solve of this project (IPOPT path, and the fast '
+                    'path when kite_control.solvers.fast.nmpc is available) beside do-mpc built to the '
+                    'same formulation, on the same closed-loop problem (true E0 = 5, '
+                    'c_tilde = 0.028, wind 10 + 5 sin(0.2 pi t) m/s, x_init = [20, 30, 0] deg, '
+                    'CVODES plant), in one process with the implementations\' steps '
+                    'interleaved. do-mpc is optional: ' + INSTALL_HINT + '.')
+    ap.add_argument('--steps', type=_positive_steps, default=DEFAULT_STEPS,
+                    help=f'closed-loop steps per implementation and design '
+                         f'(default {DEFAULT_STEPS} = 150 s at Ts = 0.3 s)')
+    ap.add_argument('--designs', type=_designs, default=list(DESIGNS),
+                    help='comma-separated design names or YAML paths '
+                         f'(default {",".join(DESIGNS)})')
+    ap.add_argument('--json', action='store_true',
+                    help='print the report as JSON on stdout (progress stays on stderr)')
+    ap.add_argument('--out', type=Path, default=None,
+                    help='also write the JSON report to this file')
+    ap.add_argument('--no-dompc', action='store_true', help='do not run do-mpc even if installed')
+    ap.add_argument('--no-fast', action='store_true', help='do not run our fast path')
+    ap.add_argument('--fast-clock', choices=FAST_CLOCKS, default='realtime',
+                    help='run the fast path as under kite-run --clock realtime (default: no '
+                         'step waits for IPOPT) or lockstep (a step outside the tolerances is '
+                         're-solved by IPOPT; the preparation waits for the background solve)')
+    ap.add_argument('--quiet', action='store_true', help='no progress lines')
+    return ap
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = parser().parse_args(argv)
+
+    def log(line: str) -> None:
+        if not args.quiet:
+            print(line, file=sys.stderr, flush=True)
+
+    # SIGINT / SIGTERM end the timed loop between steps: the report covers the steps
+    # taken so far.
+    StopRequest.requested = False
+    previous = {sig: signal.signal(sig, StopRequest.handler)
+                for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        if args.out is not None:
+            check_out_file('out', args.out)
+        for name in args.designs:  # fail on a bad design before any long work
+            load_controller_settings(name)
+        report = benchmark(args.designs, args.steps, use_fast=not args.no_fast,
+                           use_dompc=not args.no_dompc, log=log, fast_clock=args.fast_clock)
+    except SettingsError as err:
+        print(f'kite-bench: {err}', file=sys.stderr)
+        sys.exit(2)
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    if args.out is not None:
+        try:
+            args.out.parent.mkdir(parents=True, exist_ok=True)
+            args.out.write_text(json.dumps(report, indent=2, allow_nan=False) + '\n',
+                                encoding='utf-8')
+        except OSError as err:
+            print(f'kite-bench: cannot write {args.out}: {err.strerror}', file=sys.stderr)
+            sys.exit(1)
+    if args.json:
+        print(json.dumps(report, indent=2, allow_nan=False))
+    else:
+        print(format_report(report))
+
+
+if __name__ == '__main__':
+    main()

@@ -1,0 +1,351 @@
+"""Height-safety monitor node ``kite_monitor`` (between controller and plant).
+
+``mode: gate``: subscribes to the controller's command on ``input_topic`` (default
+/kite/nmpc/steering_cmd; the controller's /kite/steering_cmd is remapped there) and
+publishes the command the plant applies on /kite/steering_cmd: the controller's, or the
+recovery law's when the kite is predicted to cross h_min or the controller is stale.
+``mode: observe``: listens to /kite/steering_cmd and reports what it would do.
+
+Each state is answered once: when the controller's command for it arrives, or when
+none came within the answer timeout: ``startup_timeout_s`` of wall time until the
+controller has answered once (its cold start; the real-time plant starts its clock at
+the first answer), then ``answer_timeout_s`` (20 s) in lock-step and
+``stale_command_s`` (default 2 Ts) in real time. Publishes /diagnostics
+(DiagnosticArray, 1 Hz and on every level change) and /kite/monitor/status (one
+DiagnosticArray per decision).
+Observing a lock-step loop, the plant hears the controller's command when the monitor
+does, so the next state can reach the monitor before that command: such a state waits
+until the pending one is answered (or timed out), a command for it that comes while it
+waits is kept for it, and every state is judged with its own command.
+The checks and the recovery law live in :mod:`kite_control.safety.monitor`.
+
+Hostile participants: with ``auth_key_file`` set it takes states only with the
+``plant``'s tag and commands and statuses only with the ``controller``'s, and signs its
+own commands as ``monitor``. Every state is judged against the plant's clock
+(:class:`kite_plant.guard.StampJudge`: /clock in lock-step, the wall clock in real time),
+so a forged future stamp never becomes the reference. ``blind_after`` physical,
+authentic states refused in a row (the plant is alive, but the monitor cannot accept
+what it says) make it answer each with the recovery law, at level ERROR. What it refuses
+is counted in /kite/monitor/status; refusals and a second publisher on its inputs raise
+ERROR on /diagnostics.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+
+from diagnostic_msgs.msg import DiagnosticArray
+from rclpy.clock import Clock, ClockType
+from rclpy.duration import Duration
+from rclpy.node import Node
+from sensor_msgs.msg import JointState
+
+from kite_control.safety.monitor import ERROR, STALE, HeightMonitor, MonitorSettings, _RANK
+from kite_plant.ros import messages
+from kite_plant import topics
+from kite_plant.auth import Authenticator
+from kite_plant.guard import InputGuard, StampJudge
+from kite_plant.model import state_problem
+from kite_plant.ros.qos import CONTROL_QOS, SAMPLE_QOS
+from kite_plant.ros.runner import (declare_choice, declare_float, declare_floats, declare_int,
+                                   declare_string, note_publishers, note_refusal, run_node,
+                                   subscriber_nodes)
+
+NMPC_COMMAND, MONITOR_STATUS, DIAGNOSTICS = (topics.NMPC_COMMAND, topics.MONITOR_STATUS,
+                                             topics.DIAGNOSTICS)
+
+
+class MonitorNode(Node):
+    def __init__(self, **node_kwargs) -> None:
+        super().__init__('kite_monitor', **node_kwargs)
+        self.finished = False
+        self.mode = declare_choice(self, 'mode', 'gate', ('gate', 'observe'),
+                                   'gate: forward or override; observe: report only')
+        default_in = NMPC_COMMAND if self.mode == 'gate' else topics.STEERING_CMD
+        input_topic = declare_string(self, 'input_topic', default_in, "controller's command")
+        self.clock_mode = declare_choice(self, 'clock_mode', 'lockstep', ('lockstep', 'realtime'),
+                                         'how staleness is judged')
+        Ts = declare_float(self, 'Ts', 0.3, 0.01, 10.0, 'sample time [s]')
+        settings = MonitorSettings(
+            h_min=declare_float(self, 'h_min', 100.0, 0.0, 5000.0, 'minimum height [m]'),
+            warn_margin_m=declare_float(self, 'warn_margin_m', 10.0, 0.0, 1000.0,
+                                        'WARN below h_min + this [m]'),
+            prediction_s=declare_float(self, 'prediction_s', 4.0, 0.0, 60.0,
+                                       'recovery flight in the worst-case prediction [s]'),
+            E0_range=tuple(declare_floats(self, 'E0_range', [3.0, 7.0], 'E0 [low, high]', 2)),
+            c_tilde_range=tuple(declare_floats(self, 'c_tilde_range', [0.005, 0.04],
+                                               'c_tilde [low, high]', 2)),
+            v0_range=tuple(declare_floats(self, 'v0_range', [5.0, 15.0], 'v0 [low, high] [m/s]',
+                                          2)),
+            Ts=Ts,
+            stale_command_s=declare_float(self, 'stale_command_s', 2 * Ts, 0.001, 3600.0,
+                                          'real-time: a command older than this is stale [s]'),
+            stale_state_s=declare_float(self, 'stale_state_s', 2 * Ts, 0.001, 3600.0,
+                                        'a state older than this is stale [s]'),
+            safe_band_m=declare_float(self, 'safe_band_m', 20.0, 0.0, 1000.0,
+                                      'hand back above h_min + this [m]'),
+            hold_samples=declare_int(self, 'hold_samples', 3, 0, 1000,
+                                     'healthy samples before handing back'),
+            k_psi=declare_float(self, 'k_psi', 8.0, 0.001, 1000.0, 'recovery gain [1/rad]'),
+            k_phi=declare_float(self, 'k_phi', 1.0, 0.0, 100.0, 'recovery phi gain [-]'),
+            u_max=declare_float(self, 'u_max', 10.0, 0.001, 100.0, 'input bound [-]'),
+            L=declare_float(self, 'L', 400.0, 1.0, 5000.0, 'tether length [m]'))
+        self.answer_timeout = declare_float(
+            self, 'answer_timeout_s', 20.0, 0.001, 3600.0,
+            'lock-step: wall time to wait for the controller (keep it under the plant\'s '
+            'command_timeout, and above the slowest solve, or lock-step is not deterministic)')
+        self.startup_timeout = declare_float(self, 'startup_timeout_s', 120.0, 0.001, 3600.0,
+                                             'wall time to wait for the first command')
+        self.output_subscribers = declare_int(self, 'output_subscribers', 1, 0, 100,
+                                              'subscribers to wait for on /kite/steering_cmd')
+        key_file = declare_string(self, 'auth_key_file', '',
+                                  "the run's key file ('' = no authentication)")
+        self.auth = Authenticator.from_file(key_file) if key_file else None
+        self.blind_after = declare_int(self, 'blind_after', 3, 1, 1000,
+                                       'refused states in a row before flying the recovery '
+                                       'law on them')
+        self.monitor = HeightMonitor(settings)
+        self.settings = settings
+        self.guard = InputGuard('kite_monitor')
+        self.judge = StampJudge(Ts, lockstep=self.clock_mode == 'lockstep')
+        self.refused_run = 0   # refused physical, authentic states in a row
+        self.pub_cmd = (self.create_publisher(JointState, topics.STEERING_CMD, SAMPLE_QOS)
+                        if self.mode == 'gate' else None)
+        self.pub_status = self.create_publisher(DiagnosticArray, MONITOR_STATUS, SAMPLE_QOS)
+        self.pub_diag = self.create_publisher(DiagnosticArray, DIAGNOSTICS, SAMPLE_QOS)
+        self.input_topic = input_topic
+        self.pending = None   # (stamp msg, stamp [s], wall time of arrival) of the latest state
+        # Lock-step observe: states that came before the pending one's command, and
+        # commands for those states that came before they were taken up.
+        self.deferred: list[JointState] = []
+        self.early: dict[float, float] = {}   # state stamp -> checked command u
+        self.defer_states = self.mode == 'observe' and self.clock_mode == 'lockstep'
+        self.decided_t: float | None = None    # stamp of the last state decided
+        self.published_t: float | None = None  # stamp of the last state answered
+        self.seen_command = False
+        self.certificates: dict[float, bool] = {}   # state stamp -> controller's plan certifies
+        self.last_state_wall: float | None = None
+        self.level = STALE
+        self.last = None
+        self.listening = False
+        self.wall = Clock(clock_type=ClockType.STEADY_TIME)
+        self.create_timer(0.02, self.on_poll, clock=self.wall)
+        self.create_timer(1.0, self.on_graph, clock=self.wall)
+        self.get_logger().info(f"mode {self.mode}, input {input_topic}, h_min {settings.h_min}")
+
+    def _listen(self) -> None:
+        self.sub_state = self.create_subscription(JointState, topics.STATE, self.on_state,
+                                                  CONTROL_QOS)
+        self.sub_status = self.create_subscription(
+            DiagnosticArray, topics.CONTROLLER_STATUS, self.on_status, CONTROL_QOS)
+        self.sub_cmd = self.create_subscription(JointState, self.input_topic, self.on_command,
+                                                CONTROL_QOS)
+        self.listening = True
+        self.get_logger().info('output matched; listening')
+
+    # --- inputs -----------------------------------------------------------------------
+    def on_state(self, msg: JointState) -> None:
+        if self.defer_states and self.pending is not None and not self._decided():
+            self.deferred.append(msg)
+            return
+        now = time.monotonic()
+        t = messages.stamp_seconds(msg.header.stamp)
+        if self.auth is not None and not messages.joint_state_signed_by(
+                msg, self.auth, 'plant', self.sub_state.topic_name):
+            self.refuse('forged_states', 'a state without a valid tag of the plant')
+            return
+        try:
+            x = messages.state_from_msg(msg)
+        except ValueError as err:
+            self.get_logger().warning(f"state rejected: {err}")
+            return
+        reason = state_problem(x)
+        if reason is None:
+            reanchors = self.judge.reanchors
+            reason = self.judge.judge(t, now, self._clock_s())
+            if reason is None and self.judge.reanchors > reanchors:
+                self.get_logger().warning(f"t = {t:g} s: the states advance on their own "
+                                          "clock; it replaces the reference")
+                self.monitor.last_state_t = None
+            elif reason is not None:
+                self.monitor.rejected_states += 1
+                self.refused_run += 1
+                self.get_logger().warning(f"state rejected: {reason}")
+                if self.refused_run >= self.blind_after:
+                    self.fly_blind(msg, t, x, reason)
+                return
+        reason = self.monitor.state(t, x)   # a non-physical state is counted there
+        if reason:
+            self.get_logger().warning(f"state rejected: {reason}")
+            return
+        self.refused_run = 0
+        self.last_state_wall = now
+        if self.pending is not None and not self._decided():
+            self.answer(None, healthy=False)  # a new state came before the old one's answer
+        self.pending = (msg.header.stamp, t, now)
+        early = self.early.pop(round(t, 6), None)
+        if early is not None:
+            self._judge(early, t, first=False, now=now)
+            return
+        if self.clock_mode == 'realtime' and self.monitor.overriding and self.monitor.x is not None:
+            # While the recovery law flies, do not wait for the controller.
+            self.publish_command(self.monitor.recovery_input(self.monitor.x))
+
+    def _clock_s(self) -> float | None:
+        """The plant's /clock as this node follows it (lock-step), else None."""
+        if self.clock_mode != 'lockstep':
+            return None
+        return self.get_clock().now().nanoseconds * 1e-9
+
+    def fly_blind(self, msg: JointState, t: float, x, reason: str) -> None:
+        """Answer a refused (but physical, authentic) state with the recovery law."""
+        if self.pending is not None and not self._decided():
+            self.answer(None, healthy=False)
+        self.pending = (msg.header.stamp, t, time.monotonic())
+        self.decided_t = None
+        n_switches = len(self.monitor.switches)
+        self._publish_decision(self.monitor.blind(x, reason), n_switches)
+
+    def on_status(self, msg: DiagnosticArray) -> None:
+        if self.auth is not None and not messages.status_signed_by(
+                msg, self.auth, 'controller', self.sub_status.topic_name):
+            self.refuse('forged_statuses', 'a controller status without its tag')
+            return
+        if msg.status:
+            t = messages.stamp_seconds(msg.header.stamp)
+            self.certificates[round(t, 6)] = self.monitor.certifies(
+                messages.status_values(msg.status[0]))
+            for old in [k for k in self.certificates if k < t - 10.0]:
+                del self.certificates[old]
+
+    def on_command(self, msg: JointState) -> None:
+        now = time.monotonic()
+        if self.auth is not None and not messages.joint_state_signed_by(
+                msg, self.auth, 'controller', self.sub_cmd.topic_name):
+            self.refuse('forged_commands', 'a command without a valid tag of the controller')
+            return
+        try:
+            u = messages.steering_from_msg(msg)
+        except ValueError as err:
+            self.get_logger().warning(f"command rejected: {err}")
+            return
+        reason = self.monitor.check_command(u)
+        if reason:
+            self.get_logger().warning(f"command rejected: {reason}")
+            return
+        first = not self.seen_command
+        self.seen_command = True
+        t = messages.stamp_seconds(msg.header.stamp)
+        if any(abs(t - messages.stamp_seconds(d.header.stamp)) < 1e-6 for d in self.deferred):
+            self.early[round(t, 6)] = u   # for a state still waiting its turn
+            return
+        self._judge(u, t, first, now)
+
+    def _judge(self, u: float, t: float, first: bool, now: float) -> None:
+        """Decide the pending state with the command ``u`` answering stamp ``t``."""
+        if self.pending is None or abs(t - self.pending[1]) > 1e-6 or self._decided():
+            return  # the answer to an older state: stale
+        # The first answer ends the cold start; the real-time plant's clock starts with it.
+        late = (self.clock_mode == 'realtime' and not first
+                and now - self.pending[2] > self.settings.stale_command_s)
+        self.answer(u, healthy=not late,
+                    certified=self.certificates.get(round(t, 6), False))
+
+    def _decided(self) -> bool:
+        return self.decided_t is not None and abs(self.decided_t - self.pending[1]) < 1e-6
+
+    def on_poll(self) -> None:
+        if not self.listening:
+            if self.pub_cmd is None or subscriber_nodes(
+                    self, self.pub_cmd.topic_name) >= self.output_subscribers:
+                self._listen()
+            return
+        now = time.monotonic()
+        if self.pending is not None and not self._decided():
+            if not self.seen_command:
+                # The controller's cold start (seconds for a multi-stage design); the
+                # real-time plant starts its clock at the first answer.
+                limit = self.startup_timeout
+            elif self.clock_mode == 'realtime':
+                limit = self.settings.stale_command_s
+            else:
+                limit = self.answer_timeout
+            if now - self.pending[2] > limit:
+                self.answer(None, healthy=False)
+        if (self.clock_mode == 'realtime' and self.last_state_wall is not None
+                and now - self.last_state_wall > self.settings.stale_state_s
+                and self.level != STALE):
+            self.level = STALE
+            self.publish_diagnostics(
+                message=f'no state for {now - self.last_state_wall:.2f} s')
+
+    # --- output -----------------------------------------------------------------------
+    def publish_command(self, u: float) -> None:
+        stamp, t, _ = self.pending
+        if self.pub_cmd is not None and not (
+                self.published_t is not None and abs(self.published_t - t) < 1e-6):
+            self.pub_cmd.publish(messages.sign_joint_state(
+                messages.steering_msg(stamp, u), self.auth, 'monitor', self.pub_cmd.topic_name))
+        self.published_t = t
+
+    def answer(self, u: float | None, healthy: bool, certified: bool = False) -> None:
+        n_switches = len(self.monitor.switches)
+        self._publish_decision(self.monitor.decide(u, healthy, certified), n_switches)
+        while self.deferred and self._decided():
+            self.on_state(self.deferred.pop(0))
+
+    def _publish_decision(self, decision, n_switches: int) -> None:
+        """Publish the command and the status of a decision on the pending state."""
+        stamp, t, _ = self.pending
+        self.publish_command(decision.u)
+        self.decided_t = t
+        for _, text in self.monitor.switches[n_switches:]:
+            self.get_logger().warning(f"t = {t:.1f} s: {text}")
+        self.last = decision
+        self.pub_status.publish(messages.status_array(
+            stamp, 'kite_monitor', decision.level, decision.message,
+            {**decision.values, **self.guard.values(), 'mode': self.mode}))
+        if decision.level != self.level:
+            self.level = decision.level
+            self.publish_diagnostics()
+
+    # --- hostile participants -------------------------------------------------------
+    def refuse(self, reason: str, what: str) -> None:
+        note_refusal(self, self.guard, reason, what)
+        self.publish_diagnostics()
+
+    def on_graph(self) -> None:
+        """Note who publishes on the monitor's inputs; report it on /diagnostics."""
+        if self.listening:
+            note_publishers(self, self.guard, [self.sub_state.topic_name,
+                                               self.sub_cmd.topic_name])
+        self.publish_diagnostics()
+
+    def publish_diagnostics(self, message: str | None = None) -> None:
+        d = self.last
+        values = dict(d.values) if d is not None else {}
+        values.update(self.guard.values(), mode=self.mode)
+        level = self.level
+        text = message or (d.message if d is not None else 'waiting for the first state')
+        guard_level, guard_text = self.guard.diagnostic(time.monotonic())
+        if guard_level == ERROR and _RANK[level] < _RANK[ERROR]:
+            level, text = ERROR, f'{guard_text}; {text}'
+        self.pub_diag.publish(messages.status_array(
+            self.get_clock().now().to_msg(), 'kite_monitor: height safety', level, text,
+            values, hardware_id='kite'))
+
+    def close(self) -> None:
+        for pub in (self.pub_cmd, self.pub_status, self.pub_diag):
+            if pub is not None:
+                pub.wait_for_all_acked(Duration(seconds=2.0))
+        self.get_logger().info(f"{self.monitor.overrides} samples overridden, "
+                               f"{len(self.monitor.switches)} switches")
+
+
+def main(args: list[str] | None = None) -> None:
+    sys.exit(run_node(MonitorNode, 'kite_monitor', args))
+
+
+if __name__ == '__main__':
+    main()

@@ -1,0 +1,204 @@
+"""Controller node ``kite_nmpc``: economic or multi-stage NMPC on the kite state.
+
+Subscribes to /kite/state, publishes /kite/steering_cmd (stamped with the state it
+answers) and /kite/controller/status (IPOPT status, iterations, solve time, predicted
+minimum height). Parameter ``design``: a design name from config/ or a YAML path.
+
+With ``auth_key_file`` set it takes states only with a valid tag of the ``plant`` and
+signs its commands and statuses as ``controller``; every state is also judged against
+the plant's clock (:class:`kite_plant.guard.StampJudge`). What it refuses is counted in
+its status and raises ERROR on /diagnostics, as does a second publisher on /kite/state.
+
+It subscribes to the state only once its publishers have ``command_subscribers`` and
+``status_subscribers`` subscribers, so a plant that waits for its state subscribers knows that the
+controller's answers will reach everyone.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import sys
+import time
+
+from diagnostic_msgs.msg import DiagnosticArray
+from rclpy.duration import Duration
+from rclpy.node import Node
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import JointState
+
+from kite_control.design.factory import build_controller
+from kite_control.design.settings import load_controller_settings
+from kite_plant.ros import messages
+from kite_plant import topics
+from kite_plant.auth import Authenticator
+from kite_plant.guard import InputGuard, StampJudge
+from kite_plant.model import state_problem
+from kite_plant.ros.qos import SAMPLE_QOS
+from kite_plant.ros.runner import (declare_choice, declare_int, declare_string,
+                                   note_publishers, note_refusal, run_node, subscriber_nodes)
+
+# A short queue: a stray message must not evict the state the plant waits for, and a
+# controller slower than Ts still answers the newest state soon.
+STATE_QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+BACKGROUND_WAIT_S = 5.0   # how long close() waits for a running background solve
+
+
+class NMPCNode(Node):
+    def __init__(self, **node_kwargs) -> None:
+        super().__init__('kite_nmpc', **node_kwargs)
+        self.background_running = False   # set by close() when it left a solve running
+        design = declare_string(self, 'design', 'standard_1',
+                                'controller design: name in config/ or YAML path')
+        self.command_subscribers = declare_int(
+            self, 'command_subscribers', 1, 0, 100,
+            'subscribers to wait for on /kite/steering_cmd before listening to the state')
+        self.status_subscribers = declare_int(
+            self, 'status_subscribers', 0, 0, 100,
+            'subscribers to wait for on /kite/controller/status before listening')
+        clock_mode = declare_choice(
+            self, 'clock_mode', 'lockstep', ('lockstep', 'realtime'),
+            'realtime: never wait for a background solve (the plant runs on the wall clock)')
+        key_file = declare_string(self, 'auth_key_file', '',
+                                  "the run's key file ('' = no authentication)")
+        self.auth = Authenticator.from_file(key_file) if key_file else None
+        self.settings = load_controller_settings(design)
+        self.controller = build_controller(self.settings, realtime=clock_mode == 'realtime')
+        tree = self.controller.desc.tree
+        lo, hi = tree.branch_values.min(axis=0), tree.branch_values.max(axis=0)
+        #: The parameter box the plan is robust over (every corner is a scenario).
+        self.box = {'scenarios': tree.n_scenarios,
+                    **{f'{n}_low': float(a) for n, a in zip(('E0', 'c_tilde', 'v0'), lo)},
+                    **{f'{n}_high': float(b) for n, b in zip(('E0', 'c_tilde', 'v0'), hi)}}
+        self.pub_cmd = self.create_publisher(JointState, topics.STEERING_CMD, SAMPLE_QOS)
+        self.pub_status = self.create_publisher(DiagnosticArray, topics.CONTROLLER_STATUS,
+                                                SAMPLE_QOS)
+        self.pub_diag = self.create_publisher(DiagnosticArray, topics.DIAGNOSTICS, SAMPLE_QOS)
+        self.guard = InputGuard('kite_nmpc')
+        self.judge = StampJudge(self.settings.Ts, lockstep=clock_mode == 'lockstep')
+        self.diag_level = 'OK'
+        self.create_timer(1.0, self.on_graph)
+        self.sub_state = None
+        self.steps = 0
+        self.rejected_states = 0
+        self.last_t: float | None = None
+        self.wait_timer = self.create_timer(0.01, self.on_wait)
+        self.get_logger().info(
+            f"design {self.settings.name}: N {self.settings.horizon}, "
+            f"{self.controller.desc.tree.n_scenarios} scenario(s), "
+            f"backend {self.settings.solver.backend}")
+
+    def on_wait(self) -> None:
+        if (subscriber_nodes(self, self.pub_cmd.topic_name) >= self.command_subscribers
+                and subscriber_nodes(self, self.pub_status.topic_name)
+                >= self.status_subscribers):
+            self.wait_timer.cancel()
+            self.sub_state = self.create_subscription(JointState, topics.STATE, self.on_state,
+                                                      STATE_QOS)
+            self.get_logger().info('outputs matched; listening to the state')
+
+    def on_state(self, msg: JointState) -> None:
+        if self.auth is not None and not messages.joint_state_signed_by(
+                msg, self.auth, 'plant', self.sub_state.topic_name):
+            self.refuse('forged_states', 'a state without a valid tag of the plant')
+            return
+        try:
+            x = messages.state_from_msg(msg)
+        except ValueError as err:
+            self.rejected_states += 1
+            self.get_logger().warning(f"state rejected: {err}")
+            return
+        problem = state_problem(x)
+        t = messages.stamp_seconds(msg.header.stamp)
+        if problem is None:
+            problem = self.judge.judge(t, time.monotonic())
+        if problem:
+            self.rejected_states += 1
+            self.get_logger().warning(f"state rejected: {problem}")
+            return
+        self.last_t = t
+        result = self.controller.step(x)
+        level = 'OK' if result.success else ('ERROR' if result.infeasible else 'WARN')
+        # The status goes out before the command, so a monitor that acts on the command
+        # usually has the plan's certificate (success, predicted height, box) already.
+        bg = getattr(self.controller, 'background_stats', None)
+        background = {} if bg is None else {
+            'background_merged': bg['merged'], 'background_discarded': bg['discarded'],
+            'background_late': bg['late'],
+            'background_lead': bg['leads'][-1] if bg['leads'] else 0,
+            'background_solve_s': bg['solve_s'][-1] if bg['solve_s'] else math.nan}
+        self.pub_status.publish(messages.sign_status(messages.status_array(
+            msg.header.stamp, 'kite_nmpc', level, result.status, {
+                'step': self.steps, 'u': result.u, 'success': result.success,
+                'infeasible': result.infeasible, 'fallback': result.fallback,
+                'iterations': result.iterations, 'solve_time_s': result.solve_time_s,
+                'predicted_min_height_m': result.predicted_min_height_m,
+                'predicted_avg_thrust_kN': result.predicted_avg_thrust_kN,
+                'rejected_states': self.rejected_states,
+                'reanchored_states': self.judge.reanchors, **self.guard.values(),
+                **self.box, **background,
+            }, hardware_id=self.settings.name), self.auth, 'controller',
+            self.pub_status.topic_name))
+        self.pub_cmd.publish(messages.sign_joint_state(
+            messages.steering_msg(msg.header.stamp, result.u), self.auth, 'controller',
+            self.pub_cmd.topic_name))
+        self.steps += 1
+        prepare = getattr(self.controller, 'prepare', None)
+        if prepare is not None:
+            prepare()
+
+    # --- hostile participants -------------------------------------------------------
+    def refuse(self, reason: str, what: str) -> None:
+        note_refusal(self, self.guard, reason, what)
+        self.publish_diagnostics()
+
+    def on_graph(self) -> None:
+        """Note who publishes the state; report a second publisher on /diagnostics."""
+        if self.sub_state is not None:
+            note_publishers(self, self.guard, [self.sub_state.topic_name])
+        self.publish_diagnostics(periodic=True)
+
+    def publish_diagnostics(self, periodic: bool = False) -> None:
+        level, msg = messages.guard_status(self.last_t or 0.0, 'kite_nmpc: state authentication',
+                                           self.guard)
+        if periodic or level != self.diag_level:
+            self.diag_level = level
+            self.pub_diag.publish(msg)
+
+    def close(self) -> None:
+        close = getattr(self.controller, 'close', None)
+        if close is not None and close(timeout=BACKGROUND_WAIT_S) is False:
+            # kite-run stops a node with SIGINT and waits 10 s before SIGTERM / SIGKILL;
+            # a background IPOPT solve with its retries can outlast that. The process
+            # then ends without waiting for it (main exits without finalisation, so
+            # nothing is torn down under the solver's thread).
+            self.background_running = True
+            self.get_logger().warn(
+                f"a background IPOPT solve is still running after {BACKGROUND_WAIT_S:g} s; "
+                "exiting without it")
+        if self.context.ok():
+            for pub in (self.pub_cmd, self.pub_status):
+                pub.wait_for_all_acked(Duration(seconds=2.0))
+            self.get_logger().info(f"{self.steps} steps, {self.rejected_states} states rejected")
+        else:
+            print(f"[kite_nmpc] {self.steps} steps, {self.rejected_states} states rejected",
+                  file=sys.stderr, flush=True)
+
+
+def main(args: list[str] | None = None) -> None:
+    nodes: list[NMPCNode] = []
+
+    def make() -> NMPCNode:
+        nodes.append(NMPCNode())
+        return nodes[-1]
+
+    code = run_node(make, 'kite_nmpc', args)
+    if nodes and nodes[0].background_running:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
+    sys.exit(code)
+
+
+if __name__ == '__main__':
+    main()
