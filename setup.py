@@ -36,7 +36,7 @@ setup(
             # Commands
             'kite-run = kite_control.tools.run:main',
             'kite-periodic = kite_control.tools.periodic_cli:main',
-            'kite-study = kite_control.experiments.study:main',
+            'kite-study = kite_control.experiments.study_cli:main',
             'kite-bench = kite_control.experiments.bench:main',
             'kite-chaos = kite_control.experiments.chaos:main',
             'kite-replay = kite_control.nodes.replay_node:main',

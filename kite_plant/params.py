@@ -119,3 +119,19 @@ class KiteParameters:
 
     def as_dict(self) -> dict[str, float]:
         return dataclasses.asdict(self)
+
+
+#: The plant's default parameters (SPEC Table 1): the one source of h_min's, L's and
+#: u_max's defaults for the plant, the controllers and the monitor.
+DEFAULTS = KiteParameters()
+#: Sample time of the evaluation protocol [s] (SPEC section 2): the plant's, the designs'
+#: and the monitor's default; ``kite-run`` refuses a design whose Ts differs from the
+#: plant's.
+TS_DEFAULT = 0.3
+#: Range of a sample time [s] (plant, monitor, designs).
+TS_RANGE = (0.01, 10.0)
+#: The published scenario tree's box (SPEC section 3): the uncertain parameters' (low,
+#: high). The monitor's default box; ``kite-run`` gives the monitor its design's box.
+UNCERTAINTY_BOX: dict[str, tuple[float, float]] = {
+    'E0': (3.0, 7.0), 'c_tilde': (0.005, 0.04), 'v0': (5.0, 15.0)}
+

@@ -14,7 +14,7 @@ import casadi as ca
 import numpy as np
 
 from kite_plant.model import KiteModel
-from kite_plant.params import KiteParameters, SettingsError, check_real
+from kite_plant.params import TS_DEFAULT, KiteParameters, SettingsError, check_real
 from kite_plant.wind import ConstantWind, WindModel
 
 DEFAULT_X_INIT_DEG = (20.0, 30.0, 0.0)
@@ -102,7 +102,7 @@ class PlantSimulator:
     params: KiteParameters = field(default_factory=KiteParameters)
     wind: WindModel = field(default_factory=ConstantWind)
     x0: np.ndarray = field(default_factory=lambda: np.radians(DEFAULT_X_INIT_DEG))
-    Ts: float = 0.3
+    Ts: float = TS_DEFAULT
     tol: float = 1e-10
     drift: Drift = field(default_factory=Drift)
     noise_std: tuple[float, float, float] = (0.0, 0.0, 0.0)

@@ -16,13 +16,13 @@ import pytest
 
 from kite_control.analysis.figures import bag_figures, summarize
 from kite_control.analysis.plots import SERIES, plot_runs
-from kite_control.tools.analyze_cli import analyze, main
-from kite_control.bags.reader import RunRecord, read_run
 from kite_control.bags.info import gap_report, solver_stats
-from kite_control.solvers.nmpc import softened_status
+from kite_control.bags.reader import RunRecord, read_run
 from kite_control.bags.writer import BagWriter
-from kite_plant.ros import messages as m
+from kite_control.solvers.nmpc import softened_status
+from kite_control.tools.analyze_cli import analyze, main
 from kite_plant import topics as T
+from kite_plant.ros import messages as m
 from test_recording import run_messages, to_cdr, write_run
 
 REPO = Path(__file__).resolve().parents[1]

@@ -14,10 +14,10 @@ import pytest
 import yaml
 
 from kite_control.bags import writer as recording
-from kite_control.tools.bag_cli import main as bag_main
 from kite_control.design.factory import check_design
 from kite_control.design.ipopt_options import check_ipopt_options, ipopt_option_list
 from kite_control.design.settings import ControllerSettings, design_mapping, load_controller_settings
+from kite_control.tools.bag_cli import main as bag_main
 from kite_plant.params import SettingsError
 from test_recording import write_run
 
@@ -84,7 +84,7 @@ def test_kite_run_refuses_bad_numbers_before_starting(tmp_path, args, texts):
 
 @pytest.mark.parametrize('module,args', [
     ('kite_control.tools.run', []), ('kite_control.experiments.chaos', []),
-    ('kite_control.experiments.study', ['table2']), ('kite_control.tools.periodic_cli', [])])
+    ('kite_control.experiments.study_cli', ['table2']), ('kite_control.tools.periodic_cli', [])])
 def test_an_out_that_is_an_existing_file_is_refused(tmp_path, module, args):
     (tmp_path / 'afile').write_text('x')
     for out in ('afile', 'afile/sub'):
@@ -125,9 +125,9 @@ def test_kite_run_refuses_a_bad_design_file_before_starting(tmp_path, changes, t
 
 def test_the_other_commands_refuse_bad_numbers(tmp_path):
     cases = [
-        ('kite_control.experiments.study', ['table2', '--out', 'o', '--horizons', '20,x'], 'horizons'),
-        ('kite_control.experiments.study', ['table4', '--out', 'o', '--duration', 'nan'], 'duration'),
-        ('kite_control.experiments.study', ['table2', '--out', 'o', '--jobs', '0'], 'jobs'),
+        ('kite_control.experiments.study_cli', ['table2', '--out', 'o', '--horizons', '20,x'], 'horizons'),
+        ('kite_control.experiments.study_cli', ['table4', '--out', 'o', '--duration', 'nan'], 'duration'),
+        ('kite_control.experiments.study_cli', ['table2', '--out', 'o', '--jobs', '0'], 'jobs'),
         ('kite_control.tools.periodic_cli', ['--Ts', 'nan'], 'Ts'),
         ('kite_control.tools.periodic_cli', ['--samples', 'x'], '--samples'),
         ('kite_control.experiments.bench', ['--steps', '0'], '--steps'),

@@ -16,8 +16,8 @@ import yaml
 from mcap.reader import make_reader
 from rosbags.typesys import Stores, get_typestore
 
-from kite_control.tools.bag_cli import main
 from kite_control.bags.writer import BagWriter
+from kite_control.tools.bag_cli import main
 from kite_plant import topics as T
 from test_recording import run_messages, to_cdr, write_run
 

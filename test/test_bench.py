@@ -14,10 +14,10 @@ import time
 import numpy as np
 import pytest
 
-from kite_control.experiments import bench
-from kite_control.experiments.bench import benchmark, format_report, main
 from kite_control.design.factory import build_controller
 from kite_control.design.settings import load_controller_settings
+from kite_control.experiments import bench, bench_report
+from kite_control.experiments.bench import benchmark, format_report, main
 
 STEPS = 3
 SUMMARY_KEYS = {'median_s', 'p95_s', 'max_s', 'avg_thrust_kN', 'min_height_m',
@@ -149,7 +149,7 @@ def test_realtime_fast_steps_are_paced_at_Ts_and_the_sleep_is_not_work():
     assert gaps.min() >= Ts - 1e-4, gaps          # never sooner than Ts
     assert c.paced_s[0] == 0.0 and min(c.paced_s[1:]) > 0.5 * Ts
     assert max(c.step_s) < 0.5 * Ts               # the sleep is not the controller's work
-    s = bench.summarize(c, 100.0, 0.3)
+    s = bench_report.summarize(c, 100.0, 0.3)
     assert s['paced']['Ts_s'] == Ts and s['paced']['steps_past_Ts'] == 0
     assert s['paced']['slept_median_s'] > 0.5 * Ts
     # Without pacing (lock-step) the steps follow one another at once.
@@ -158,7 +158,7 @@ def test_realtime_fast_steps_are_paced_at_Ts_and_the_sleep_is_not_work():
                            lambda r: r.solve_time_s)
     for _ in range(3):
         free.take_step()
-    assert np.diff(starts).max() < Ts and 'paced' not in bench.summarize(free, 100.0, 0.3)
+    assert np.diff(starts).max() < Ts and 'paced' not in bench_report.summarize(free, 100.0, 0.3)
 
 
 def test_bad_fast_clock_is_refused_by_name(capsys):
@@ -193,7 +193,7 @@ def test_help_names_the_install_command(capsys):
 
 
 def test_json_ready_replaces_nan_so_the_report_is_strict_json():
-    cleaned = bench.json_ready({'a': float('nan'), 'b': [np.float64(1.5), np.inf],
+    cleaned = bench_report.json_ready({'a': float('nan'), 'b': [np.float64(1.5), np.inf],
                                 'c': np.int64(2)})
     assert json.dumps(cleaned, allow_nan=False) == '{"a": null, "b": [1.5, null], "c": 2}'
 

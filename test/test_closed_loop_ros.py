@@ -16,9 +16,9 @@ from rclpy.parameter import Parameter
 from kite_control.analysis.figures import summarize
 from kite_control.bags.reader import read_run
 from kite_control.design.factory import build_controller
+from kite_control.design.settings import load_controller_settings
 from kite_control.nodes.nmpc_node import NMPCNode
 from kite_control.nodes.recorder_node import RecorderNode
-from kite_control.design.settings import load_controller_settings
 from kite_plant.ros.plant_node import PlantNode
 from kite_plant.simulator import PlantSimulator
 from kite_plant.wind import SinusoidWind

@@ -2,22 +2,23 @@
 held commands; and kite-chaos promises that fail when their fault is not absorbed."""
 
 import copy
-import math
 import os
 
 import numpy as np
 import pytest
 
-from kite_control.experiments.chaos import (Evidence, Fault, Injector, applied_not_the_gates,
-                                evidence_from, promises, read_diagnostics)
-from kite_control.tools.run import ClosedLoop, RunConfig
-from kite_plant.ros import messages
+from kite_control.experiments.chaos import Injector, read_diagnostics
+from kite_control.experiments.chaos_promises import (Evidence, Fault, applied_not_the_gates,
+                                                     evidence_from, promises)
+from kite_control.tools.loop import ClosedLoop, RunConfig
 from kite_plant.auth import Authenticator, read_key, write_key
 from kite_plant.guard import InputGuard, StampJudge
 from kite_plant.params import KiteParameters, SettingsError
 from kite_plant.recovery import RecoveryLaw
+from kite_plant.ros import messages
 from kite_plant.session import PlantSession
 from kite_plant.simulator import PlantSimulator
+from kite_plant.status import status_values
 from kite_plant.wind import wind_from_settings
 
 TS = 0.3
@@ -52,7 +53,7 @@ def test_signed_messages_verify_and_tampered_ones_do_not(tmp_path):
                                                      'ok', {'success': True, 'u': 1.0}),
                                auth, 'controller', '/kite/controller/status')
     assert messages.status_signed_by(arr, auth, 'controller', '/kite/controller/status')
-    assert 'hmac' not in messages.status_values(arr.status[0])
+    assert 'hmac' not in status_values(arr.status[0])
     arr.status[0].values[0].value = 'false'   # a forged certificate
     assert not messages.status_signed_by(arr, auth, 'controller', '/kite/controller/status')
 
@@ -237,7 +238,7 @@ def _loop_with(tmp_path, name, inject, auth='hmac', duration=12.0):
         if state['inj'] is None:
             state['inj'] = Injector(loop.domain)
         state['inj'].spin()
-        if not state['done'] and state['inj'].t >= 3.0:
+        if not state['done'] and state['inj'].t >= 3.0 and state['inj'].ready():
             state['done'] = True
             inject(state['inj'])
 

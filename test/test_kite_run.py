@@ -9,7 +9,7 @@ import pytest
 
 from kite_control.analysis.figures import summarize
 from kite_control.bags.reader import read_run
-from kite_control.tools.run import solver_design, stop_problem
+from kite_control.tools.loop import solver_design, stop_problem
 from kite_plant.params import SettingsError
 
 RUN = [sys.executable, '-m', 'kite_control.tools.run']
@@ -186,7 +186,7 @@ def test_a_study_stopped_by_sigterm_stops_every_run_and_node(tmp_path):
     out = tmp_path / 'study'
     # Started as a non-interactive shell starts a background job: SIGINT ignored, which
     # its children inherit.
-    proc = subprocess.Popen([sys.executable, '-m', 'kite_control.experiments.study', 'grid', str(grid),
+    proc = subprocess.Popen([sys.executable, '-m', 'kite_control.experiments.study_cli', 'grid', str(grid),
                              '--out', str(out)], stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT, text=True,
                             preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))

@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 
 from kite_control.design.factory import build_controller, ocp_description
-from kite_control.solvers.nmpc import EconomicNMPC, IpoptOptions
 from kite_control.design.settings import ControllerSettings, load_controller_settings
 from kite_control.ocp.transcription import OCPDescription, shift_solution, trajectories
 from kite_control.ocp.tree import ScenarioTree
+from kite_control.solvers.nmpc import EconomicNMPC, IpoptOptions
 from kite_plant.model import KiteModel
 
 X_INIT = np.radians([20.0, 30.0, 0.0])

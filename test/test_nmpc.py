@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 
 from kite_control.design.factory import build_controller, ocp_description
-from kite_control.solvers.nmpc import EconomicNMPC
 from kite_control.design.settings import load_controller_settings
 from kite_control.ocp.transcription import shift_solution, trajectories
+from kite_control.solvers.nmpc import EconomicNMPC
 from kite_plant.simulator import PlantSimulator
 from kite_plant.wind import ConstantWind
 

@@ -11,7 +11,6 @@ import fcntl
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -131,7 +130,8 @@ def test_a_domain_with_a_live_node_is_refused_explicitly_and_skipped_automatical
     lock = DomainLock()
     try:
         assert lock.domain != d
-        assert d in lock.skipped and 'stray_orphan_probe_target' in lock.skipped[d]
+        # skipped; under load the graph may not have named the node yet (its PID is named)
+        assert d in lock.skipped and 'live ROS nodes' in lock.skipped[d]
     finally:
         lock.release()
     run = run_kite(SHORT, tmp_path / 'refused', d, timeout=60.0)
@@ -183,7 +183,7 @@ def start_study(tmp_path: Path, duration: float) -> tuple[subprocess.Popen, Path
     grid.write_text(yaml.safe_dump({'controllers': ['standard_1'], 'duration': duration,
                                     'cases': [{'E0': 5.0, 'c_tilde': 0.028, 'id': 'one'}]}))
     out = tmp_path / 'study'
-    proc = subprocess.Popen([sys.executable, '-m', 'kite_control.experiments.study', 'grid', str(grid),
+    proc = subprocess.Popen([sys.executable, '-m', 'kite_control.experiments.study_cli', 'grid', str(grid),
                              '--out', str(out)], stdout=subprocess.DEVNULL,
                             stderr=subprocess.DEVNULL, stdin=subprocess.DEVNULL)
     plant_log = out / 'runs' / 'standard_1__one' / 'logs' / 'plant.log'

@@ -22,11 +22,13 @@ from rosbags.highlevel import AnyReader
 from rosbags.typesys import Stores, get_typestore
 
 from kite_control.bags.reader import BagReadError, read_run
+from kite_control.bags.recover import recover
 from kite_control.bags.writer import (BagWriter, OutputExistsError, OutputNotWritableError,
                                     UnknownMessageTypeError, UnknownTopicError,
-                                    parse_topic_specs, recover)
-from kite_plant.ros import messages as m
+                                    parse_topic_specs)
 from kite_plant import topics as T
+from kite_plant.ros import messages as m
+from kite_plant.status import status_values
 
 STORE = get_typestore(Stores.ROS2_JAZZY)
 REPO = Path(__file__).resolve().parents[1]
@@ -124,7 +126,7 @@ def test_every_message_decodes_with_rosbags_and_mcap_with_its_values(tmp_path):
                                                      abs=0)
         assert seen[T.THRUST][k][1].wrench.force.x == 1000.0 * k
         status = seen[T.CONTROLLER_STATUS][k][1].status[0]
-        assert m.status_values(status)['iterations'] == 10 + k
+        assert status_values(status)['iterations'] == 10 + k
         assert status.level == (0 if k % 7 else 2)
 
     # mcap reader + ROS 2 decoder: every message decodes, same values

@@ -13,10 +13,10 @@ import numpy as np
 import pytest
 import yaml
 
+from kite_control.bags.gaps import index_ranges, recording_gaps
+from kite_control.bags.info import offered_qos
 from kite_control.bags.reader import (PositionSeries, RunRecord, StateSeries, StatusSeries,
                               ThrustSeries, WindSeries, merge_runs, read_run)
-from kite_control.bags.info import offered_qos
-from kite_control.bags.gaps import index_ranges, recording_gaps
 from kite_plant import topics as T
 from test_recording import write_run
 
@@ -132,8 +132,8 @@ def killed_recorder_run(tmp_path_factory):
     """A lock-step closed loop (standard_1, 60 s: about 6 s of wall time in flight) whose
     recorder is SIGKILLed at t = 6 s; 2 s of wall time later a durable recorder
     (``recorder_2``) and a volatile one (``recorder_3``, ``durable: false``) start."""
-    from kite_control.bags.writer import recover
-    from kite_control.tools.run import ClosedLoop, RunConfig
+    from kite_control.bags.recover import recover
+    from kite_control.tools.loop import ClosedLoop, RunConfig
     out = tmp_path_factory.mktemp('loss') / 'run'
     loop = ClosedLoop(RunConfig(controller='standard_1', out=out, duration=60.0, quiet=True,
                                 plot=False))

@@ -18,13 +18,13 @@ from rosbags.highlevel import AnyReader
 from rosbags.interfaces import Qos, QosDurability, QosHistory, QosLiveliness, QosReliability, \
     QosTime
 
-from kite_control.bags.writer import DEFAULT_QOS, BagWriter
 from kite_control.bags.replay import (DEFAULT_DEPTH, BagMessage, Playback, Recording, ReplayOptions,
                                  TopicInfo, adapt_qos, build_schedule, load_recording,
                                  parse_remap)
-from kite_plant.ros import messages as m
+from kite_control.bags.writer import DEFAULT_QOS, BagWriter
 from kite_plant import topics as T
 from kite_plant.params import SettingsError
+from kite_plant.ros import messages as m
 from test_recording import run_messages, to_cdr
 
 REPO = Path(__file__).resolve().parents[1]

@@ -7,11 +7,11 @@ from pathlib import Path
 
 import pytest
 
-from kite_control.tools.run import RunConfig
 from kite_control.experiments import study
 from kite_control.experiments.study import clean
+from kite_control.tools.loop import RunConfig
 
-STUDY = [sys.executable, '-m', 'kite_control.experiments.study']
+STUDY = [sys.executable, '-m', 'kite_control.experiments.study_cli']
 
 
 def test_grid_study_runs_each_case_once_writes_the_tables_and_resumes(tmp_path):
@@ -99,8 +99,8 @@ def test_a_run_with_a_command_timeout_is_not_kept():
 def test_table4_average_rows_follow_the_rule_and_the_published_cases(tmp_path):
     """The average-performance row is over the cases where no controller went
     infeasible; the second row over the published study's seven cases, inf. or not."""
-    from kite_control.experiments.study import (TABLE4_CASES, TABLE4_PUBLISHED_EXCLUDED, StudyRun,
-                                    tabulate)
+    from kite_control.experiments.study import TABLE4_CASES, StudyRun
+    from kite_control.experiments.study_tables import TABLE4_PUBLISHED_EXCLUDED, tabulate
     runs, summaries = [], []
     for E0, c in TABLE4_CASES:
         for ctrl, base in (('a', 100.0), ('b', 200.0)):

@@ -17,44 +17,18 @@ from matplotlib.axes import Axes
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from kite_control.bags.reader import RunRecord
 from kite_control.bags.gaps import recording_gaps
+from kite_control.bags.reader import RunRecord, flag_is, run_h_min, sample_time
+from kite_plant import topics
+from kite_plant.params import DEFAULTS
 
 #: Tether length [m] and minimum height [m] used when a run does not say (SPEC Table 1).
-DEFAULT_L = 400.0
-DEFAULT_H_MIN = 100.0
+DEFAULT_L = DEFAULTS.L
+DEFAULT_H_MIN = DEFAULTS.h_min
 #: The monitor's status topic (kite_plant.topics.MONITOR_STATUS).
-MONITOR_STATUS_TOPIC = '/kite/monitor/status'
+MONITOR_STATUS_TOPIC = topics.MONITOR_STATUS
 #: A height this far under h_min [m] does not count as time below h_min.
 HEIGHT_TOLERANCE_M = 0.01
-
-
-def _first_finite(values: np.ndarray | None) -> float | None:
-    if values is None or len(values) == 0:
-        return None
-    v = np.asarray(values, dtype=float)
-    v = v[np.isfinite(v)]
-    return float(v[0]) if len(v) else None
-
-
-def sample_time(record: RunRecord) -> float | None:
-    """Ts [s] from the plant status (None if the run has no plant status)."""
-    return _first_finite(record.plant_status.get('Ts_s'))
-
-
-def run_h_min(record: RunRecord, default: float | None = None) -> float | None:
-    """h_min [m] from the plant status, else ``default``."""
-    value = _first_finite(record.plant_status.get('h_min_m'))
-    return default if value is None else value
-
-
-def flag_is(values: np.ndarray | None, flag: bool, n: int) -> np.ndarray:
-    """Mask of the ``n`` messages whose boolean status value equals ``flag`` (a missing
-    key or value, NaN, counts as neither)."""
-    if values is None or not len(values):
-        return np.zeros(n, dtype=bool)
-    v = np.asarray(values, dtype=float)  # bool, or float with NaN where missing
-    return np.isfinite(v) & ((v != 0) == flag)
 
 
 def summarize(record: RunRecord) -> dict[str, Any]:

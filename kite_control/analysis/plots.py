@@ -15,9 +15,9 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
 from kite_control.analysis.figures import (DEFAULT_H_MIN, DEFAULT_L, hmin_boundary_deg,
-                                   phi_theta_axes, plot_phi_theta, run_h_min)
-from kite_control.bags.reader import RunRecord
+                                           phi_theta_axes, plot_phi_theta)
 from kite_control.bags.info import bag_label
+from kite_control.bags.reader import RunRecord, run_h_min
 
 #: The time series, four per column (top to bottom) right of the phi-theta axes.
 SERIES = ('theta', 'phi', 'psi', 'height', 'thrust', 'input', 'wind', 'solve_time')

@@ -26,8 +26,7 @@ from rosbags.highlevel import AnyReader, AnyReaderError
 from rosbags.rosbag2.errors import ReaderError
 from rosbags.rosbag2.metadata import dump_qos_v9, parse_qos
 
-from kite_control.analysis.figures import flag_is, sample_time
-from kite_control.bags.reader import RunRecord
+from kite_control.bags.reader import RunRecord, flag_is, sample_time
 from kite_plant import topics as T
 
 #: A stamp step larger than this many Ts is a gap.

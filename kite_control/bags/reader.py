@@ -25,7 +25,7 @@ from rosbags.highlevel import AnyReader, AnyReaderError
 from rosbags.typesys import Stores, get_typestore
 
 from kite_plant import topics as T
-from kite_plant.ros.messages import status_values
+from kite_plant.status import status_values
 
 #: Plant status keys and their types (kite_plant plant node).
 PLANT_STATUS_KEYS: dict[str, type] = {
@@ -174,11 +174,39 @@ def _joints(msg: Any, names: tuple[str, ...]) -> list[float]:
     return [float(values.get(n, np.nan)) for n in names]
 
 
+def _first_finite(values: np.ndarray | None) -> float | None:
+    if values is None or len(values) == 0:
+        return None
+    v = np.asarray(values, dtype=float)
+    v = v[np.isfinite(v)]
+    return float(v[0]) if len(v) else None
+
+
+def sample_time(record: RunRecord) -> float | None:
+    """Ts [s] from the plant status (None if the run has no plant status)."""
+    return _first_finite(record.plant_status.get('Ts_s'))
+
+
+def run_h_min(record: RunRecord, default: float | None = None) -> float | None:
+    """h_min [m] from the plant status, else ``default``."""
+    value = _first_finite(record.plant_status.get('h_min_m'))
+    return default if value is None else value
+
+
+def flag_is(values: np.ndarray | None, flag: bool, n: int) -> np.ndarray:
+    """Mask of the ``n`` messages whose boolean status value equals ``flag`` (a missing
+    key or value, NaN, counts as neither)."""
+    if values is None or not len(values):
+        return np.zeros(n, dtype=bool)
+    v = np.asarray(values, dtype=float)  # bool, or float with NaN where missing
+    return np.isfinite(v) & ((v != 0) == flag)
+
+
 def read_run(bag_dir: str | os.PathLike[str]) -> RunRecord:
     """Read the topics of the topic table from a rosbag2 directory.
 
     Raises BagReadError when the bag cannot be opened (e.g. a killed recording: run
-    ``kite_control.bags.writer.recover`` first)."""
+    ``kite_control.bags.recover.recover`` first)."""
     path = Path(bag_dir)
     if not (path / 'metadata.yaml').is_file():
         raise BagReadError(f"{str(path)!r} is not a rosbag2 directory (no metadata.yaml); "

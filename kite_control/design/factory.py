@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import dataclasses
 
-from kite_control.solvers.nmpc import EconomicNMPC, IpoptOptions
 from kite_control.design.settings import ControllerSettings
 from kite_control.ocp.transcription import OCPDescription
 from kite_control.ocp.tree import ScenarioTree
+from kite_control.solvers.nmpc import EconomicNMPC, IpoptOptions
 from kite_plant.model import KiteModel
 from kite_plant.params import SettingsError
 

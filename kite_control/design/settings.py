@@ -42,7 +42,8 @@ import yaml
 from kite_control.design.ipopt_options import check_ipopt_options
 from kite_control.solvers.nmpc import HEIGHT_MODES, MAX_SOFT_RETRIES
 from kite_plant.model import KiteModel, UNCERTAIN_NAMES
-from kite_plant.params import KiteParameters, SettingsError, check_int, check_real
+from kite_plant.params import (TS_DEFAULT, TS_RANGE, KiteParameters, SettingsError, check_int,
+                               check_real)
 
 PACKAGE = 'kite_towing'
 SOLVER_BACKENDS = ('ipopt', 'fast')
@@ -142,6 +143,13 @@ class ControllerSettings:
             values.update(self.uncertainty)
         return values
 
+    def box(self) -> dict[str, tuple[float, float]] | None:
+        """The parameter box the tree is robust over, (low, high) per uncertain parameter
+        (the nominal value where a parameter is not uncertain); None for a nominal design."""
+        if not self.multistage:
+            return None
+        return {n: (min(v), max(v)) for n, v in self.scenario_values().items()}
+
     def as_dict(self) -> dict:
         return {
             'name': self.name, 'horizon': self.horizon, 'Ts': self.Ts,
@@ -174,7 +182,7 @@ class ControllerSettings:
         if not isinstance(name, str) or not name:
             raise SettingsError('name', name, "a non-empty string")
         horizon = check_int('horizon', data.get('horizon', 40), 1, 1000)
-        Ts = check_real('Ts', data.get('Ts', 0.3), 0.0, 10.0, low_open=True)
+        Ts = check_real('Ts', data.get('Ts', TS_DEFAULT), *TS_RANGE)
         coll = data.get('collocation') or {}
         if not isinstance(coll, Mapping):
             raise SettingsError('collocation', coll, "a mapping with scheme, degree, elements")

@@ -15,7 +15,8 @@ Faults, at simulation times scaled to the run length (defaults for 150 s):
 | ``runner_kill`` | after the run | a short kite-run on its own domain killed with SIGKILL |
 
 The bad messages go where a faulty or hostile participant would put them. Each
-promise is a check of the recording that a fault could break (:func:`promises`); the
+promise is a check of the recording that a fault could break
+(:func:`kite_control.experiments.chaos_promises.promises`); the
 tests break each one on purpose. Promises: min height >= h_min - 1 m; no process but
 the killed ones exits; every input the plant applied as the controller's was the
 gate's decision for that sample (no stale, stranger or forged command applied); each
@@ -31,34 +32,28 @@ import json
 import math
 import signal
 import sys
-from dataclasses import dataclass, field
+import time
 from pathlib import Path
 
 import numpy as np
 
 from kite_control.analysis.figures import HEIGHT_TOLERANCE_M
-from kite_control.tools.run import ClosedLoop, RunConfig, parser as run_parser, config_from_args
+from kite_control.experiments.chaos_promises import (STRANGER, Fault, evidence_from, refused_count,
+                                                     promises)
 from kite_control.tools.launch import stop_signals_as_interrupt
-from kite_plant.ros import messages
+from kite_control.tools.loop import ClosedLoop, RunConfig
+from kite_control.tools.run import config_from_args, parser as run_parser
 from kite_plant import topics
 from kite_plant.auth import FRAME_TAG, TAG_HEX
-from kite_plant.params import SettingsError, check_real
+from kite_plant.params import DEFAULTS, TS_DEFAULT, SettingsError, check_real
+from kite_plant.ros import messages
 
-LOSS_BOUND_S = 1.0
-HEIGHT_MARGIN_M = 1.0
 FUTURE_S = 999.9   # [s] on the sample grid, so that only the clock can tell
+#: [s] of wall time the injector's publishers stay matched before the first fault.
+SETTLE_S = 1.0
 FRACTIONS = {'bad_states': 0.13, 'bad_commands': 0.20, 'stale_burst': 0.27,
              'forged_future_state': 0.30, 'stranger_commands': 0.33,
              'controller_kill': 0.40, 'recorder_kill': 0.67}
-STRANGER = 'kite_chaos'
-
-
-@dataclass
-class Fault:
-    name: str
-    at_s: float
-    done: bool = False
-    info: dict = field(default_factory=dict)
 
 
 class Injector:
@@ -67,13 +62,14 @@ class Injector:
     and publishes the bad messages. It does not subscribe to /kite/state, so the plant,
     which waits for the controller and the monitor there, never counts it."""
 
-    def __init__(self, domain: int) -> None:
+    def __init__(self, domain: int, Ts: float = TS_DEFAULT) -> None:
         import rclpy
         from rclpy.executors import SingleThreadedExecutor
         from rclpy.qos import QoSProfile, ReliabilityPolicy
         from geometry_msgs.msg import Vector3Stamped
         from sensor_msgs.msg import JointState
         self.rclpy = rclpy
+        self.Ts = Ts
         self.context = rclpy.Context()
         rclpy.init(context=self.context, domain_id=domain)
         self.node = rclpy.create_node(STRANGER, context=self.context)
@@ -83,6 +79,7 @@ class Injector:
         self.pub_plant_cmd = self.node.create_publisher(JointState, topics.STEERING_CMD, qos)
         self.t = -1.0
         self.stamp = None
+        self._matched_at: float | None = None
         self.node.create_subscription(Vector3Stamped, topics.WIND, self._on_wind, qos)
         self.executor = SingleThreadedExecutor(context=self.context)
         self.executor.add_node(self.node)
@@ -91,6 +88,21 @@ class Injector:
         t = messages.stamp_seconds(msg.header.stamp)
         if t > self.t:
             self.t, self.stamp = t, msg.header.stamp
+
+    def ready(self) -> bool:
+        """Its publishers reach the nodes they target (the controller and the monitor on
+        /kite/state, the monitor on its input, the plant on its input): before that a
+        fault would be lost to discovery, not refused. Ready once they have matched for
+        :data:`SETTLE_S` of wall time (the last matches come within it)."""
+        matched = (self.pub_state.get_subscription_count() >= 2
+                   and self.pub_cmd.get_subscription_count() >= 1
+                   and self.pub_plant_cmd.get_subscription_count() >= 1)
+        if not matched:
+            self._matched_at = None
+            return False
+        if self._matched_at is None:
+            self._matched_at = time.monotonic()
+        return time.monotonic() - self._matched_at >= SETTLE_S
 
     def spin(self) -> None:
         """Handle everything that has arrived (one callback per spin_once)."""
@@ -110,7 +122,7 @@ class Injector:
     def stale_burst(self, n: int = 20) -> None:
         for k in range(n):
             self.pub_cmd.publish(messages.steering_msg(
-                messages.time_msg(max(self.t - 0.3 * (k + 1), 0.0)), 10.0))
+                messages.time_msg(max(self.t - self.Ts * (k + 1), 0.0)), 10.0))
 
     def forged_future_state(self) -> None:
         """A physical state (130 m, heading down) from 999.9 s in the future, once as a
@@ -134,64 +146,7 @@ def schedule(duration: float) -> list[Fault]:
     return [Fault(name, round(f * duration, 1)) for name, f in FRACTIONS.items()]
 
 
-# --------------------------------------------------------------------------- evidence
-
-@dataclass
-class Evidence:
-    """What the promises are judged on, taken from the recording (both bags)."""
-
-    h_min: float
-    Ts: float
-    heights: np.ndarray                  # every recorded height [m]
-    plant: dict[str, np.ndarray]         # t, u_applied, source, timeouts, forged_commands
-    monitor: dict[str, np.ndarray]       # t, u, override, forged/rejected counts
-    controller: dict[str, np.ndarray]    # t, forged_states, rejected_states
-    extra_publisher_topics: list[str]    # every 'extra_publisher_topics' value seen
-    diagnostics_errors: list[tuple[str, str]]   # (status name, message) at level ERROR
-    gaps: dict | None = None             # recording_gaps over both bags
-    recovered_states_t: np.ndarray = field(default_factory=lambda: np.zeros(0))
-    recovery_ok: bool = False
-    runner_kill: dict | None = None
-    errors: list[str] = field(default_factory=list)
-    warnings: list[str] = field(default_factory=list)
-
-
-def _col(series, key: str, default=np.nan) -> np.ndarray:
-    v = series.get(key)
-    return np.full(len(series.t), default, dtype=object if isinstance(default, str) else float
-                   ) if v is None else np.asarray(v)
-
-
-def _merge(series_list, keys: dict[str, object]) -> dict[str, np.ndarray]:
-    out = {'t': np.concatenate([s.t for s in series_list]) if series_list else np.zeros(0)}
-    for k, default in keys.items():
-        out[k] = (np.concatenate([_col(s, k, default) for s in series_list])
-                  if series_list else np.zeros(0))
-    return out
-
-
-def evidence_from(parts, diagnostics: list[tuple[str, int, str]], h_min: float, Ts: float
-                  ) -> Evidence:
-    """Evidence from the RunRecords of the run's bags and their /diagnostics rows."""
-    heights = np.concatenate([p.position.z for p in parts]) if parts else np.zeros(0)
-    plant = _merge([p.plant_status for p in parts],
-                   {'u_applied': np.nan, 'command_source': '', 'timeouts': 0.0,
-                    'forged_commands': 0.0})
-    monitor = _merge([p.monitor_status for p in parts],
-                     {'u': np.nan, 'override': 0.0, 'forged_states': 0.0,
-                      'forged_commands': 0.0, 'rejected_states': 0.0,
-                      'rejected_commands': 0.0})
-    controller = _merge([p.controller_status for p in parts],
-                        {'forged_states': 0.0, 'rejected_states': 0.0})
-    extra = sorted({str(v) for p in parts
-                    for s in (p.monitor_status, p.controller_status, p.plant_status)
-                    for v in (s.get('extra_publisher_topics') if s.get('extra_publisher_topics')
-                              is not None else []) if v is not None and v == v})
-    errors = [(name, msg) for name, level, msg in diagnostics if level == 2]
-    return Evidence(h_min=h_min, Ts=Ts, heights=heights, plant=plant, monitor=monitor,
-                    controller=controller, extra_publisher_topics=extra,
-                    diagnostics_errors=errors)
-
+# --------------------------------------------------------------------------- the run
 
 def read_diagnostics(bag: Path) -> list[tuple[str, int, str]]:
     """(name, level, message) of every /diagnostics status in a bag."""
@@ -206,146 +161,13 @@ def read_diagnostics(bag: Path) -> list[tuple[str, int, str]]:
     return rows
 
 
-# --------------------------------------------------------------------------- promises
-
-def _nanmax(a) -> float:
-    a = np.asarray(a, dtype=float)
-    return float(np.nanmax(a)) if len(a) and np.isfinite(a).any() else 0.0
-
-
-def _refused(d: dict[str, np.ndarray], *keys: str, after: float = -math.inf) -> int:
-    """How many inputs a node refused (its counters' growth after ``after`` [s])."""
-    t = np.asarray(d['t'], float)
-    total = 0
-    for k in keys:
-        v = np.asarray(d[k], float)
-        before = v[t < after] if np.isfinite(after) else np.zeros(0)
-        total += int(_nanmax(v) - _nanmax(before))
-    return total
-
-
-def applied_not_the_gates(ev: Evidence) -> list[float]:
-    """Stamps [s] at which the plant applied, as the controller's, an input that was not
-    the monitor's decision for that sample."""
-    decided: dict[int, float] = {}
-    for t, u in zip(ev.monitor['t'], ev.monitor['u']):
-        decided[int(round(t / ev.Ts))] = float(u)
-    bad = []
-    for t, u, src in zip(ev.plant['t'], ev.plant['u_applied'], ev.plant['command_source']):
-        if src != 'controller':
-            continue
-        want = decided.get(int(round(t / ev.Ts)))
-        if want is None or not math.isfinite(u) or abs(float(u) - want) > 1e-9:
-            bad.append(float(t))
-    return bad
-
-
-def promises(ev: Evidence, faults: list[Fault], restart_after_s: float,
-             recorder_kill_t: float | None) -> tuple[dict[str, dict], dict[str, bool]]:
-    """Per fault its figures and ``ok``; and every promise. Pure: the tests feed it
-    evidence with one thing broken at a time."""
-    out: dict[str, dict] = {}
-    bad_applied = applied_not_the_gates(ev)
-    p: dict[str, bool] = {
-        'min_height': bool(len(ev.heights)) and float(ev.heights.min()) >= ev.h_min
-        - HEIGHT_MARGIN_M,
-        'no_unexpected_exit': not ev.errors and not ev.warnings,
-        'applied_inputs_are_the_gates': bool(len(ev.plant['t'])) and not bad_applied,
-    }
-    for f in faults:
-        t0 = f.info.get('t_s', math.inf)
-        r: dict = {'t_s': f.info.get('t_s'), 'injected': f.done}
-        if f.name == 'bad_states':
-            mon = _refused(ev.monitor, 'rejected_states', 'forged_states', after=t0)
-            ctl = _refused(ev.controller, 'rejected_states', 'forged_states', after=t0)
-            r.update(monitor_refused=mon, controller_refused=ctl, ok=mon >= 2 and ctl >= 2)
-        elif f.name == 'bad_commands':
-            mon = _refused(ev.monitor, 'rejected_commands', 'forged_commands', after=t0)
-            r.update(monitor_refused=mon, ok=mon >= 2)
-        elif f.name == 'stale_burst':
-            r.update(applied_not_the_gates=len(bad_applied), ok=not bad_applied)
-        elif f.name == 'forged_future_state':
-            r.update(_forged_future(ev, t0))
-        elif f.name == 'stranger_commands':
-            r.update(_stranger(ev, t0, bad_applied))
-        elif f.name == 'controller_kill':
-            r.update(_controller_kill(ev, t0, restart_after_s))
-        elif f.name == 'recorder_kill':
-            r.update(_recorder_kill(ev, recorder_kill_t))
-        r['ok'] = bool(f.done and r['ok'])
-        out[f.name] = r
-    seen = [t for t in ev.extra_publisher_topics if topics.STATE in t and STRANGER in t]
-    out['second_publisher'] = {'reported': seen[:3], 'ok': bool(seen)}
-    if ev.runner_kill is not None:
-        rk = dict(ev.runner_kill)
-        rk['ok'] = rk.get('nodes_left_after_5s') == 0 and bool(rk.get('domain_reusable'))
-        out['runner_kill'] = rk
-    for name, r in out.items():
-        p[f'fault_{name}'] = bool(r['ok'])
-    return out, p
-
-
-def _forged_future(ev: Evidence, t0: float) -> dict:
-    """Refused by both, never the reference: every later state decided, no timeout."""
-    mon = _refused(ev.monitor, 'forged_states', 'rejected_states', after=t0)
-    ctl = _refused(ev.controller, 'forged_states', 'rejected_states', after=t0)
-    t = np.asarray(ev.plant['t'], float)
-    timeouts = np.asarray(ev.plant['timeouts'], float)
-    later = timeouts[t > t0 + ev.Ts]
-    before = timeouts[t <= t0]
-    new_timeouts = int(_nanmax(later) - _nanmax(before)) if len(later) else 0
-    decided = {int(round(x / ev.Ts)) for x in ev.monitor['t']}
-    applied = {int(round(x / ev.Ts)) for x in t[t > t0]}
-    undecided = len(applied - decided)
-    return {'monitor_refused': mon, 'controller_refused': ctl,
-            'timeouts_after': new_timeouts, 'undecided_after': undecided,
-            'ok': mon >= 2 and ctl >= 2 and new_timeouts == 0 and undecided == 0}
-
-
-def _stranger(ev: Evidence, t0: float, bad_applied: list[float]) -> dict:
-    forged = _refused(ev.plant, 'forged_commands', after=t0)
-    raised = [m for n, m in ev.diagnostics_errors
-              if n.startswith('kite_plant') and 'forged_commands' in m]
-    return {'plant_refused': forged, 'applied': len(bad_applied),
-            'diagnostics_error': bool(raised),
-            'ok': forged >= 2 and not bad_applied and bool(raised)}
-
-
-def _controller_kill(ev: Evidence, t0: float, restart_after_s: float) -> dict:
-    ot = np.asarray(ev.monitor['t'], float)
-    override = np.asarray(ev.monitor['override'], float) > 0.5
-    window = (ot > t0 + 0.5) & (ot < t0 + restart_after_s)
-    covered = bool(window.any() and override[window].all())
-    resumed = bool(np.any(np.asarray(ev.controller['t'], float) > t0 + restart_after_s))
-    handed_back = bool(np.any(~override[ot > t0 + restart_after_s]))
-    return {'monitor_covered_the_gap': covered, 'controller_resumed': resumed,
-            'handed_back': handed_back, 'ok': covered and resumed and handed_back}
-
-
-def _recorder_kill(ev: Evidence, t_kill: float | None) -> dict:
-    st = ev.recovered_states_t
-    expected = np.arange(0.0, (t_kill or 0.0) - LOSS_BOUND_S + 1e-9, ev.Ts)
-    have = set(np.round(st / ev.Ts).astype(int).tolist()) if len(st) else set()
-    missing = sorted(set(np.round(expected / ev.Ts).astype(int).tolist()) - have)
-    gaps = ev.gaps or {}
-    loss = gaps.get('recording_loss_s')
-    return {'recovered_states': int(len(st)),
-            'last_recovered_t_s': float(st.max()) if len(st) else None,
-            'missing_older_than_bound': len(missing), 'recording_loss_s': loss,
-            'missing_ranges': {k: v.get('ranges') for k, v in gaps.get('topics', {}).items()
-                               if v.get('missing_samples')},
-            'ok': not missing and ev.recovery_ok and loss == 0.0}
-
-
-# --------------------------------------------------------------------------- the run
-
 def _inject(inj: Injector, f: Fault) -> None:
     getattr(inj, f.name)()
 
 
 def run_chaos(cfg: RunConfig, restart_after_s: float = 3.0, runner_kill: bool = True) -> dict:
     from kite_control.bags.reader import merge_runs, read_run
-    from kite_control.bags.writer import recover
+    from kite_control.bags.recover import recover
     from kite_control.bags.gaps import recording_gaps
     cfg.monitor = 'gate'
     cfg.monitor_params = {'answer_timeout_s': 0.5, **cfg.monitor_params}
@@ -361,9 +183,9 @@ def run_chaos(cfg: RunConfig, restart_after_s: float = 3.0, runner_kill: bool = 
     def tick() -> None:
         inj: Injector | None = state['injector']
         if inj is None:
-            state['injector'] = inj = Injector(loop.domain)
+            state['injector'] = inj = Injector(loop.domain, cfg.Ts)
         inj.spin()
-        if inj.stamp is None:
+        if inj.stamp is None or not inj.ready():
             return
         for f in faults:
             if f.done or inj.t < f.at_s:
@@ -408,7 +230,7 @@ def run_chaos(cfg: RunConfig, restart_after_s: float = 3.0, runner_kill: bool = 
     if bag2.exists():
         parts.append(read_run(bag2))
     diagnostics = [row for b in (loop.bag, bag2) if b.exists() for row in read_diagnostics(b)]
-    h_min = float(parts[0].plant_status.get('h_min_m', [100.0])[0])
+    h_min = float(parts[0].plant_status.get('h_min_m', [DEFAULTS.h_min])[0])
     merged = merge_runs(parts)   # what the durable history sent twice counts once
     ev = evidence_from([merged], diagnostics, h_min, cfg.Ts)
     ev.errors, ev.warnings = list(loop.errors), list(loop.warnings)
@@ -435,10 +257,10 @@ def run_chaos(cfg: RunConfig, restart_after_s: float = 3.0, runner_kill: bool = 
         'monitor_overrides': int(np.count_nonzero(np.asarray(ev.monitor['override'],
                                                              float) > 0.5)),
         'forged_refused': {
-            'plant_commands': _refused(ev.plant, 'forged_commands'),
-            'monitor_states': _refused(ev.monitor, 'forged_states'),
-            'monitor_commands': _refused(ev.monitor, 'forged_commands'),
-            'controller_states': _refused(ev.controller, 'forged_states')},
+            'plant_commands': refused_count(ev.plant, 'forged_commands'),
+            'monitor_states': refused_count(ev.monitor, 'forged_states'),
+            'monitor_commands': refused_count(ev.monitor, 'forged_commands'),
+            'controller_states': refused_count(ev.controller, 'forged_states')},
         'recording_loss_s': ev.gaps.get('recording_loss_s'),
         'messages': {'published_states': loop.steps,
                      'recorded_states': int(len(merged.state.t)),
@@ -461,16 +283,16 @@ def main(argv: list[str] | None = None) -> None:
     args = ap.parse_args(argv)
     stop_signals_as_interrupt()
     try:
-        restart = check_real('restart_after', args.restart_after, 0.3, 3600.0)
         cfg = config_from_args(args)
+        restart = check_real('restart_after', args.restart_after, cfg.Ts, 3600.0)
         if cfg.out == Path('runs') / Path(args.controller).stem:
             cfg.out = Path('runs') / 'chaos'
         cfg.plot = False
         room = (FRACTIONS['recorder_kill'] - FRACTIONS['controller_kill']) * cfg.duration
         if restart >= room:
             raise SettingsError('restart_after', args.restart_after,
-                                f'a time in [0.3, {room:.1f}) s: the controller must be back '
-                                'before the recorder kill')
+                                f'a time in [{cfg.Ts:g}, {room:.1f}) s: the controller must be '
+                                'back before the recorder kill')
         report = run_chaos(cfg, restart, runner_kill=not args.no_runner_kill)
     except SettingsError as err:
         print(f'kite-chaos: {err}', file=sys.stderr)

@@ -42,15 +42,17 @@ from rclpy.node import Node
 from sensor_msgs.msg import JointState
 
 from kite_control.safety.monitor import ERROR, STALE, HeightMonitor, MonitorSettings, _RANK
-from kite_plant.ros import messages
 from kite_plant import topics
 from kite_plant.auth import Authenticator
 from kite_plant.guard import InputGuard, StampJudge
 from kite_plant.model import state_problem
+from kite_plant.params import PARAMETER_RANGES, TS_RANGE
+from kite_plant.ros import messages
 from kite_plant.ros.qos import CONTROL_QOS, SAMPLE_QOS
 from kite_plant.ros.runner import (declare_choice, declare_float, declare_floats, declare_int,
                                    declare_string, note_publishers, note_refusal, run_node,
                                    subscriber_nodes)
+from kite_plant.status import status_values
 
 NMPC_COMMAND, MONITOR_STATUS, DIAGNOSTICS = (topics.NMPC_COMMAND, topics.MONITOR_STATUS,
                                              topics.DIAGNOSTICS)
@@ -66,31 +68,33 @@ class MonitorNode(Node):
         input_topic = declare_string(self, 'input_topic', default_in, "controller's command")
         self.clock_mode = declare_choice(self, 'clock_mode', 'lockstep', ('lockstep', 'realtime'),
                                          'how staleness is judged')
-        Ts = declare_float(self, 'Ts', 0.3, 0.01, 10.0, 'sample time [s]')
+        d = MonitorSettings()   # the defaults (kite_plant.params for h_min, Ts, the box)
+        Ts = declare_float(self, 'Ts', d.Ts, *TS_RANGE, 'sample time [s]')
         settings = MonitorSettings(
-            h_min=declare_float(self, 'h_min', 100.0, 0.0, 5000.0, 'minimum height [m]'),
-            warn_margin_m=declare_float(self, 'warn_margin_m', 10.0, 0.0, 1000.0,
+            h_min=declare_float(self, 'h_min', d.h_min, *PARAMETER_RANGES['h_min'][:2],
+                                'minimum height [m]'),
+            warn_margin_m=declare_float(self, 'warn_margin_m', d.warn_margin_m, 0.0, 1000.0,
                                         'WARN below h_min + this [m]'),
-            prediction_s=declare_float(self, 'prediction_s', 4.0, 0.0, 60.0,
+            prediction_s=declare_float(self, 'prediction_s', d.prediction_s, 0.0, 60.0,
                                        'recovery flight in the worst-case prediction [s]'),
-            E0_range=tuple(declare_floats(self, 'E0_range', [3.0, 7.0], 'E0 [low, high]', 2)),
-            c_tilde_range=tuple(declare_floats(self, 'c_tilde_range', [0.005, 0.04],
+            E0_range=tuple(declare_floats(self, 'E0_range', d.E0_range, 'E0 [low, high]', 2)),
+            c_tilde_range=tuple(declare_floats(self, 'c_tilde_range', d.c_tilde_range,
                                                'c_tilde [low, high]', 2)),
-            v0_range=tuple(declare_floats(self, 'v0_range', [5.0, 15.0], 'v0 [low, high] [m/s]',
+            v0_range=tuple(declare_floats(self, 'v0_range', d.v0_range, 'v0 [low, high] [m/s]',
                                           2)),
             Ts=Ts,
             stale_command_s=declare_float(self, 'stale_command_s', 2 * Ts, 0.001, 3600.0,
                                           'real-time: a command older than this is stale [s]'),
             stale_state_s=declare_float(self, 'stale_state_s', 2 * Ts, 0.001, 3600.0,
                                         'a state older than this is stale [s]'),
-            safe_band_m=declare_float(self, 'safe_band_m', 20.0, 0.0, 1000.0,
+            safe_band_m=declare_float(self, 'safe_band_m', d.safe_band_m, 0.0, 1000.0,
                                       'hand back above h_min + this [m]'),
-            hold_samples=declare_int(self, 'hold_samples', 3, 0, 1000,
+            hold_samples=declare_int(self, 'hold_samples', d.hold_samples, 0, 1000,
                                      'healthy samples before handing back'),
-            k_psi=declare_float(self, 'k_psi', 8.0, 0.001, 1000.0, 'recovery gain [1/rad]'),
-            k_phi=declare_float(self, 'k_phi', 1.0, 0.0, 100.0, 'recovery phi gain [-]'),
-            u_max=declare_float(self, 'u_max', 10.0, 0.001, 100.0, 'input bound [-]'),
-            L=declare_float(self, 'L', 400.0, 1.0, 5000.0, 'tether length [m]'))
+            k_psi=declare_float(self, 'k_psi', d.k_psi, 0.001, 1000.0, 'recovery gain [1/rad]'),
+            k_phi=declare_float(self, 'k_phi', d.k_phi, 0.0, 100.0, 'recovery phi gain [-]'),
+            u_max=declare_float(self, 'u_max', d.u_max, 0.001, 100.0, 'input bound [-]'),
+            L=declare_float(self, 'L', d.L, *PARAMETER_RANGES['L'][:2], 'tether length [m]'))
         self.answer_timeout = declare_float(
             self, 'answer_timeout_s', 20.0, 0.001, 3600.0,
             'lock-step: wall time to wait for the controller (keep it under the plant\'s '
@@ -215,7 +219,7 @@ class MonitorNode(Node):
         if msg.status:
             t = messages.stamp_seconds(msg.header.stamp)
             self.certificates[round(t, 6)] = self.monitor.certifies(
-                messages.status_values(msg.status[0]))
+                status_values(msg.status[0]))
             for old in [k for k in self.certificates if k < t - 10.0]:
                 del self.certificates[old]
 

@@ -29,11 +29,11 @@ from sensor_msgs.msg import JointState
 
 from kite_control.design.factory import build_controller
 from kite_control.design.settings import load_controller_settings
-from kite_plant.ros import messages
 from kite_plant import topics
 from kite_plant.auth import Authenticator
 from kite_plant.guard import InputGuard, StampJudge
 from kite_plant.model import state_problem
+from kite_plant.ros import messages
 from kite_plant.ros.qos import SAMPLE_QOS
 from kite_plant.ros.runner import (declare_choice, declare_int, declare_string,
                                    note_publishers, note_refusal, run_node, subscriber_nodes)

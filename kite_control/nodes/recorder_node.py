@@ -43,10 +43,10 @@ from rosbags.interfaces import (Qos, QosDurability, QosHistory, QosLiveliness, Q
 
 from kite_control.bags.writer import (BagWriter, RecordingError, UnknownMessageTypeError,
                                     parse_topic_specs)
-from kite_plant.ros import messages
 from kite_plant.auth import ROLES, Authenticator
-from kite_plant.ros.messages import message_class
 from kite_plant.params import SettingsError
+from kite_plant.ros import messages
+from kite_plant.ros.messages import message_class
 from kite_plant.ros.qos import RECORDER_QOS
 from kite_plant.ros.runner import run_node
 from kite_plant.topics import (CONTROLLER_STATUS, RECORDED_TOPICS, REFUSED_SUFFIX,

@@ -34,12 +34,12 @@ from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rosgraph_msgs.msg import Clock
 
-from kite_control.tools.cli import OneLineParser
 from kite_control.bags.replay import (CLOCK_TOPIC, DEFAULT_CLOCK_HZ, Playback, Recording,
                                  RecordingReadError, ReplayOptions, ReplayQos, adapt_qos,
                                  build_schedule, load_recording, parse_remap)
-from kite_plant.ros.messages import message_class
+from kite_control.cli import OneLineParser
 from kite_plant.params import SettingsError, check_int, check_real
+from kite_plant.ros.messages import message_class
 from kite_plant.ros.runner import run_node
 
 PROG = 'kite-replay'

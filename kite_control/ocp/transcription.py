@@ -23,6 +23,7 @@ import numpy as np
 
 from kite_control.ocp.tree import ScenarioTree
 from kite_plant.model import KiteModel
+from kite_plant.params import DEFAULTS, TS_DEFAULT
 
 THRUST_SCALE = 1e5  # objective scaling [N]
 
@@ -42,11 +43,11 @@ class OCPDescription:
 
     model: KiteModel
     tree: ScenarioTree
-    Ts: float = 0.3
+    Ts: float = TS_DEFAULT
     degree: int = 3
     elements: int = 1
     scheme: Literal['radau', 'legendre'] = 'radau'
-    h_min: float = 100.0
+    h_min: float = DEFAULTS.h_min
     u_max: float = 10.0
     cost_sample: Literal['start', 'end'] = 'start'
     periodic: bool = False

@@ -30,7 +30,8 @@ import casadi as ca
 import numpy as np
 
 from kite_plant.model import KiteModel, state_problem
-from kite_plant.params import KiteParameters, SettingsError, check_int, check_real
+from kite_plant.params import (DEFAULTS, PARAMETER_RANGES, TS_DEFAULT, TS_RANGE, UNCERTAINTY_BOX,
+                               KiteParameters, SettingsError, check_int, check_real)
 from kite_plant.recovery import RecoveryLaw
 
 OK, WARN, ERROR, STALE = 'OK', 'WARN', 'ERROR', 'STALE'
@@ -45,27 +46,27 @@ class MonitorSettings:
     above h_min to reach before handing back, ``hold_samples`` of health before
     handing back, recovery gains ``k_psi`` [1/rad], ``k_phi`` [-]."""
 
-    h_min: float = 100.0
+    h_min: float = DEFAULTS.h_min
     warn_margin_m: float = 10.0
     prediction_s: float = 4.0
-    E0_range: tuple[float, float] = (3.0, 7.0)
-    c_tilde_range: tuple[float, float] = (0.005, 0.04)
-    v0_range: tuple[float, float] = (5.0, 15.0)
-    Ts: float = 0.3
+    E0_range: tuple[float, float] = UNCERTAINTY_BOX['E0']
+    c_tilde_range: tuple[float, float] = UNCERTAINTY_BOX['c_tilde']
+    v0_range: tuple[float, float] = UNCERTAINTY_BOX['v0']
+    Ts: float = TS_DEFAULT
     stale_command_s: float | None = None
     stale_state_s: float | None = None
     safe_band_m: float = 20.0
     hold_samples: int = 3
     k_psi: float = 8.0
     k_phi: float = 1.0
-    u_max: float = 10.0
-    L: float = 400.0
+    u_max: float = DEFAULTS.u_max
+    L: float = DEFAULTS.L
 
     def __post_init__(self) -> None:
-        check_real('h_min', self.h_min, 0.0, 5000.0)
+        check_real('h_min', self.h_min, *PARAMETER_RANGES['h_min'][:2])
         check_real('warn_margin_m', self.warn_margin_m, 0.0, 1000.0)
         check_real('prediction_s', self.prediction_s, 0.0, 60.0)
-        check_real('Ts', self.Ts, 0.0, 10.0, low_open=True)
+        check_real('Ts', self.Ts, *TS_RANGE)
         check_real('safe_band_m', self.safe_band_m, 0.0, 1000.0)
         check_int('hold_samples', self.hold_samples, 0, 1000)
         check_real('k_psi', self.k_psi, 0.0, 1000.0, low_open=True)

@@ -14,12 +14,12 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-from kite_control.solvers.nmpc import IpoptOptions
 from kite_control.ocp.transcription import (OCPDescription, build_collocation_nlp,
                                         collocation_coefficients, trajectories)
 from kite_control.ocp.tree import ScenarioTree
+from kite_control.solvers.nmpc import IpoptOptions
 from kite_plant.model import KiteModel
-from kite_plant.params import KiteParameters
+from kite_plant.params import TS_DEFAULT, KiteParameters
 
 
 @dataclass(frozen=True)
@@ -80,7 +80,7 @@ def lemniscate_guess(model: KiteModel, p: np.ndarray, samples: int, Ts: float,
     return x, np.clip(u[:-1], -10, 10), None
 
 
-def solve_periodic(samples: int = 80, params: KiteParameters | None = None, Ts: float = 0.3,
+def solve_periodic(samples: int = 80, params: KiteParameters | None = None, Ts: float = TS_DEFAULT,
                    degree: int = 3, elements: int = 1,
                    ipopt: IpoptOptions | None = None) -> PeriodicOrbit:
     """Solve the periodic OCP over ``samples`` samples from both flight directions."""

@@ -25,11 +25,11 @@ from pathlib import Path
 from typing import Any
 
 from kite_control.analysis.figures import bag_figures
-from kite_control.bags.reader import BagReadError, read_run
+from kite_control.bags.gaps import run_steps
 from kite_control.bags.info import BagError, bag_info, bag_label, gap_report, resolve_bag, \
     solver_stats
-from kite_control.tools.cli import OneLineParser
-from kite_control.bags.gaps import run_steps
+from kite_control.bags.reader import BagReadError, read_run
+from kite_control.cli import OneLineParser
 
 PROG = 'kite-analyze'
 

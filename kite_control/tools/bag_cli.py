@@ -4,7 +4,7 @@
 topic the type, count, rate, RIHS01 type hash and offered QoS. ``recover``: rebuild a
 killed recording (a .mcap without its end and no metadata.yaml), or a bag whose
 metadata.yaml or .mcap is unreadable, into a valid bag with every message of its complete
-chunks (:func:`kite_control.bags.writer.recover`); an intact bag (readable metadata.yaml,
+chunks (:func:`kite_control.bags.recover.recover`); an intact bag (readable metadata.yaml,
 complete and readable .mcap) is left alone. Both print JSON with ``--json``; a missing
 path or a directory that is not a bag gives one line on stderr and status 2; a recovery
 that cannot be written (a full disk) one line and status 1, the bag left as it was.
@@ -20,7 +20,7 @@ from pathlib import Path
 from typing import Any
 
 from kite_control.bags.info import BagError, BagInfo, bag_info
-from kite_control.tools.cli import OneLineParser
+from kite_control.cli import OneLineParser
 
 PROG = 'kite-bag'
 
@@ -68,7 +68,8 @@ def cmd_info(args) -> int:
 
 
 def cmd_recover(args) -> int:
-    from kite_control.bags.writer import RecoveryError, RecoveryWriteError, recover
+    from kite_control.bags.recover import recover
+    from kite_control.bags.writer import RecoveryError, RecoveryWriteError
     bag = Path(args.bag)
     if not bag.exists():
         raise BagError(f"{str(bag)!r} does not exist")

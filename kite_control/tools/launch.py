@@ -25,8 +25,7 @@ from pathlib import Path
 from typing import IO, Any, Callable
 
 from kite_plant.params import SettingsError
-from kite_plant.parent_watch import (NODE_LOG_ENV, ORPHAN_GRACE_S, PARENT_PID_ENV,  # noqa: F401
-                                     ParentWatch)
+from kite_plant.parent_watch import NODE_LOG_ENV, ORPHAN_GRACE_S, PARENT_PID_ENV
 
 #: Environment variable: the file in which :class:`NodeProcess` records the PIDs it
 #: starts on a domain (see :class:`DomainLock`).

@@ -8,9 +8,9 @@ from pathlib import Path
 
 import numpy as np
 
-from kite_control.tools.cli import OneLineParser, check_out_dir
+from kite_control.cli import OneLineParser, check_out_dir
 from kite_control.solvers.periodic import solve_periodic
-from kite_plant.params import SettingsError, check_int, check_real
+from kite_plant.params import TS_DEFAULT, SettingsError, check_int, check_real
 
 REFERENCE_KN = 256.18
 
@@ -23,7 +23,8 @@ def main(argv: list[str] | None = None) -> None:
                     f'Reference: {REFERENCE_KN} kN at 80 samples.')
     ap.add_argument('--samples', type=int, default=80,
                     help='orbit length N_p in samples (default 80)')
-    ap.add_argument('--Ts', type=float, default=0.3, help='sample time [s] (default 0.3)')
+    ap.add_argument('--Ts', type=float, default=TS_DEFAULT,
+                    help=f'sample time [s] (default {TS_DEFAULT:g})')
     ap.add_argument('--degree', type=int, default=3, help='Radau collocation degree (default 3)')
     ap.add_argument('--out', type=Path, default=Path('runs/periodic'), help='output folder')
     ap.add_argument('--json', action='store_true', help='print the result as JSON')

@@ -14,6 +14,7 @@ from geometry_msgs.msg import PointStamped, Vector3Stamped, WrenchStamped
 from sensor_msgs.msg import JointState
 
 from kite_plant.auth import FRAME_TAG, STATUS_TAG_KEY, Authenticator, split_frame
+from kite_plant.status import format_value
 from kite_plant.topics import SHIP_FRAME, STATE_JOINTS, STEERING_JOINT
 
 LEVELS = {'OK': DiagnosticStatus.OK, 'WARN': DiagnosticStatus.WARN,
@@ -105,14 +106,6 @@ def steering_from_msg(msg: JointState) -> float:
     return float(values[STEERING_JOINT])
 
 
-def _format(value: Any) -> str:
-    if isinstance(value, bool):
-        return 'true' if value else 'false'
-    if isinstance(value, float):
-        return repr(value)
-    return str(value)
-
-
 def status_array(stamp: Time, name: str, level: str, message: str,
                  values: Mapping[str, Any], hardware_id: str = '') -> DiagnosticArray:
     """A DiagnosticArray with one status; floats are written with full precision."""
@@ -121,32 +114,11 @@ def status_array(stamp: Time, name: str, level: str, message: str,
     status.name = name
     status.message = message
     status.hardware_id = hardware_id
-    status.values = [KeyValue(key=k, value=_format(v)) for k, v in values.items()]
+    status.values = [KeyValue(key=k, value=format_value(v)) for k, v in values.items()]
     arr = DiagnosticArray()
     arr.header.stamp = stamp
     arr.status = [status]
     return arr
-
-
-def parse_value(text: str) -> Any:
-    """Inverse of the status formatting: 'true'/'false' -> bool, numbers -> int/float."""
-    if text == 'true':
-        return True
-    if text == 'false':
-        return False
-    try:
-        return int(text)
-    except ValueError:
-        pass
-    try:
-        return float(text)
-    except ValueError:
-        return text
-
-
-def status_values(status) -> dict[str, Any]:
-    """Key/values of a DiagnosticStatus (parsed; an authentication tag left out)."""
-    return {kv.key: parse_value(kv.value) for kv in status.values if kv.key != STATUS_TAG_KEY}
 
 
 # --- authentication (kite_plant.auth): tags on states, commands and statuses -------------

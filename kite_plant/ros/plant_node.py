@@ -46,9 +46,9 @@ from kite_plant.ros import messages
 from kite_plant import topics
 from kite_plant.auth import ROLES, Authenticator
 from kite_plant.guard import InputGuard
+from kite_plant.params import PARAMETER_RANGES, TS_DEFAULT, TS_RANGE, KiteParameters
 from kite_plant.recovery import RecoveryLaw
 from kite_plant.ros.qos import CONTROL_QOS, SAMPLE_QOS
-from kite_plant.params import PARAMETER_RANGES, KiteParameters
 from kite_plant.ros.runner import (declare_choice, declare_float, declare_floats, declare_int,
                                    declare_string, note_publishers, note_refusal, run_node,
                                    subscriber_nodes)
@@ -70,7 +70,7 @@ class PlantNode(Node):
         d = KiteParameters()
         self.mode = declare_choice(self, 'clock_mode', 'lockstep', ('lockstep', 'realtime'),
                                    'lock-step with the controller or wall-clock real time')
-        Ts = declare_float(self, 'Ts', 0.3, 0.01, 10.0, 'sample time [s]')
+        Ts = declare_float(self, 'Ts', TS_DEFAULT, *TS_RANGE, 'sample time [s]')
         duration = declare_float(self, 'duration', 150.0, 0.0, 1e6, 'run length [s]')
         values = {}
         for name, desc in (('E0', 'true glide ratio [-]'), ('c_tilde', 'true steering loss [-]'),

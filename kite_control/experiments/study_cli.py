@@ -1,0 +1,88 @@
+"""``kite-study``: the closed-loop study of the published paper through the real nodes
+(table2, table4, grid), resumable; see :mod:`kite_control.experiments.study` for the
+runner and :mod:`kite_control.experiments.study_tables` for the tables.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from kite_control.cli import OneLineParser, check_out_dir
+from kite_control.design.settings import load_controller_settings
+from kite_control.experiments.study import (TABLE4_CONTROLLERS, Study, grid_runs, load_grid,
+                                            monitor_supported)
+from kite_control.experiments.study_tables import table2, table4, tabulate
+from kite_control.tools.launch import stop_signals_as_interrupt
+from kite_plant.params import SettingsError, check_int, check_real
+
+
+def _horizons(text: str) -> list[int]:
+    """``--horizons 20,40``: comma-separated horizons N, each an integer in [1, 1000]."""
+    allowed = 'comma-separated integers in [1, 1000]'
+    try:
+        values = [int(v) for v in text.split(',')]
+    except ValueError:
+        raise SettingsError('horizons', text, allowed) from None
+    if not values:
+        raise SettingsError('horizons', text, allowed)
+    return [check_int('horizons', v, 1, 1000) for v in values]
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = OneLineParser(prog='kite-study', description=__doc__.split('\n\n')[0])
+    sub = ap.add_subparsers(dest='study', required=True, parser_class=OneLineParser)
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument('--out', type=Path, required=True, help='study folder')
+    common.add_argument('--jobs', type=int, default=1, help='runs in parallel (default 1)')
+    common.add_argument('--rerun-other-code', action='store_true',
+                        help='run again the finished runs that other code made (their '
+                             "run.json records the package's source fingerprint)")
+    t2 = sub.add_parser('table2', parents=[common], help='settled orbit per horizon N')
+    t2.add_argument('--horizons', default='20,40,60,80,100', help='comma-separated N values')
+    t2.add_argument('--duration', type=float, default=300.0, help='run length [s] (default 300)')
+    t4 = sub.add_parser('table4', parents=[common], help='nine cases x five controllers')
+    t4.add_argument('--controllers', default=','.join(TABLE4_CONTROLLERS),
+                    help='comma-separated designs')
+    t4.add_argument('--duration', type=float, default=150.0, help='run length [s] (default 150)')
+    t4.add_argument('--report-only', action='store_true',
+                    help='write the tables and figures from the runs finished so far; run nothing')
+    g = sub.add_parser('grid', parents=[common], help='a custom grid file (YAML)')
+    g.add_argument('file', type=Path, help='YAML with controllers, cases, duration, wind')
+    for p in (t4, g):
+        p.add_argument('--monitor', choices=('observe', 'gate', 'off'), default='observe',
+                       help='height-safety monitor mode in each run (default observe)')
+    args = ap.parse_args(argv)
+    stop_signals_as_interrupt()
+    try:
+        check_out_dir('out', args.out)
+        check_int('jobs', args.jobs, 1, 64)
+        if args.study in ('table2', 'table4'):
+            check_real('duration', args.duration, 0.0, 1e6, low_open=True)
+        if getattr(args, 'monitor', 'observe') != 'observe' and not monitor_supported():
+            raise SettingsError('monitor', args.monitor, "'observe' (no monitor node installed)")
+        if args.study == 'table2':
+            horizons = _horizons(args.horizons)
+            table2(args.out, args.jobs, horizons, args.duration, args.rerun_other_code)
+        elif args.study == 'table4':
+            controllers = [c for c in args.controllers.split(',') if c]
+            for c in controllers:
+                load_controller_settings(c)
+            table4(args.out, args.jobs, controllers, args.duration, args.monitor,
+                   report_only=args.report_only, rerun_other_code=args.rerun_other_code)
+        else:
+            controllers, cases, duration, wind = load_grid(args.file)
+            runs = grid_runs(controllers, cases, duration, wind, args.monitor)
+            args.out.mkdir(parents=True, exist_ok=True)
+            summaries = Study(args.out, args.jobs, args.rerun_other_code).run_all(runs)
+            tabulate(args.out, 'grid', runs, summaries)
+    except SettingsError as err:
+        print(f'kite-study: {err}', file=sys.stderr)
+        sys.exit(2)
+    except KeyboardInterrupt:
+        sys.exit(130)
+
+
+if __name__ == '__main__':
+    main()
