@@ -12,14 +12,17 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from kite_control.solvers.fast.codegen import CompiledFunction
-from kite_control.solvers.fast.hpipm import HpipmOptions, ScenarioTreeQPStructure, TreeOcpQp
-from kite_control.solvers.fast import nmpc as fast_nmpc
-from kite_control.solvers.fast.nmpc import THETA_FLOOR, FastEconomicNMPC, FastNMPCOptions
-from kite_control.solvers.nmpc import EconomicNMPC, IpoptOptions
 from kite_control.design.settings import load_controller_settings
 from kite_control.ocp.transcription import OCPDescription
 from kite_control.ocp.tree import ScenarioTree
+from kite_control.solvers.fast import shooting as fast_shooting
+from kite_control.solvers.fast.codegen import CompiledFunction
+from kite_control.solvers.fast.hpipm import (HPIPM_SUCCESS, HpipmOptions, ScenarioTreeQPStructure,
+                                             TreeOcpQp)
+from kite_control.solvers.fast.nmpc import THETA_FLOOR, FastEconomicNMPC, FastNMPCOptions
+from kite_control.solvers.fast.shooting import heights
+from kite_control.solvers.fast.sqp import Feedback
+from kite_control.solvers.nmpc import EconomicNMPC, IpoptOptions
 from kite_plant.model import KiteModel
 from kite_plant.params import KiteParameters, SettingsError
 from kite_plant.simulator import PlantSimulator
@@ -136,7 +139,7 @@ def test_hpipm_tree_qp_matches_a_dense_qp_solve_to_1e8(soft, soft_states):
         lba.extend(-b)
         uba.extend(-b)
     status, _ = qp.solve()
-    assert status == 0
+    assert status == HPIPM_SUCCESS
     Aall = np.array(rows)
     lba, uba = np.array(lba), np.array(uba)
     ns = t.Nn - 1 if soft else 0
@@ -190,7 +193,7 @@ def test_compiled_derivatives_equal_casadi_evaluation_to_1e12():
 def ipopt_first_input_from_fast_solution(fast, y):
     """The first input IPOPT converges to on the reference NLP from the fast solution."""
     solver, nlp = fast.reference._solver, fast.reference.nlp
-    sol = solver(x0=fast._to_w(fast._it), p=y, lbx=nlp.lbw, ubx=nlp.ubw, lbg=nlp.lbg,
+    sol = solver(x0=fast.bridge.to_w(fast._it), p=y, lbx=nlp.lbw, ubx=nlp.ubw, lbg=nlp.lbg,
                  ubg=nlp.ubg)
     assert solver.stats()['success']
     return float(np.asarray(sol['x']).ravel()[nlp.layout.u[0][0]])
@@ -299,8 +302,8 @@ def test_advanced_step_prepares_at_the_ipopt_solution_for_the_predicted_state():
         x_pred = fast._guess.X[0].copy()
         u_ipopt = float(fast.reference._w[fast.reference.nlp.layout.u[0][0]])
         probe = fast._guess.copy()
-        fast._solve_qp(probe, x_pred)
-        fast._apply_step(probe)
+        fast.workspace.qp.solve(probe, x_pred)
+        fast.workspace.qp.apply_step(probe)
         assert float(probe.U[0]) * 10.0 == pytest.approx(u_ipopt, abs=0.02)
         compared += 1
     assert compared == 5
@@ -365,10 +368,10 @@ def test_a_background_plan_started_before_an_ipopt_fallback_is_never_merged_afte
         inputs.append(r.u)
         if k:
             assert r.status.startswith('ipopt_fallback') and r.success
-            assert fast._job is None
+            assert fast.background.job is None
         s = sim.step(r.u).next
         fast.prepare()
-        assert fast._job is not None and fast._job.target == k + 1 + 2
+        assert fast.background.job is not None and fast.background.job.target == k + 1 + 2
     fast.close()
     stats = fast.background_stats
     assert stats['merged'] == 0
@@ -378,13 +381,13 @@ def test_a_background_plan_started_before_an_ipopt_fallback_is_never_merged_afte
 
 def hold_background(fast, seconds):
     """Every background solve of ``fast`` takes at least ``seconds`` longer."""
-    solve = fast._solve_ahead
+    solve = fast.background.solve_ahead
 
     def slow(x, w):
         time.sleep(seconds)
         return solve(x, w)
 
-    fast._solve_ahead = slow
+    fast.background.solve_ahead = slow
 
 
 def realtime_after_three_samples():
@@ -446,7 +449,7 @@ def test_close_waits_for_a_running_background_solve_at_most_its_timeout():
     t0 = time.perf_counter()
     assert fast.close(timeout=0.2) is False
     assert 0.2 <= time.perf_counter() - t0 < 1.0
-    assert fast.close() is True and fast._job is None
+    assert fast.close() is True and fast.background.job is None
     assert time.perf_counter() - t0 >= 1.2
     assert fast.close(timeout=0.0) is True
 
@@ -487,10 +490,11 @@ def test_realtime_fallback_flies_the_shifted_plan_when_the_iterate_would_fly_low
     fast, s = realtime_after_three_samples()
     bad = fast._guess.copy()
     bad.U[:] = -0.5
-    h_bad, roll_bad = fast._rollout(bad, s.y)
-    h_plan, roll_plan = fast._rollout(fast._guess, s.y)
+    h_bad, roll_bad = fast.workspace.evaluator.rollout(bad, s.y)
+    h_plan, roll_plan = fast.workspace.evaluator.rollout(fast._guess, s.y)
     assert h_bad.min() < H_MIN - 20.0 and h_plan.min() > h_bad.min() + 20.0
-    r = fast._realtime_fallback(bad, s.y, h_bad, roll_bad, 0, time.perf_counter(), 'test')
+    r = fast._realtime_fallback(bad, s.y, Feedback(h=h_bad, roll=roll_bad),
+                              time.perf_counter())
     assert r.status.endswith(':shifted_plan') and r.fallback and r.success
     assert r.u == pytest.approx(float(fast._guess.U[0]) * 10.0, abs=1e-12)
     assert r.predicted_min_height_m == pytest.approx(h_plan.min(), abs=1e-9)
@@ -501,12 +505,13 @@ def test_realtime_fallback_flies_the_shifted_plan_when_the_iterate_would_fly_low
     kept = fast._it
     assert kept is not fast._guess and np.array_equal(kept.U, fast._guess.U)
     assert np.array_equal(kept.X[0], s.y) and not np.array_equal(fast._guess.X[0], s.y)
-    chk = fast._evaluate(kept, full=False)
+    chk = fast.workspace.evaluator.evaluate(kept, full=False)
     assert np.max(np.abs(chk[:, 0:3] - kept.X[1:])) < 1e-12
-    assert np.max(np.abs(fast._heights(kept.X[fast.paths[:, 1:].ravel()])[0]
-                         - h_plan)) < 1e-9
+    h_kept = heights(fast.desc.model.params.L, kept.X[fast.paths[:, 1:].ravel()])[0]
+    assert np.max(np.abs(h_kept - h_plan)) < 1e-9
     same = fast._guess.copy()
-    r = fast._realtime_fallback(same, s.y, h_plan, roll_plan, 0, time.perf_counter(), 'test')
+    r = fast._realtime_fallback(same, s.y, Feedback(h=h_plan, roll=roll_plan),
+                              time.perf_counter())
     assert r.status.endswith(':iterate')
     fast.close()
 
@@ -519,13 +524,13 @@ def test_anchoring_stops_where_the_simulated_plan_leaves_the_state_box(monkeypat
     fast, s = realtime_after_three_samples()
     plan = fast._guess.copy()
     plan.U[fast.inner] = -1.0
-    roll = fast._rollout(plan, s.y)[1]
+    roll = fast.workspace.evaluator.rollout(plan, s.y)[1]
     floor = float(roll[0, fast.N - 3, 0]) + 1e-9
     assert roll[0, 0, 0] > floor > THETA_FLOOR
-    monkeypatch.setattr(fast_nmpc, 'THETA_FLOOR', floor)
+    monkeypatch.setattr(fast_shooting, 'THETA_FLOOR', floor)
     out = int(np.flatnonzero(roll[0, :, 0] < floor)[0])
     assert 0 < out < fast.N - 1
-    low = fast._anchored(plan, s.y)
+    low = fast.workspace.evaluator.anchored(plan, s.y)
     nodes = fast.paths[0, 1:]
     assert np.array_equal(low.X[0], s.y)
     assert np.array_equal(low.X[nodes[:out]], roll[0, :out])
@@ -546,15 +551,15 @@ def test_height_check_simulates_the_plan_along_every_scenario():
     r = fast.step(s.y)
     assert not r.fallback and fast.timing['defect'] < 1e-9
     plan = fast._it
-    rolled = fast._rollout(plan, s.y)[0]
-    own = fast._heights(plan.X[fast.paths[:, 1:].ravel()])[0]
+    rolled = fast.workspace.evaluator.rollout(plan, s.y)[0]
+    own = heights(fast.desc.model.params.L, plan.X[fast.paths[:, 1:].ravel()])[0]
     assert rolled.shape == (fast.paths.shape[0] * fast.N,)
     assert np.max(np.abs(rolled - own)) < 1e-6
     assert abs(r.predicted_min_height_m - rolled.min()) < 1e-9
     # Inputs moved away from the plan's states: the simulation follows the inputs.
     moved = plan.copy()
     moved.U[fast.inner] = np.clip(moved.U[fast.inner] + 0.3, -1.0, 1.0)
-    assert np.max(np.abs(fast._rollout(moved, s.y)[0] - own)) > 1.0
+    assert np.max(np.abs(fast.workspace.evaluator.rollout(moved, s.y)[0] - own)) > 1.0
     fast.close()
 
 
@@ -596,18 +601,19 @@ def test_a_plan_that_cannot_be_linearised_is_dropped_not_raised():
     s = sim.reset()
     fast.step(s.y)
     fast.prepare()
-    evaluate = fast._evaluate
+    ev = fast.workspace.evaluator
+    evaluate = ev.evaluate
     calls = []
 
-    def broken_after_first(it, full=True, ws=None):
-        out = evaluate(it, full, ws)
+    def broken_after_first(it, full=True):
+        out = evaluate(it, full)
         calls.append(full)
         return np.full_like(out, np.nan) if full and len(calls) == 1 else out
 
-    fast._evaluate = broken_after_first
+    ev.evaluate = broken_after_first
     r = fast.step(s.y)
     assert r.fallback and r.status.startswith('ipopt_fallback(not_finite)')
-    fast._evaluate = evaluate
+    ev.evaluate = evaluate
     fast._it.X[5] = np.inf
     fast.prepare()
     r = fast.step(s.y)
@@ -620,7 +626,7 @@ def test_background_solve_errors_reach_the_caller():
     def broken(x, w):
         raise ValueError('no solver')
 
-    fast._solve_ahead = broken
+    fast.background.solve_ahead = broken
     sim = sinusoid_plant()
     s = sim.reset()
     fast.step(s.y)
@@ -659,7 +665,7 @@ def test_collocation_shooting_map_solves_the_collocation_equations_with_exact_de
     from kite_control.ocp.transcription import collocation_coefficients
     desc = nominal_desc(N=2)
     fast = FastEconomicNMPC(desc, FastNMPCOptions(integrator='collocation', compile=False))
-    f = fast._edge_map
+    f = fast.functions.edge
     p = np.array([5.0, 0.028, 10.0])
     pi = np.array([0.3, -0.7, 0.2])
 

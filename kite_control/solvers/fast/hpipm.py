@@ -39,8 +39,18 @@ from kite_plant.params import SettingsError, check_int, check_real
 
 _LIB: ct.CDLL | None = None
 
-#: HPIPM return statuses.
-HPIPM_STATUS = {0: 'success', 1: 'max_iter', 2: 'min_step', 3: 'nan_sol', 4: 'incons_eq'}
+# HPIPM's return statuses (``enum hpipm_status`` of its ``hpipm_common.h``).
+HPIPM_SUCCESS = 0    #: found a solution satisfying the tolerances
+HPIPM_MAX_ITER = 1   #: reached ``iter_max`` (the iterate is still a usable SQP step)
+HPIPM_MIN_STEP = 2   #: the step length fell below its minimum
+HPIPM_NAN_SOL = 3    #: NaN in the solution
+HPIPM_INCONS_EQ = 4  #: inconsistent equality constraints
+#: Status -> name, as reported in a step's status (``qp:<name>``).
+HPIPM_STATUS = {HPIPM_SUCCESS: 'success', HPIPM_MAX_ITER: 'max_iter',
+                HPIPM_MIN_STEP: 'min_step', HPIPM_NAN_SOL: 'nan_sol',
+                HPIPM_INCONS_EQ: 'incons_eq'}
+#: The statuses whose solution the SQP takes as its step.
+HPIPM_USABLE = (HPIPM_SUCCESS, HPIPM_MAX_ITER)
 _MODES = {'speed_abs': 0, 'speed': 1, 'balance': 2, 'robust': 3}
 _STRUCT_BYTES = 4096  # generous room for the small HPIPM structs (a few hundred bytes)
 
@@ -317,7 +327,8 @@ class TreeOcpQp:
     def solve(self) -> tuple[int, int]:
         """Copy the buffers into HPIPM, solve, fill the solution buffers.
 
-        Returns ``(status, iterations)``; status 0 is success (see HPIPM_STATUS).
+        Returns ``(status, iterations)``; ``status`` one of the ``HPIPM_*`` statuses
+        (``HPIPM_SUCCESS``, ..., named in ``HPIPM_STATUS``).
         """
         lib = self._lib
         lib.d_tree_ocp_qp_set_all(*self._set_args, self._qpp)
