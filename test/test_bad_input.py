@@ -107,6 +107,9 @@ def test_kite_run_domain_id_out_of_range(tmp_path):
     assert not out.exists()
 
 
+STUDY = 'kite_control.experiments.study_cli'
+
+
 @pytest.mark.parametrize('changes,texts', [
     ({'collocation': {'degre': 5, 'elemnts': 7}}, ['collocation.degre', "'degree'"]),
     ({'weights': [1, 2, 3]}, ['weights', '8 non-negative finite numbers']),
@@ -114,6 +117,8 @@ def test_kite_run_domain_id_out_of_range(tmp_path):
      ['solver.ipopt.mu_strateg', 'mu_strategy']),
     ({'solver': {'ipopt': {'max_cpu_time': 'fast'}}},
      ['solver.ipopt.max_cpu_time', 'a real number in (0, +inf)']),
+    # a design sampling at 0.25 s on the plant's 0.3 s: its plan would not be the plant's
+    ({'Ts': 0.25}, ['Ts = 0.25', "the plant's sample time 0.3 s"]),
 ])
 def test_kite_run_refuses_a_bad_design_file_before_starting(tmp_path, changes, texts):
     path = design_file(tmp_path, 'multistage_1', **changes)
@@ -125,9 +130,9 @@ def test_kite_run_refuses_a_bad_design_file_before_starting(tmp_path, changes, t
 
 def test_the_other_commands_refuse_bad_numbers(tmp_path):
     cases = [
-        ('kite_control.experiments.study_cli', ['table2', '--out', 'o', '--horizons', '20,x'], 'horizons'),
-        ('kite_control.experiments.study_cli', ['table4', '--out', 'o', '--duration', 'nan'], 'duration'),
-        ('kite_control.experiments.study_cli', ['table2', '--out', 'o', '--jobs', '0'], 'jobs'),
+        (STUDY, ['table2', '--out', 'o', '--horizons', '20,x'], 'horizons'),
+        (STUDY, ['table4', '--out', 'o', '--duration', 'nan'], 'duration'),
+        (STUDY, ['table2', '--out', 'o', '--jobs', '0'], 'jobs'),
         ('kite_control.tools.periodic_cli', ['--Ts', 'nan'], 'Ts'),
         ('kite_control.tools.periodic_cli', ['--samples', 'x'], '--samples'),
         ('kite_control.experiments.bench', ['--steps', '0'], '--steps'),

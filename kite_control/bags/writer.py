@@ -16,8 +16,9 @@ storage) and bounds what a crash can lose:
   RIHS01 type description hash), as rosbag2 Jazzy's MCAP storage writes them;
   metadata.yaml holds the same hash as ``type_description_hash``.
 
-:func:`kite_control.bags.recover.recover` turns such a killed recording (no footer, no metadata.yaml) back into a
-valid rosbag2 directory with every message of the complete chunks.
+:func:`kite_control.bags.recover.recover` turns such a killed recording (no footer, no
+metadata.yaml) back into a valid rosbag2 directory with every message of the complete
+chunks.
 
 Topics are connected lazily, on their first message, so that the offered QoS profiles
 of the publishers (``qos_source``) are known; topics without messages are added at

@@ -54,7 +54,8 @@ with warnings.catch_warnings():
 from kite_control.design.factory import ipopt_options, ocp_description
 from kite_control.design.settings import ControllerSettings
 from kite_control.ocp.transcription import THRUST_SCALE, CollocationNLP, OCPDescription
-from kite_control.solvers.nmpc import INFEASIBLE_STATUSES, SUCCESS_STATUSES, IpoptOptions, StepResult
+from kite_control.solvers.nmpc import (INFEASIBLE_STATUSES, SUCCESS_STATUSES, IpoptOptions,
+                                       StepResult)
 from kite_plant.model import STATE_NAMES, UNCERTAIN_NAMES, kite_equations
 from kite_plant.params import SettingsError
 

@@ -155,16 +155,12 @@ class MonitorNode(Node):
             return
         now = time.monotonic()
         t = messages.stamp_seconds(msg.header.stamp)
-        if self.auth is not None and not messages.joint_state_signed_by(
-                msg, self.auth, 'plant', self.sub_state.topic_name):
+        if not messages.signed_by(msg, self.auth, 'plant', self.sub_state.topic_name):
             self.refuse('forged_states', 'a state without a valid tag of the plant')
             return
-        try:
-            x = messages.state_from_msg(msg)
-        except ValueError as err:
-            self.get_logger().warning(f"state rejected: {err}")
-            return
-        reason = state_problem(x)
+        x, reason = messages.state_or_problem(msg)
+        if reason is None:
+            reason = state_problem(x)
         if reason is None:
             reanchors = self.judge.reanchors
             reason = self.judge.judge(t, now, self._clock_s())
@@ -179,7 +175,7 @@ class MonitorNode(Node):
                 if self.refused_run >= self.blind_after:
                     self.fly_blind(msg, t, x, reason)
                 return
-        reason = self.monitor.state(t, x)   # a non-physical state is counted there
+        reason = reason if x is None else self.monitor.state(t, x)   # (counted there)
         if reason:
             self.get_logger().warning(f"state rejected: {reason}")
             return

@@ -98,17 +98,12 @@ class NMPCNode(Node):
             self.get_logger().info('outputs matched; listening to the state')
 
     def on_state(self, msg: JointState) -> None:
-        if self.auth is not None and not messages.joint_state_signed_by(
-                msg, self.auth, 'plant', self.sub_state.topic_name):
+        if not messages.signed_by(msg, self.auth, 'plant', self.sub_state.topic_name):
             self.refuse('forged_states', 'a state without a valid tag of the plant')
             return
-        try:
-            x = messages.state_from_msg(msg)
-        except ValueError as err:
-            self.rejected_states += 1
-            self.get_logger().warning(f"state rejected: {err}")
-            return
-        problem = state_problem(x)
+        x, problem = messages.state_or_problem(msg)
+        if problem is None:
+            problem = state_problem(x)
         t = messages.stamp_seconds(msg.header.stamp)
         if problem is None:
             problem = self.judge.judge(t, time.monotonic())

@@ -62,6 +62,14 @@ def state_from_msg(msg: JointState) -> list[float]:
         raise ValueError(f"state message lacks joint {err.args[0]!r}") from None
 
 
+def state_or_problem(msg: JointState) -> tuple[list[float] | None, str | None]:
+    """(x, None) of a well-formed state message, else (None, why)."""
+    try:
+        return state_from_msg(msg), None
+    except ValueError as err:
+        return None, str(err)
+
+
 def position_msg(t: float, x, L: float) -> PointStamped:
     theta, phi = float(x[0]), float(x[1])
     msg = PointStamped()
@@ -145,6 +153,17 @@ def joint_state_signed_by(msg: JointState, auth: Authenticator, role: str,
     _, tag = split_frame(msg.header.frame_id)
     parts, values = _joint_parts(msg)
     return auth.verify(tag, role, topic, stamp_ns(msg.header.stamp), parts, values)
+
+
+def signed_by(msg: JointState | DiagnosticArray, auth: Authenticator | None, role: str,
+              topic: str) -> bool:
+    """Whether ``msg`` carries a valid tag of ``role`` for ``topic`` (True without an
+    authenticator: the run does not authenticate)."""
+    if auth is None:
+        return True
+    if isinstance(msg, DiagnosticArray):
+        return status_signed_by(msg, auth, role, topic)
+    return joint_state_signed_by(msg, auth, role, topic)
 
 
 def _status_parts(arr: DiagnosticArray) -> list[str]:
