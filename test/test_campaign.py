@@ -1,0 +1,107 @@
+"""The campaign's draws (reproducible, in range, recoverable starts) and its intervals
+(Wilson, paired bootstrap) against hand-computed values; the report from summaries."""
+
+import json
+import math
+
+import numpy as np
+import pytest
+import yaml
+
+from kite_control.experiments.campaign import (INSIDE, OUTSIDE, START_DEG, StartCheck,
+                                               draw_campaign, grid_file, paired_bootstrap,
+                                               wilson)
+from kite_control.experiments.campaign_report import campaign_report, write_report
+from kite_control.experiments.study import load_grid
+
+H_MIN = 100.0
+
+
+def test_draws_are_a_pure_function_of_the_seed_and_lie_in_their_ranges():
+    a = draw_campaign(12, seed=7, outside=0.25)
+    assert a == draw_campaign(12, seed=7, outside=0.25)
+    assert a != draw_campaign(12, seed=8, outside=0.25)
+    assert draw_campaign(6, seed=7)[:6] == [d for d in draw_campaign(12, seed=7)][:6]
+    assert sum(d.outside for d in a) == 3
+    check = StartCheck(H_MIN)
+    for d in a:
+        box = OUTSIDE if d.outside else INSIDE
+        assert box['E0'][0] <= d.E0 <= box['E0'][1]
+        assert box['c_tilde'][0] <= d.c_tilde <= box['c_tilde'][1]
+        inside = (INSIDE['E0'][0] <= d.E0 <= INSIDE['E0'][1]
+                  and INSIDE['c_tilde'][0] <= d.c_tilde <= INSIDE['c_tilde'][1])
+        assert inside != d.outside
+        w = d.wind
+        assert 7 <= w['mean'] <= 13 and 0 <= w['amplitude'] <= 5
+        assert 0.05 <= w['frequency'] <= 0.2 and -math.pi <= w['phase'] <= math.pi
+        assert 0 <= w.get('turbulence', {}).get('intensity', 0.0) <= 0.15
+        for v, key in zip(d.x0_deg, ('theta', 'phi', 'psi')):
+            assert START_DEG[key][0] <= v <= START_DEG[key][1]
+        theta, phi = np.radians(d.x0_deg[:2])
+        assert 400.0 * math.sin(theta) * math.cos(phi) >= H_MIN + 5.0
+        assert check(d.x0_deg)
+
+
+def test_a_start_heading_into_the_water_is_not_kept():
+    # 107 m heading down (SPEC section 4): standard_1 was in the water within 13 s
+    assert not StartCheck(H_MIN)((20.0, -38.0, 178.0))
+    assert StartCheck(H_MIN)((30.0, 0.0, 0.0))
+
+
+def test_the_draws_make_a_grid_file_that_kite_study_accepts(tmp_path):
+    draws = draw_campaign(3, seed=1)
+    path = tmp_path / 'draws.yaml'
+    path.write_text(yaml.safe_dump(grid_file(draws, ['standard_1'], 15.0, 1), sort_keys=False))
+    controllers, cases, duration, _ = load_grid(path)
+    assert controllers == ['standard_1'] and duration == 15.0
+    assert [c['id'] for c in cases] == ['draw0000', 'draw0001', 'draw0002']
+    assert cases[1]['x0_deg'] == list(draws[1].x0_deg)
+
+
+def test_wilson_interval_against_hand_computed_values():
+    # 0 of 40: upper bound z^2 / (n + z^2) = 3.8415 / 43.8415
+    p, lo, hi = wilson(0, 40)
+    assert p == 0 and lo == 0 and hi == pytest.approx(0.087622, abs=1e-5)
+    # 5 of 20: centre (0.25 + 1.9208/20) / (1 + 3.8415/20), half-width by hand
+    z = 1.959963984540054
+    centre = (0.25 + z * z / 40) / (1 + z * z / 20)
+    half = z * math.sqrt(0.25 * 0.75 / 20 + z * z / 1600) / (1 + z * z / 20)
+    assert wilson(5, 20) == pytest.approx((0.25, centre - half, centre + half))
+    assert wilson(5, 20)[1] == pytest.approx(0.1119, abs=1e-4)
+    assert wilson(5, 20)[2] == pytest.approx(0.4687, abs=1e-4)
+
+
+def test_paired_bootstrap_against_hand_computed_values():
+    assert paired_bootstrap([2.0] * 10) == (2.0, 2.0, 2.0)
+    assert all(math.isnan(v) for v in paired_bootstrap([]))
+    rng = np.random.default_rng(3)
+    d = rng.normal(1.5, 4.0, size=400)
+    mean, lo, hi = paired_bootstrap(d, seed=1)
+    assert mean == pytest.approx(d.mean())
+    se = d.std(ddof=1) / math.sqrt(len(d))   # the normal interval by hand
+    assert lo == pytest.approx(mean - 1.96 * se, abs=0.1 * se * 1.96)
+    assert hi == pytest.approx(mean + 1.96 * se, abs=0.1 * se * 1.96)
+
+
+def test_the_report_counts_violations_and_pairs_thrust(tmp_path):
+    draws = draw_campaign(4, seed=2, outside=0.25)
+    results = {}
+    for i, d in enumerate(draws):
+        results[(d.id, 'standard_1')] = {'avg_thrust_kN': 300.0 + i, 'min_height_m': 99.0,
+                                         'time_below_hmin_s': 1.2, 'infeasible_steps': 2,
+                                         'steps': 50, 'solve_time_s': {'median': 0.02}}
+        results[(d.id, 'multistage_1')] = {'avg_thrust_kN': 290.0 + i, 'min_height_m': 100.2,
+                                           'time_below_hmin_s': 0.0, 'infeasible_steps': 0,
+                                           'steps': 50, 'solve_time_s': {'median': 0.7}}
+    report = campaign_report(draws, results, ['standard_1', 'multistage_1'])
+    s1, ms = (report['controllers'][c]['inside'] for c in ('standard_1', 'multistage_1'))
+    assert report['draws'] == {'inside': 3, 'outside': 1}
+    assert s1['violations'] == 3 and ms['violations'] == 0
+    assert ms['violation']['wilson_high'] == pytest.approx(wilson(0, 3)[2])
+    assert ms['paired_diff_kN']['mean'] == pytest.approx(-10.0)
+    assert ms['paired_diff_kN']['pairs'] == 3
+    write_report(report, draws, results, tmp_path)
+    assert json.loads((tmp_path / 'campaign.json').read_text())['draws']['outside'] == 1
+    for name in ('campaign.md', 'campaign.csv', 'campaign_min_height_cdf.png',
+                 'campaign_scatter.png', 'campaign_paired.png'):
+        assert (tmp_path / name).stat().st_size > 100
