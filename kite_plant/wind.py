@@ -38,12 +38,16 @@ class ConstantWind:
 
 @dataclass(frozen=True)
 class SinusoidWind:
+    """``mean + amplitude * sin(2 pi frequency t + phase)`` [m/s]; phase [rad]."""
+
     mean: float = 10.0
     amplitude: float = 5.0
     frequency: float = 0.1
+    phase: float = 0.0
 
     def speed(self, t: float) -> float:
-        return self.mean + self.amplitude * math.sin(2.0 * math.pi * self.frequency * t)
+        return self.mean + self.amplitude * math.sin(2.0 * math.pi * self.frequency * t
+                                                     + self.phase)
 
 
 @dataclass(frozen=True)
@@ -120,6 +124,7 @@ def wind_from_settings(data: Mapping[str, Any]) -> WindModel:
         mean: 10.0          # m/s
         amplitude: 5.0      # m/s (sinusoid)
         frequency: 0.1      # Hz  (sinusoid)
+        phase: 0.0          # rad (sinusoid)
         turbulence: {intensity: 0.1, length_scale: 200.0, seed: 1}   # optional
         gusts: [{start: 30.0, duration: 5.0, amplitude: 4.0}]         # optional
     """
@@ -128,12 +133,13 @@ def wind_from_settings(data: Mapping[str, Any]) -> WindModel:
     mean = check_real('wind.mean', data.pop('mean', 10.0), 0.0, 60.0, low_open=True)
     if kind == 'constant':
         base: ConstantWind | SinusoidWind = ConstantWind(mean)
-        for key in ('amplitude', 'frequency'):
+        for key in ('amplitude', 'frequency', 'phase'):
             data.pop(key, None)
     elif kind == 'sinusoid':
         amplitude = check_real('wind.amplitude', data.pop('amplitude', 5.0), 0.0, 60.0)
         frequency = check_real('wind.frequency', data.pop('frequency', 0.1), 0.0, 100.0)
-        base = SinusoidWind(mean, amplitude, frequency)
+        phase = check_real('wind.phase', data.pop('phase', 0.0), -2 * math.pi, 2 * math.pi)
+        base = SinusoidWind(mean, amplitude, frequency, phase)
     else:
         raise SettingsError('wind.kind', kind, f"one of {list(WIND_KINDS)}")
     turb = data.pop('turbulence', None) or {}
@@ -141,7 +147,8 @@ def wind_from_settings(data: Mapping[str, Any]) -> WindModel:
     if data:
         key = next(iter(data))
         raise SettingsError(f'wind.{key}', data[key],
-                            "one of the keys kind, mean, amplitude, frequency, turbulence, gusts")
+                            "one of the keys kind, mean, amplitude, frequency, phase, "
+                            "turbulence, gusts")
     gusts = []
     for i, g in enumerate(gusts_data):
         try:
