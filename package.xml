@@ -21,9 +21,11 @@
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
   <exec_depend>python3-matplotlib</exec_depend>
-  <exec_depend>python3-casadi-pip</exec_depend>
-  <exec_depend>python3-mcap-pip</exec_depend>
-  <exec_depend>python3-mcap-ros2-support-pip</exec_depend>
+  <!-- pip keys as rosdistro's rosdep/python.yaml names them (checked at its commit
+       662921b): casadi-pip, mcap-ros2-support (it pulls in mcap, which has no key of its
+       own), python3-rosbags-pip -->
+  <exec_depend>casadi-pip</exec_depend>
+  <exec_depend>mcap-ros2-support</exec_depend>
   <exec_depend>python3-rosbags-pip</exec_depend>
 
   <test_depend>python3-pytest</test_depend>

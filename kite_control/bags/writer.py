@@ -47,6 +47,8 @@ from kite_plant.topics import TOPIC_TYPES
 
 #: rosbag2 metadata format version written.
 BAG_VERSION = 9
+#: The ROS distribution named in metadata.yaml.
+ROS_DISTRO = 'jazzy'
 #: rosbags' own chunk size limit (a chunk is closed once it exceeds this) [bytes].
 ROSBAGS_CHUNK_BYTES = 2 ** 20
 MCAP_MAGIC = b'\x89MCAP0\r\n'
@@ -314,6 +316,7 @@ class BagWriter:
             except BaseException:
                 self._writer.abort()
                 raise
+            _set_ros_distro(self.path / 'metadata.yaml')
         return self.counts
 
     def __enter__(self) -> BagWriter:
@@ -322,6 +325,15 @@ class BagWriter:
     def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
                  tb: TracebackType | None) -> None:
         self.close()
+
+
+def _set_ros_distro(metadata: Path) -> None:
+    """rosbags writes ``ros_distro: rosbags``; rosbag2 writes the distribution the bag was
+    recorded with, which ``ros2 bag info`` shows: here Jazzy."""
+    text = metadata.read_text(encoding='utf-8')
+    fixed = text.replace('ros_distro: rosbags\n', f'ros_distro: {ROS_DISTRO}\n')
+    if fixed != text:
+        metadata.write_text(fixed, encoding='utf-8')
 
 
 def _prepare_output(path: Path) -> None:
