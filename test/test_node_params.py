@@ -22,3 +22,20 @@ def test_bad_parameter_stops_the_node_with_one_line(module, param, expected):
     errors = [line for line in proc.stderr.splitlines() if line.strip()]
     assert len(errors) == 1 and expected in errors[0], proc.stderr
     assert 'Traceback' not in proc.stderr
+
+
+def test_a_set_at_run_time_of_a_start_up_parameter_is_refused_with_a_reason():
+    """``ros2 param set /kite_plant E0 6.0`` must not answer success and change nothing."""
+    import rclpy
+    from rclpy.parameter import Parameter
+
+    from kite_plant.ros.plant_node import PlantNode
+    rclpy.init()
+    try:
+        node = PlantNode()
+        (result,) = node.set_parameters([Parameter('E0', value=6.0)])
+        assert result.successful is False and 'read-only' in result.reason
+        assert node.get_parameter('E0').value == 5.0 and node.params.E0 == 5.0
+        node.destroy_node()
+    finally:
+        rclpy.shutdown()

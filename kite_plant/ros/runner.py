@@ -27,43 +27,48 @@ SETTINGS_ERRORS = (SettingsError, InvalidParameterValueException, InvalidParamet
                    ParameterUninitializedException)
 
 
+#: The parameters these helpers declare are read at start-up and fixed for the run (the
+#: true plant, the design, the wiring): a set at run time would change nothing, so it is
+#: refused with this reason (rclpy: "Trying to set a read-only parameter").
+READ_ONLY = True
+
+
+def _descriptor(description: str, **ranges) -> ParameterDescriptor:
+    return ParameterDescriptor(description=description, read_only=READ_ONLY, **ranges)
+
+
 def declare_float(node: Node, name: str, default: float, low: float, high: float,
                   description: str) -> float:
-    """Declare a double parameter with a FloatingPointRange; return its value."""
-    desc = ParameterDescriptor(
-        description=description,
-        floating_point_range=[FloatingPointRange(from_value=float(low), to_value=float(high))])
-    value = node.declare_parameter(name, float(default), desc).value
-    return float(value)
+    """Declare a read-only double parameter with a FloatingPointRange; return its value."""
+    desc = _descriptor(description, floating_point_range=[
+        FloatingPointRange(from_value=float(low), to_value=float(high))])
+    return float(node.declare_parameter(name, float(default), desc).value)
 
 
 def declare_int(node: Node, name: str, default: int, low: int, high: int,
                 description: str) -> int:
-    desc = ParameterDescriptor(
-        description=description,
-        integer_range=[IntegerRange(from_value=int(low), to_value=int(high), step=1)])
+    desc = _descriptor(description, integer_range=[
+        IntegerRange(from_value=int(low), to_value=int(high), step=1)])
     return int(node.declare_parameter(name, int(default), desc).value)
 
 
 def declare_choice(node: Node, name: str, default: str, choices: Sequence[str],
                    description: str) -> str:
     value = node.declare_parameter(
-        name, default, ParameterDescriptor(description=f"{description} ({', '.join(choices)})")
-    ).value
+        name, default, _descriptor(f"{description} ({', '.join(choices)})")).value
     if value not in choices:
         raise SettingsError(name, value, f"one of {list(choices)}")
     return str(value)
 
 
 def declare_string(node: Node, name: str, default: str, description: str) -> str:
-    return str(node.declare_parameter(name, default,
-                                      ParameterDescriptor(description=description)).value)
+    return str(node.declare_parameter(name, default, _descriptor(description)).value)
 
 
 def declare_floats(node: Node, name: str, default: Sequence[float], description: str,
                    length: int | None = None) -> list[float]:
     value = node.declare_parameter(name, [float(v) for v in default],
-                                   ParameterDescriptor(description=description)).value
+                                   _descriptor(description)).value
     value = [float(v) for v in value]
     if length is not None and len(value) != length:
         raise SettingsError(name, value, f"a list of {length} numbers")
