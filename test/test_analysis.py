@@ -121,3 +121,19 @@ def test_plot_trajectory_writes_a_png(tmp_path):
     assert (width, height) == (1440, 780)  # 12 x 6.5 in at 120 dpi
     plot_trajectory(RunRecord(path=Path('empty')), tmp_path / 'empty.png')  # no data: no error
     assert (tmp_path / 'empty.png').stat().st_size > 0
+
+
+def test_the_monitors_overrides_are_spans_and_its_command_is_the_controllers():
+    """trajectory.png shades the samples the monitor overrode and shows the controller's
+    own command beside the applied one (the monitor's status carries both)."""
+    from kite_control.analysis.figures import controller_command, override_spans
+    t = 0.3 * np.arange(10)
+    override = np.array([0, 0, 1, 1, 1, 0, 0, 1, 0, 0], dtype=bool)
+    controller_u = np.linspace(-5.0, 5.0, 10)
+    record = RunRecord(path=Path('synthetic'), monitor_status=StatusSeries(
+        t, values={'override': override, 'controller_u': controller_u,
+                   'u': np.where(override, 10.0, controller_u)}))
+    assert override_spans(record) == [pytest.approx((0.6, 1.2)), pytest.approx((2.1, 2.1))]
+    t_c, u_c = controller_command(record)
+    assert np.array_equal(u_c, controller_u) and np.array_equal(t_c, t)
+    assert override_spans(RunRecord(path=Path('none'))) == []

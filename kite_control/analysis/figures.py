@@ -120,7 +120,8 @@ def bag_figures(record: RunRecord, steps: int | None = None) -> dict[str, Any]:
     ``recording_gaps`` and ``recording_loss_s`` [s]: the plant's samples the bag lacks
     (:func:`kite_control.bags.gaps.recording_gaps`, of ``steps`` samples, None: up
     to the last one recorded); ``refused_inputs``: per node the inputs it refused
-    (:func:`refused_inputs`). The other keys of summary.json describe the run's
+    (:func:`refused_inputs`); ``heartbeat_waits``: lock-step samples whose command took
+    longer than the command timeout while the controller kept beating. The other keys of summary.json describe the run's
     configuration and processes (controller, true, clock, monitor, auth, wall_time_s,
     complete, errors)."""
     figures = summarize(record)
@@ -156,6 +157,9 @@ def bag_figures(record: RunRecord, steps: int | None = None) -> dict[str, Any]:
         figures['crash_time_s'] = float(record.plant_status.t[-1])
     figures.update(recording_gaps([record], steps=steps).summary_fields())
     figures['refused_inputs'] = refused_inputs(record)
+    beats = np.asarray(record.plant_status.get('heartbeat_waits', np.zeros(0)), dtype=float)
+    beats = beats[np.isfinite(beats)]
+    figures['heartbeat_waits'] = int(beats.max()) if len(beats) else 0
     return figures
 
 
@@ -206,10 +210,41 @@ def _limits(values: np.ndarray, low: float, high: float, margin: float = 5.0):
     return max(low, float(v.min()) - margin), min(high, float(v.max()) + margin)
 
 
+def override_spans(record: RunRecord) -> list[tuple[float, float]]:
+    """(first, last) stamps [s] of each run of samples the monitor overrode (its status
+    ``override``); empty without a monitor."""
+    ms = record.monitor_status
+    flags = flag_is(ms.get('override'), True, len(ms))
+    spans: list[tuple[float, float]] = []
+    start: float | None = None
+    last = 0.0
+    for t, on in zip(ms.t, flags):
+        if on and start is None:
+            start = float(t)
+        elif not on and start is not None:
+            spans.append((start, last))
+            start = None
+        last = float(t)
+    if start is not None:
+        spans.append((start, last))
+    return spans
+
+
+def controller_command(record: RunRecord) -> tuple[np.ndarray, np.ndarray]:
+    """The controller's own command per sample [s], [-]: the monitor's ``controller_u``
+    where a monitor stood between controller and plant, else the recorded command."""
+    ms = record.monitor_status
+    u = ms.get('controller_u')
+    if u is not None and len(u):
+        return np.asarray(ms.t, float), np.asarray(u, float)
+    return np.asarray(record.steering.t, float), np.asarray(record.steering.u, float)
+
+
 def plot_trajectory(record: RunRecord, path: str | os.PathLike[str], title: str | None = None,
                     L: float = DEFAULT_L, h_min_m: float | None = None, dpi: int = 120) -> None:
     """Write a PNG: phi-theta trajectory with the forbidden region (left); height with
-    h_min, thrust [kN], input u and wind [m/s] over time (right)."""
+    h_min, thrust [kN], the applied input u beside the controller's own command, and wind
+    [m/s] over time (right); the samples the monitor overrode shaded on every panel."""
     hmin = run_h_min(record, DEFAULT_H_MIN) if h_min_m is None else h_min_m
     fig = Figure(figsize=(12, 6.5), layout='constrained')
     FigureCanvasAgg(fig)
@@ -237,9 +272,15 @@ def plot_trajectory(record: RunRecord, path: str | os.PathLike[str], title: str 
     if u_applied is not None and len(u_applied):
         steer.step(record.plant_status.t, u_applied, where='post', color='tab:purple',
                    label='applied')
-    if len(record.steering.t):
-        steer.plot(record.steering.t, record.steering.u, '.', color='tab:orange',
-                   markersize=3, label='commanded')
+    t_ctrl, u_ctrl = controller_command(record)
+    if len(t_ctrl):
+        steer.plot(t_ctrl, u_ctrl, '.', color='tab:orange', markersize=3,
+                   label="controller's")
+    Ts = sample_time(record) or 0.0
+    for i, (a, b) in enumerate(override_spans(record)):
+        for ax in axes:
+            ax.axvspan(a, b + Ts, color='tab:red', alpha=0.12, linewidth=0,
+                       label='monitor overrides' if i == 0 and ax is steer else None)
     if steer.has_data():
         steer.legend(loc='upper right', fontsize='small')
     steer.set_ylabel('u [-]')

@@ -14,10 +14,11 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from kite_control.analysis.figures import (DEFAULT_H_MIN, DEFAULT_L, hmin_boundary_deg,
-                                           phi_theta_axes, plot_phi_theta)
+from kite_control.analysis.figures import (DEFAULT_H_MIN, DEFAULT_L, controller_command,
+                                           hmin_boundary_deg, override_spans, phi_theta_axes,
+                                           plot_phi_theta)
 from kite_control.bags.info import bag_label
-from kite_control.bags.reader import RunRecord, run_h_min
+from kite_control.bags.reader import RunRecord, run_h_min, sample_time
 
 #: The time series, four per column (top to bottom) right of the phi-theta axes.
 SERIES = ('theta', 'phi', 'psi', 'height', 'thrust', 'input', 'wind', 'solve_time')
@@ -78,9 +79,17 @@ def plot_runs(records: Sequence[RunRecord], path: str | os.PathLike[str] | None,
         if u_applied is not None and len(u_applied):
             axes['input'].step(record.plant_status.t, u_applied, where='post', color=colour,
                                label='applied' if single else label)
-        if single and len(record.steering.t):
-            axes['input'].plot(record.steering.t, record.steering.u, '.', color='tab:orange',
-                               markersize=3, label='commanded')
+        t_ctrl, u_ctrl = controller_command(record)
+        if single and len(t_ctrl):
+            axes['input'].plot(t_ctrl, u_ctrl, '.', color='tab:orange', markersize=3,
+                               label="controller's")
+        if single:
+            Ts = sample_time(record) or 0.0
+            for i, (a, b) in enumerate(override_spans(record)):
+                for name, ax in axes.items():
+                    ax.axvspan(a, b + Ts, color='tab:red', alpha=0.12, linewidth=0,
+                               label='monitor overrides' if i == 0 and name == 'input'
+                               else None)
         axes['wind'].plot(record.wind.t, record.wind.v0, color=colour, label=label)
         solve = record.controller_status.get('solve_time_s')
         if solve is not None and len(solve):
