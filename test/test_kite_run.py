@@ -208,3 +208,12 @@ def test_a_study_stopped_by_sigterm_stops_every_run_and_node(tmp_path):
     assert not (out / 'runs' / 'standard_1__E0-5_c_tilde-0.028' / 'summary.json').exists() or \
         not json.loads((out / 'runs' / 'standard_1__E0-5_c_tilde-0.028' /
                         'summary.json').read_text())['complete']
+
+
+def test_ros_args_after_the_options_reach_every_node(tmp_path):
+    proc, out = kite_run(tmp_path, 'rosargs', '--duration', '1.5', '--no-plot', '--ros-args',
+                         '--log-level', 'debug')
+    assert proc.returncode == 0, proc.stderr
+    assert json.loads((out / 'run.json').read_text())['ros_args'] == ['--log-level', 'debug']
+    for node in ('plant', 'controller', 'monitor', 'recorder'):
+        assert '[DEBUG]' in (out / 'logs' / f'{node}.log').read_text(), node

@@ -57,6 +57,8 @@ class RunConfig:
     domain_id: int | None = None
     auth: str = 'hmac'
     recovery_after: int = 3
+    compute_slowdown: float = 1.0
+    ros_args: list = field(default_factory=list)
     plot: bool = True
     quiet: bool = False
 
@@ -144,6 +146,7 @@ def validate(cfg: RunConfig) -> None:
     if cfg.auth not in AUTH_MODES:
         raise SettingsError('auth', cfg.auth, f"one of {list(AUTH_MODES)}")
     check_int('recovery_after', cfg.recovery_after, 0, 100000)
+    check_real('compute_slowdown', cfg.compute_slowdown, 1.0, 100.0)
     from kite_control.design.factory import check_design
     design = load_controller_settings(cfg.controller)
     check_design(design)
@@ -222,7 +225,8 @@ class ClosedLoop:
                 out / 'params' / 'nmpc.yaml', 'kite_nmpc',
                 {'design': cfg.controller, 'clock_mode': cfg.clock,
                  'command_subscribers': 2 + int(cfg.monitor == 'observe'),
-                 'status_subscribers': 1, **auth, 'use_sim_time': False}),
+                 'status_subscribers': 1, **auth, 'use_sim_time': False,
+                 'compute_slowdown': float(cfg.compute_slowdown)}),
         }
         self.recorded = list(topics.RECORDED_TOPICS)
         if self.monitor:
@@ -245,6 +249,7 @@ class ClosedLoop:
                        'clock': cfg.clock, 'monitor': cfg.monitor,
                        'noise_std_deg': list(cfg.noise_std_deg), 'drift': cfg.drift,
                        'auth': cfg.auth, 'recovery_after': cfg.recovery_after,
+                       'compute_slowdown': cfg.compute_slowdown, 'ros_args': cfg.ros_args,
                        'code': code_fingerprint()}, f, indent=2)
         self._lock: DomainLock | None = None
         self._starts: dict[str, int] = {}
@@ -279,7 +284,8 @@ class ClosedLoop:
         extra = (['-r', f'{topics.STEERING_CMD}:={topics.NMPC_COMMAND}']
                  if name == 'controller' and self.gate else [])
         argv = node_command(exe) + ['--ros-args', '--params-file',
-                                    str(params or self.params[name]), *extra]
+                                    str(params or self.params[name]), *extra,
+                                    *self.cfg.ros_args]
         self._starts[name] = self._starts.get(name, 0) + 1
         n = self._starts[name]
         log = self.out / 'logs' / (f'{name}.log' if n == 1 else f'{name}.{n}.log')

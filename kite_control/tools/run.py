@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from pathlib import Path
 
@@ -33,11 +34,12 @@ CLI_OPTIONS = {
     'noise_seed': '--noise-seed', 'drift.E0_rate': '--drift-E0',
     'drift.c_tilde_rate': '--drift-c-tilde', 'wind.mean': '--wind-mean',
     'wind.amplitude': '--wind-amplitude', 'wind.frequency': '--wind-frequency',
+    'wind.phase': '--wind-phase',
     'wind.turbulence.intensity': '--turbulence',
     'wind.turbulence.length_scale': '--turbulence-length', 'wind.turbulence.seed': '--seed',
     'duration': '--duration', 'command_timeout': '--command-timeout',
     'domain_id': '--domain-id', 'controller': '--controller', 'design': '--controller',
-    'recovery_after': '--recovery-after',
+    'recovery_after': '--recovery-after', 'compute_slowdown': '--compute-slowdown',
 }
 
 
@@ -66,7 +68,8 @@ def run_summary(loop: ClosedLoop, bag: Path | None = None) -> dict:
     gaps = recording_gaps([record], cfg.Ts, loop.steps)
     summary.update(gaps.summary_fields())
     summary.update(controller=cfg.controller, true=cfg.true, clock=cfg.clock,
-                   wall_time_s=loop.wall_time, monitor=cfg.monitor, auth=cfg.auth)
+                   wall_time_s=loop.wall_time, monitor=cfg.monitor, auth=cfg.auth,
+                   compute_slowdown=cfg.compute_slowdown)
     if summary['crashed']:
         loop.say(f"the kite hit the water at t = {summary['crash_time_s']:.1f} s")
     crashed = summary['crashed']
@@ -118,6 +121,8 @@ def _triple(text: str) -> tuple[float, float, float]:
 
 def parser() -> argparse.ArgumentParser:
     ap = OneLineParser(
+        epilog='--ros-args ...: everything after it goes to every node, after its params '
+               'file (a -p there overrides the run\'s own parameter; run.json records it).',
         prog='kite-run',
         description='One closed-loop run over ROS 2 (plant, controller, recorder as separate '
                     'processes on their own ROS domain); writes OUT/bag, OUT/summary.json and '
@@ -148,6 +153,7 @@ def parser() -> argparse.ArgumentParser:
     w.add_argument('--wind-mean', type=float, default=10.0, help='mean wind [m/s]')
     w.add_argument('--wind-amplitude', type=float, default=5.0, help='sinusoid amplitude [m/s]')
     w.add_argument('--wind-frequency', type=float, default=0.1, help='sinusoid frequency [Hz]')
+    w.add_argument('--wind-phase', type=float, default=0.0, help='sinusoid phase [rad]')
     w.add_argument('--turbulence', type=float, default=0.0,
                    help='turbulence intensity (std / mean wind) [-], 0 = off')
     w.add_argument('--turbulence-length', type=float, default=200.0,
@@ -172,6 +178,10 @@ def parser() -> argparse.ArgumentParser:
     r.add_argument('--auth', choices=AUTH_MODES, default='hmac',
                    help='hmac (default): states, commands and statuses signed with a '
                         'per-run key, anything else refused; off: no tags')
+    r.add_argument('--compute-slowdown', type=float, default=1.0,
+                   help="test and benchmark knob: the controller's every step takes this "
+                        'many times its compute time, as on a slower computer (default 1 = '
+                        'off)')
     r.add_argument('--recovery-after', type=int, default=3,
                    help='samples without a command before the plant flies its own '
                         'recovery law (0: never; default 3)')
@@ -186,6 +196,7 @@ def _check_unused_numbers(args: argparse.Namespace) -> None:
     turbulence's without turbulence) are refused when bad all the same."""
     check_real('wind.amplitude', args.wind_amplitude, 0.0, 60.0)
     check_real('wind.frequency', args.wind_frequency, 0.0, 100.0)
+    check_real('wind.phase', args.wind_phase, -2 * math.pi, 2 * math.pi)
     check_real('wind.turbulence.length_scale', args.turbulence_length, 1.0, 1e5)
     check_int('wind.turbulence.seed', args.seed, 0, SEED_MAX)
 
@@ -198,6 +209,8 @@ def config_from_args(args: argparse.Namespace) -> RunConfig:
     wind = {'kind': args.wind, 'mean': args.wind_mean}
     if args.wind == 'sinusoid':
         wind.update(amplitude=args.wind_amplitude, frequency=args.wind_frequency)
+        if args.wind_phase:
+            wind['phase'] = args.wind_phase
     _check_unused_numbers(args)
     if args.turbulence != 0:   # (NaN and negative values too: validate() refuses them)
         wind['turbulence'] = {'intensity': args.turbulence,
@@ -215,15 +228,27 @@ def config_from_args(args: argparse.Namespace) -> RunConfig:
                      clock=args.clock, command_timeout=args.command_timeout,
                      monitor=args.monitor, auth=args.auth,
                      recovery_after=args.recovery_after,
+                     compute_slowdown=args.compute_slowdown,
                      domain_id=args.domain_id, plot=not args.no_plot,
                      quiet=args.quiet or args.json)
 
 
+def split_ros_args(argv: list[str]) -> tuple[list[str], list[str]]:
+    """kite-run's own arguments, and those after ``--ros-args`` (for every node, after the
+    node's params file: ``--ros-args --log-level debug``, ``-p name:=value``)."""
+    if '--ros-args' not in argv:
+        return argv, []
+    i = argv.index('--ros-args')
+    return argv[:i], argv[i + 1:]
+
+
 def main(argv: list[str] | None = None) -> None:
-    args = parser().parse_args(argv)
+    own, ros_args = split_ros_args(list(sys.argv[1:] if argv is None else argv))
+    args = parser().parse_args(own)
     stop_signals_as_interrupt()
     try:
         cfg = config_from_args(args)
+        cfg.ros_args = ros_args
         if cfg.controller != args.controller and not cfg.quiet:
             print(f'kite-run: --solver {args.solver} --clock {args.clock}: {args.controller} '
                   f'runs on its fast path, {cfg.controller} (--solver design keeps the '
