@@ -9,8 +9,9 @@ than one sample past the last accepted state in lock-step (the plant publishes e
 sample), or further past it than the wall clock has run plus two samples in real time.
 A state refused this way never becomes the reference. Should a wrong reference still
 get in (the first state a node hears has nothing to be judged against), states that
-keep being refused as old while they advance among themselves on the grid take over
-as the reference after ``reanchor_after`` of them (counted).
+keep being refused as old or as skipping ahead while they advance among themselves one
+sample at a time take over as the reference after ``reanchor_after`` of them (counted);
+a stamp ahead of ``/clock`` never does.
 
 :class:`InputGuard` counts refusals by reason and notes extra publishers; its
 :meth:`InputGuard.diagnostic` says ERROR while anything was refused in the last

@@ -10,6 +10,7 @@
 | /kite/plant/status | diagnostic_msgs/msg/DiagnosticArray | plant | t_k, per applied sample: applied input, command source, latency |
 | /kite/steering_cmd | sensor_msgs/msg/JointState | controller (the monitor when it gates) | stamp = stamp of the state answered; name [steering], position [u] |
 | /kite/controller/status | diagnostic_msgs/msg/DiagnosticArray | controller | stamp = state answered; IPOPT status, iterations, solve time, predicted min height |
+| /kite/controller/heartbeat | diagnostic_msgs/msg/DiagnosticArray | controller | stamp = state being solved; every 0.2 s while it solves (lock-step waits while it beats) |
 | /kite/nmpc/steering_cmd | sensor_msgs/msg/JointState | controller (monitor gating) | the controller's command, remapped, before the monitor |
 | /kite/monitor/status | diagnostic_msgs/msg/DiagnosticArray | monitor | stamp = state decided; height, worst-case prediction, override |
 | /diagnostics | diagnostic_msgs/msg/DiagnosticArray | monitor | 1 Hz and on every level change (OK, WARN, ERROR, STALE) |
@@ -25,6 +26,7 @@ THRUST = '/kite/thrust'
 PLANT_STATUS = '/kite/plant/status'
 STEERING_CMD = '/kite/steering_cmd'
 CONTROLLER_STATUS = '/kite/controller/status'
+CONTROLLER_HEARTBEAT = '/kite/controller/heartbeat'
 NMPC_COMMAND = '/kite/nmpc/steering_cmd'
 MONITOR_STATUS = '/kite/monitor/status'
 DIAGNOSTICS = '/diagnostics'
@@ -39,6 +41,7 @@ TOPIC_TYPES: dict[str, str] = {
     PLANT_STATUS: 'diagnostic_msgs/msg/DiagnosticArray',
     STEERING_CMD: 'sensor_msgs/msg/JointState',
     CONTROLLER_STATUS: 'diagnostic_msgs/msg/DiagnosticArray',
+    CONTROLLER_HEARTBEAT: 'diagnostic_msgs/msg/DiagnosticArray',
     NMPC_COMMAND: 'sensor_msgs/msg/JointState',
     MONITOR_STATUS: 'diagnostic_msgs/msg/DiagnosticArray',
     DIAGNOSTICS: 'diagnostic_msgs/msg/DiagnosticArray',

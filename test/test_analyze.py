@@ -28,7 +28,8 @@ from test_recording import run_messages, to_cdr, write_run
 REPO = Path(__file__).resolve().parents[1]
 MONITOR_STATUS = '/kite/monitor/status'
 #: summary.json keys that describe the run's configuration or processes, not the bag.
-NOT_IN_THE_BAG = {'controller', 'true', 'clock', 'wall_time_s', 'monitor', 'auth', 'complete',
+NOT_IN_THE_BAG = {'controller', 'true', 'clock', 'wall_time_s', 'monitor', 'auth',
+                  'compute_slowdown', 'complete',
                   'errors'}
 
 
@@ -150,9 +151,9 @@ def test_figures_of_a_synthetic_bag_are_summarize_plus_message_counts(tmp_path, 
     write_steps(tmp_path / 'run', 12, drop={T.STEERING_CMD: {11}})
     record = read_run(tmp_path / 'run')
     figures = bag_figures(record)
-    assert {k: v for k, v in figures.items()
-            if k not in ('messages', 'crashed', 'fallback_steps', 'recording_gaps',
-                         'recording_loss_s', 'refused_inputs')} == summarize(record)
+    extra = ('messages', 'crashed', 'fallback_steps', 'recording_gaps', 'recording_loss_s',
+             'refused_inputs', 'heartbeat_waits')
+    assert {k: v for k, v in figures.items() if k not in extra} == summarize(record)
     assert figures['refused_inputs'] == {}   # the synthetic statuses have no such keys
     assert figures['recording_loss_s'] == 0  # no run length: up to the last sample
     assert figures['recording_gaps'][T.STATE]['missing_samples'] == 0

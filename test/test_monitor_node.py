@@ -74,3 +74,28 @@ def test_gating_monitor_does_not_hold_states_back():
     finally:
         node.destroy_node()
         rclpy.shutdown(context=ctx)
+
+
+def test_a_command_that_overtakes_its_state_is_kept_for_it():
+    """The controller's command and the plant's state reach the monitor on two paths with
+    no order between them: a command for the coming state is kept, not dropped (dropped,
+    the state waited out the answer timeout and the recovery law flew)."""
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx, domain_id=230)
+    node = MonitorNode(context=ctx, parameter_overrides=[Parameter('mode', value='gate')])
+    try:
+        published = []
+        node.publish_command = lambda u: published.append(u)
+        s0, s1 = (messages.state_msg(0.3 * k, SAFE) for k in range(2))
+        node.on_command(messages.steering_msg(s0.header.stamp, 1.5))   # before its state
+        node.on_state(s0)
+        assert published == [1.5] and node.last.values['controller_healthy'] is True
+        node.on_command(messages.steering_msg(s1.header.stamp, -2.0))
+        node.on_state(s1)
+        assert published == [1.5, -2.0] and node.monitor.overrides == 0
+        far = messages.steering_msg(messages.time_msg(30.0), 3.0)       # no state is near
+        node.on_command(far)
+        assert round(30.0, 6) not in node.early
+    finally:
+        node.destroy_node()
+        rclpy.shutdown(context=ctx)

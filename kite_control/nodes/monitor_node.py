@@ -45,6 +45,7 @@ from kite_control.safety.monitor import ERROR, STALE, HeightMonitor, MonitorSett
 from kite_plant import topics
 from kite_plant.auth import Authenticator
 from kite_plant.guard import InputGuard, StampJudge
+from kite_plant.heartbeat import AnswerWait
 from kite_plant.model import state_problem
 from kite_plant.params import PARAMETER_RANGES, TS_RANGE
 from kite_plant.ros import messages
@@ -54,6 +55,9 @@ from kite_plant.ros.runner import (declare_choice, declare_float, declare_floats
                                    subscriber_nodes)
 from kite_plant.status import status_values
 
+#: A command may come this many samples ahead of the state the monitor holds (its state
+#: is still on the way) and is kept for it.
+EARLY_SAMPLES = 2
 NMPC_COMMAND, MONITOR_STATUS, DIAGNOSTICS = (topics.NMPC_COMMAND, topics.MONITOR_STATUS,
                                              topics.DIAGNOSTICS)
 
@@ -101,6 +105,9 @@ class MonitorNode(Node):
             'command_timeout, and above the slowest solve, or lock-step is not deterministic)')
         self.startup_timeout = declare_float(self, 'startup_timeout_s', 120.0, 0.001, 3600.0,
                                              'wall time to wait for the first command')
+        # Lock-step: the answer timeout counts from the state or from the controller's last
+        # heartbeat for it (a controller at work is not stale, however slow the machine).
+        self.wait = AnswerWait(self.answer_timeout)
         self.output_subscribers = declare_int(self, 'output_subscribers', 1, 0, 100,
                                               'subscribers to wait for on /kite/steering_cmd')
         key_file = declare_string(self, 'auth_key_file', '',
@@ -145,6 +152,8 @@ class MonitorNode(Node):
             DiagnosticArray, topics.CONTROLLER_STATUS, self.on_status, CONTROL_QOS)
         self.sub_cmd = self.create_subscription(JointState, self.input_topic, self.on_command,
                                                 CONTROL_QOS)
+        self.sub_beat = self.create_subscription(
+            DiagnosticArray, topics.CONTROLLER_HEARTBEAT, self.on_heartbeat, CONTROL_QOS)
         self.listening = True
         self.get_logger().info('output matched; listening')
 
@@ -155,7 +164,8 @@ class MonitorNode(Node):
             return
         now = time.monotonic()
         t = messages.stamp_seconds(msg.header.stamp)
-        if not messages.signed_by(msg, self.auth, 'plant', self.sub_state.topic_name):
+        if self.auth is not None and not messages.signed_by(
+                msg, self.auth, 'plant', self.sub_state.topic_name):
             self.refuse('forged_states', 'a state without a valid tag of the plant')
             return
         x, reason = messages.state_or_problem(msg)
@@ -184,6 +194,7 @@ class MonitorNode(Node):
         if self.pending is not None and not self._decided():
             self.answer(None, healthy=False)  # a new state came before the old one's answer
         self.pending = (msg.header.stamp, t, now)
+        self.wait.start(t, now)
         early = self.early.pop(round(t, 6), None)
         if early is not None:
             self._judge(early, t, first=False, now=now)
@@ -203,6 +214,7 @@ class MonitorNode(Node):
         if self.pending is not None and not self._decided():
             self.answer(None, healthy=False)
         self.pending = (msg.header.stamp, t, time.monotonic())
+        self.wait.start(t, self.pending[2])
         self.decided_t = None
         n_switches = len(self.monitor.switches)
         self._publish_decision(self.monitor.blind(x, reason), n_switches)
@@ -218,6 +230,12 @@ class MonitorNode(Node):
                 status_values(msg.status[0]))
             for old in [k for k in self.certificates if k < t - 10.0]:
                 del self.certificates[old]
+
+    def on_heartbeat(self, msg: DiagnosticArray) -> None:
+        if not messages.signed_by(msg, self.auth, 'controller', self.sub_beat.topic_name):
+            self.refuse('forged_heartbeats', 'a heartbeat without a valid tag of the controller')
+            return
+        self.wait.heartbeat(messages.stamp_seconds(msg.header.stamp), time.monotonic())
 
     def on_command(self, msg: JointState) -> None:
         now = time.monotonic()
@@ -239,6 +257,14 @@ class MonitorNode(Node):
         t = messages.stamp_seconds(msg.header.stamp)
         if any(abs(t - messages.stamp_seconds(d.header.stamp)) < 1e-6 for d in self.deferred):
             self.early[round(t, 6)] = u   # for a state still waiting its turn
+            return
+        ahead = t - (self.pending[1] if self.pending is not None else -self.settings.Ts)
+        if 1e-6 < ahead <= EARLY_SAMPLES * self.settings.Ts:
+            # The command came before its state (two publishers, no order between them):
+            # it is kept for that state instead of being dropped as stale.
+            self.early[round(t, 6)] = u
+            for old in [k for k in self.early if k < t - EARLY_SAMPLES * self.settings.Ts]:
+                del self.early[old]
             return
         self._judge(u, t, first, now)
 
@@ -271,7 +297,9 @@ class MonitorNode(Node):
                 limit = self.settings.stale_command_s
             else:
                 limit = self.answer_timeout
-            if now - self.pending[2] > limit:
+            expired = (now - self.pending[2] > limit if self.clock_mode == 'realtime'
+                       else self.wait.expired(now, limit))
+            if expired:
                 self.answer(None, healthy=False)
         if (self.clock_mode == 'realtime' and self.last_state_wall is not None
                 and now - self.last_state_wall > self.settings.stale_state_s

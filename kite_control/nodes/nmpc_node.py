@@ -28,6 +28,7 @@ from rclpy.qos import QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
 
 from kite_control.design.factory import build_controller
+from kite_control.nodes.heartbeat import Heartbeat
 from kite_control.design.settings import load_controller_settings
 from kite_plant import topics
 from kite_plant.auth import Authenticator
@@ -35,7 +36,7 @@ from kite_plant.guard import InputGuard, StampJudge
 from kite_plant.model import state_problem
 from kite_plant.ros import messages
 from kite_plant.ros.qos import SAMPLE_QOS
-from kite_plant.ros.runner import (declare_choice, declare_int, declare_string,
+from kite_plant.ros.runner import (declare_choice, declare_float, declare_int, declare_string,
                                    note_publishers, note_refusal, run_node, subscriber_nodes)
 
 # A short queue: a stray message must not evict the state the plant waits for, and a
@@ -62,6 +63,10 @@ class NMPCNode(Node):
         key_file = declare_string(self, 'auth_key_file', '',
                                   "the run's key file ('' = no authentication)")
         self.auth = Authenticator.from_file(key_file) if key_file else None
+        self.slowdown = declare_float(
+            self, 'compute_slowdown', 1.0, 1.0, 100.0,
+            'test and benchmark knob: each step takes this many times its compute time '
+            '(a sleep after the solve; 1 = off)')
         self.settings = load_controller_settings(design)
         self.controller = build_controller(self.settings, realtime=clock_mode == 'realtime')
         tree = self.controller.desc.tree
@@ -75,6 +80,7 @@ class NMPCNode(Node):
                                                 SAMPLE_QOS)
         self.pub_diag = self.create_publisher(DiagnosticArray, topics.DIAGNOSTICS, SAMPLE_QOS)
         self.guard = InputGuard('kite_nmpc')
+        self.heartbeat = Heartbeat(self, self.auth)
         self.judge = StampJudge(self.settings.Ts, lockstep=clock_mode == 'lockstep')
         self.diag_level = 'OK'
         self.create_timer(1.0, self.on_graph)
@@ -98,7 +104,8 @@ class NMPCNode(Node):
             self.get_logger().info('outputs matched; listening to the state')
 
     def on_state(self, msg: JointState) -> None:
-        if not messages.signed_by(msg, self.auth, 'plant', self.sub_state.topic_name):
+        if self.auth is not None and not messages.signed_by(
+                msg, self.auth, 'plant', self.sub_state.topic_name):
             self.refuse('forged_states', 'a state without a valid tag of the plant')
             return
         x, problem = messages.state_or_problem(msg)
@@ -112,7 +119,12 @@ class NMPCNode(Node):
             self.get_logger().warning(f"state rejected: {problem}")
             return
         self.last_t = t
+        self.heartbeat.working(msg.header.stamp)
+        t0 = time.monotonic()
         result = self.controller.step(x)
+        if self.slowdown > 1.0:
+            time.sleep((self.slowdown - 1.0) * (time.monotonic() - t0))
+        self.heartbeat.idle()
         level = 'OK' if result.success else ('ERROR' if result.infeasible else 'WARN')
         # The status goes out before the command, so a monitor that acts on the command
         # usually has the plan's certificate (success, predicted height, box) already.
@@ -161,6 +173,7 @@ class NMPCNode(Node):
             self.pub_diag.publish(msg)
 
     def close(self) -> None:
+        self.heartbeat.close()
         close = getattr(self.controller, 'close', None)
         if close is not None and close(timeout=BACKGROUND_WAIT_S) is False:
             # kite-run stops a node with SIGINT and waits 10 s before SIGTERM / SIGKILL;

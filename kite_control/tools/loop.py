@@ -58,6 +58,9 @@ class RunConfig:
     auth: str = 'hmac'
     recovery_after: int = 3
     compute_slowdown: float = 1.0
+    #: [s] the longest lock-step wait for one command while the controller beats (a
+    #: multi-stage step with all its retries took up to 73 s here).
+    heartbeat_max_s: float = 600.0
     ros_args: list = field(default_factory=list)
     plot: bool = True
     quiet: bool = False
@@ -74,6 +77,7 @@ class RunConfig:
              'noise_std_deg': [float(v) for v in self.noise_std_deg],
              'noise_seed': int(self.noise_seed),
              'command_timeout': self.command_timeout,
+             'heartbeat_max_s': self.heartbeat_max_s,
              'startup_timeout': self.startup_timeout(),
              'state_subscribers': 2, 'record_subscribers': 1,
              'recovery_after': int(self.recovery_after)}
@@ -147,6 +151,7 @@ def validate(cfg: RunConfig) -> None:
         raise SettingsError('auth', cfg.auth, f"one of {list(AUTH_MODES)}")
     check_int('recovery_after', cfg.recovery_after, 0, 100000)
     check_real('compute_slowdown', cfg.compute_slowdown, 1.0, 100.0)
+    check_real('heartbeat_max_s', cfg.heartbeat_max_s, 0.001, 1e5)
     from kite_control.design.factory import check_design
     design = load_controller_settings(cfg.controller)
     check_design(design)
@@ -325,7 +330,10 @@ class ClosedLoop:
 
     def wait(self, on_tick: Callable[[], None] | None = None) -> None:
         plant = self.procs['plant']
-        budget = 120.0 + self.steps * (self.cfg.command_timeout + 1.0)
+        # Each sample waits at most the command timeout, or while the controller beats,
+        # heartbeat_max_s: the plant ends every wait; this only catches a plant that hangs.
+        per_sample = max(self.cfg.command_timeout, self.cfg.heartbeat_max_s) + 1.0
+        budget = 120.0 + self.steps * per_sample
         while plant.returncode is None:
             for name, proc in self.procs.items():
                 if name != 'plant' and name not in self.expected_exits \

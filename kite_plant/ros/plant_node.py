@@ -46,6 +46,7 @@ from kite_plant.ros import messages
 from kite_plant import topics
 from kite_plant.auth import ROLES, Authenticator
 from kite_plant.guard import InputGuard
+from kite_plant.heartbeat import AnswerWait
 from kite_plant.params import PARAMETER_RANGES, TS_DEFAULT, TS_RANGE, KiteParameters
 from kite_plant.recovery import RecoveryLaw
 from kite_plant.ros.qos import CONTROL_QOS, SAMPLE_QOS
@@ -89,6 +90,8 @@ class PlantNode(Node):
                                        'sinusoid amplitude [m/s]'),
             'frequency': declare_float(self, 'wind.frequency', 0.1, 0.0, 100.0,
                                        'sinusoid frequency [Hz]'),
+            'phase': declare_float(self, 'wind.phase', 0.0, -2 * math.pi, 2 * math.pi,
+                                   'sinusoid phase [rad]'),
         }
         intensity = declare_float(self, 'wind.turbulence.intensity', 0.0, 0.0, 2.0,
                                   'turbulence std / mean wind [-]')
@@ -109,8 +112,13 @@ class PlantNode(Node):
             c_tilde_rate=declare_float(self, 'drift.c_tilde_rate', 0.0, -0.01, 0.01,
                                        'c_tilde drift [1/s]'))
         seed = declare_int(self, 'noise_seed', 0, 0, 2 ** 31 - 1, 'measurement noise seed')
-        self.command_timeout = declare_float(self, 'command_timeout', 10.0, 0.001, 3600.0,
-                                             'lock-step: wall time to wait for a command [s]')
+        self.command_timeout = declare_float(
+            self, 'command_timeout', 10.0, 0.001, 3600.0,
+            'lock-step: wall time to wait for a command, counted from the state or from the '
+            "controller's last heartbeat for it [s]")
+        self.wait = AnswerWait(self.command_timeout, declare_float(
+            self, 'heartbeat_max_s', 3600.0, 0.001, 1e5,
+            'lock-step: the longest wait for one command, heartbeats or not [s]'))
         self.state_subscribers = declare_int(self, 'state_subscribers', 1, 0, 100,
                                              'subscribers to wait for on /kite/state')
         self.record_subscribers = declare_int(self, 'record_subscribers', 0, 0, 100,
@@ -151,6 +159,8 @@ class PlantNode(Node):
         self.pub_diag = self.create_publisher(DiagnosticArray, topics.DIAGNOSTICS, SAMPLE_QOS)
         self.sub_cmd = self.create_subscription(JointState, topics.STEERING_CMD,
                                                 self.on_command, CONTROL_QOS)
+        self.sub_beat = self.create_subscription(DiagnosticArray, topics.CONTROLLER_HEARTBEAT,
+                                                 self.on_heartbeat, CONTROL_QOS)
 
         self.wall = Clock(clock_type=ClockType.STEADY_TIME)
         self.started = False
@@ -201,7 +211,7 @@ class PlantNode(Node):
                     f"no answer to the first state after {self.startup_timeout} s: "
                     "starting the real-time clock without it")
                 self.go_live()
-        elif now - self.sample_wall > limit:
+        elif self.wait.expired(now, limit):
             self.end_sample()
 
     def go_live(self) -> None:
@@ -218,6 +228,7 @@ class PlantNode(Node):
         if self.mode == 'lockstep':
             self.pub_clock.publish(ClockMsg(clock=stamp))
         self.sample_wall = time.monotonic()
+        self.wait.start(s.t, self.sample_wall)
         self.pub_position.publish(messages.position_msg(s.t, s.x, self.params.L))
         self.pub_wind.publish(messages.wind_msg(s.t, s.v0))
         self.pub_state.publish(messages.sign_joint_state(
@@ -270,6 +281,14 @@ class PlantNode(Node):
             self.diag_level = level
             self.pub_diag.publish(msg)
 
+    def on_heartbeat(self, msg: DiagnosticArray) -> None:
+        """The controller is working on a state: in lock-step, the wait for its answer
+        goes on (a slow computer gives the same run as a fast one)."""
+        if not messages.signed_by(msg, self.auth, 'controller', self.sub_beat.topic_name):
+            self.refuse('forged_heartbeats', 'a heartbeat without a valid tag of the controller')
+            return
+        self.wait.heartbeat(messages.stamp_seconds(msg.header.stamp), time.monotonic())
+
     def on_tick(self) -> None:
         if self.started and not self.session.done:
             self.end_sample()
@@ -305,6 +324,7 @@ class PlantNode(Node):
                 'stale_commands': self.session.stale_commands,
                 'rejected_commands': self.session.rejected_commands,
                 'recovery_samples': self.session.recovery_samples,
+                'heartbeat_waits': self.wait.extended,
                 **self.guard.values(), 'clock_mode': self.mode}))
 
     def publish_applied(self, a: AppliedSample) -> None:

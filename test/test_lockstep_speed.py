@@ -1,0 +1,60 @@
+"""A lock-step run gives the same numbers on a slow computer as on a fast one: the plant
+and the monitor wait while the controller beats for the state it works on, and the
+command timeout catches only a controller that has stopped."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from kite_control.bags.reader import read_run
+from kite_plant.heartbeat import HEARTBEAT_PERIOD_S, AnswerWait
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def test_a_beating_controller_is_waited_for_and_a_silent_one_times_out():
+    wait = AnswerWait(timeout_s=1.0, max_s=60.0)
+    wait.start(stamp=0.3, now=0.0)
+    assert not wait.expired(0.9)
+    t = 0.0
+    while t < 5.0:           # a 5 s solve, beating every period
+        t += HEARTBEAT_PERIOD_S
+        assert wait.heartbeat(0.3, t)
+        assert not wait.expired(t + 0.01)
+    assert not wait.heartbeat(0.6, t)       # a beat for another state does not count
+    assert wait.expired(t + 1.01) and wait.extended == 1
+    wait.start(stamp=0.6, now=10.0)
+    assert wait.expired(11.01)              # no beat: the timeout as before
+    capped = AnswerWait(timeout_s=1.0, max_s=2.0)
+    capped.start(0.0, 0.0)
+    capped.heartbeat(0.0, 2.4)
+    assert capped.expired(2.5)              # never longer than max_s in all
+
+
+def _run(tmp_path, name, *extra):
+    out = tmp_path / name
+    proc = subprocess.run([sys.executable, '-m', 'kite_control.tools.run', '--controller',
+                           'multistage_1', '--duration', '6', '--out', str(out), '--no-plot',
+                           '--quiet', *extra], cwd=REPO, capture_output=True, text=True,
+                          timeout=900)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return json.loads((out / 'summary.json').read_text()), read_run(out / 'bag')
+
+
+def test_a_slow_controller_in_lockstep_gives_the_unhindered_run_to_the_last_digit(tmp_path):
+    fast, fast_rec = _run(tmp_path, 'unhindered')
+    slow, slow_rec = _run(tmp_path, 'slowed', '--compute-slowdown', '2',
+                          '--command-timeout', '0.5')
+    # Most steps took longer than the 0.5 s timeout (twice their solve), and none timed out.
+    solve = np.asarray(slow_rec.controller_status['solve_time_s'], float)
+    assert np.median(solve) * 2 > 0.5
+    assert slow['command_timeouts'] == 0 and slow['heartbeat_waits'] >= 10
+    assert slow['steps'] == fast['steps'] == 20
+    u_fast = np.asarray(fast_rec.plant_status['u_applied'], float)
+    u_slow = np.asarray(slow_rec.plant_status['u_applied'], float)
+    assert u_slow.tolist() == u_fast.tolist()
+    assert slow['avg_thrust_kN'] == fast['avg_thrust_kN']
+    assert slow['min_height_m'] == fast['min_height_m']
