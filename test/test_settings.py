@@ -36,7 +36,7 @@ def test_shipped_designs_match_spec_section_3(name):
 @pytest.mark.parametrize('change,field,allowed', [
     ({'horizon': 0}, 'horizon', '[1, 1000]'),
     ({'horizon': 2.5}, 'horizon', 'integer'),
-    ({'Ts': -0.3}, 'Ts', '(0, 10]'),
+    ({'Ts': -0.3}, 'Ts', '[0.01, 10]'),
     ({'collocation': {'degree': 12}}, 'collocation.degree', '[1, 9]'),
     ({'collocation': {'scheme': 'chebyshev'}}, 'collocation.scheme', 'radau'),
     ({'model': {'E0': 100.0}}, 'model.E0', '[0.5, 30]'),

@@ -159,7 +159,8 @@ def test_the_run_files_kept_in_docs_are_not_ignored_by_git():
 def test_grid_cases_that_differ_in_the_initial_state_alone_get_their_own_runs_and_rows(tmp_path):
     """An ensemble over initial states: two cases with the same plant need their own
     ids (else they would share run folders), and each keeps its own row in the table."""
-    from kite_control.experiments.study import StudyRun, load_grid, tabulate
+    from kite_control.experiments.study import StudyRun, load_grid
+    from kite_control.experiments.study_tables import tabulate
     from kite_plant.params import SettingsError
     grid = tmp_path / 'grid.yaml'
     cases = ('  - {E0: 5.0, c_tilde: 0.028, x0_deg: [19.95, 30, 0]}\n'
