@@ -7,8 +7,10 @@
 - ``kite-study grid FILE --out DIR``: a custom grid (YAML) of cases by controllers.
 
 Every run is one ``kite-run`` process (lock-step, its own ROS domain, its own bag in
-DIR/runs/<id>/); up to ``--jobs`` run at once; a run with a complete summary.json and
-the same configuration is not run again (resumable).
+DIR/runs/<id>/); up to ``--jobs`` run at once (``--engine ray``: one Ray task per run
+on a cluster, see :mod:`kite_control.experiments.engines`); a run with a complete
+summary.json and the same configuration is not run again (resumable), whichever engine
+ran it.
 """
 
 from __future__ import annotations
@@ -16,20 +18,22 @@ from __future__ import annotations
 import json
 import os
 import re
-import signal
-import subprocess
-import sys
 import threading
 import time
+from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
+from contextlib import contextmanager
+from contextvars import ContextVar
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 from kite_control.design.factory import scenario_tree
 from kite_control.design.settings import load_controller_settings, load_yaml
+from kite_control.experiments.engines import (Engine, LocalEngine, RunResult, RunTask,
+                                              unpack)
+from kite_control.experiments.engines import kite_run_command  # noqa: F401 (its old home)
 from kite_control.tools.provenance import same_code
 from kite_plant.params import KiteParameters, SettingsError, check_real
-from kite_plant.parent_watch import PARENT_PID_ENV
 from kite_plant.simulator import DEFAULT_X_INIT_DEG, check_x0_deg
 from kite_plant.wind import wind_from_settings
 
@@ -106,9 +110,10 @@ def expected_cost(run: StudyRun) -> float:
     return float(s.horizon * scenario_tree(s).n_scenarios * run.duration)
 
 
-def kite_run_command() -> list[str]:
-    script = Path(sys.executable).parent / 'kite-run'
-    return [str(script)] if script.is_file() else [sys.executable, '-m', 'kite_control.tools.run']
+def run_cpus(run: StudyRun) -> int:
+    """The CPUs a run asks a Ray cluster for: 2 for a multi-stage design (several
+    scenarios per solve), 1 for a nominal one."""
+    return 2 if scenario_tree(load_controller_settings(run.controller)).n_scenarios > 1 else 1
 
 
 def monitor_supported() -> bool:
@@ -116,18 +121,44 @@ def monitor_supported() -> bool:
     return importlib.util.find_spec('kite_control.nodes.monitor_node') is not None
 
 
-class Study:
-    """Runs a list of StudyRuns in DIR/runs with resumption and progress lines."""
+#: The engine a Study takes when it is given none (set by ``kite-study --engine``
+#: through :func:`engine_scope`, so that table2 and table4 need not pass it on).
+_ENGINE: ContextVar[Engine | None] = ContextVar('kite_study_engine', default=None)
 
-    def __init__(self, out: Path, jobs: int = 1, rerun_other_code: bool = False) -> None:
+
+@contextmanager
+def engine_scope(engine: Engine) -> Iterator[Engine]:
+    """Studies made inside run on ``engine`` unless given one."""
+    token = _ENGINE.set(engine)
+    try:
+        yield engine
+    finally:
+        _ENGINE.reset(token)
+
+
+def _clock(seconds: float) -> str:
+    s = int(round(seconds))
+    return f'{s // 3600}:{s % 3600 // 60:02d}:{s % 60:02d}'
+
+
+class Study:
+    """Runs a list of StudyRuns in DIR/runs with resumption and progress lines, on an
+    engine (:mod:`~kite_control.experiments.engines`; default: ``jobs`` at a time on
+    this machine)."""
+
+    def __init__(self, out: Path, jobs: int = 1, rerun_other_code: bool = False,
+                 engine: Engine | None = None) -> None:
         self.out = Path(out)
         self.jobs = jobs
         #: Run again a finished run that other code made (see :func:`recorded_code`).
         self.rerun_other_code = rerun_other_code
+        self.engine: Engine = engine or _ENGINE.get() or LocalEngine(jobs)
         self._lock = threading.Lock()
         self._done = 0
-        self._procs: set[subprocess.Popen] = set()
-        self._stopping = False
+        self._t0 = time.monotonic()
+        self._cost: dict[str, float] = {}
+        self._cost_done = 0.0
+        self._tally = {'ran': 0, 'resumed': 0, 'failed': [], 'retries': {}, 'stopped': 0}
 
     def run_dir(self, run: StudyRun) -> Path:
         return self.out / 'runs' / run.run_id
@@ -145,52 +176,82 @@ class Study:
             return None
         return summary
 
+    def task(self, run: StudyRun) -> RunTask:
+        """What the engine runs for ``run`` (a design file's bytes go with it)."""
+        path = Path(run.controller)
+        design = ((run.controller, path.read_bytes())
+                  if path.suffix in ('.yaml', '.yml') and path.is_file() else None)
+        return RunTask(run_id=run.run_id, argv=tuple(run.argv(self.run_dir(run))),
+                       run_dir=self.run_dir(run), cpus=run_cpus(run), design=design,
+                       omp_num_threads=os.environ.get('OMP_NUM_THREADS'))
+
+    def _launch(self, run: StudyRun) -> tuple[dict, RunResult]:
+        """Run ``run`` on the engine; its files end in its folder whichever it was."""
+        d = self.run_dir(run)
+        d.mkdir(parents=True, exist_ok=True)
+        (d / 'study_run.json').write_text(json.dumps(run.config(), indent=2))
+        result = self.engine.launch(self.task(run))
+        if result.stopped:
+            return {'complete': False, 'errors': [result.error]}, result
+        if result.files is not None:
+            unpack(result.files, d)
+        (d / 'placement.json').write_text(
+            json.dumps(result.placement(self.engine.name), indent=2))
+        if result.error:
+            return {'complete': False, 'errors': [result.error]}, result
+        try:
+            return json.loads((d / 'summary.json').read_text()), result
+        except (OSError, ValueError):
+            return {'complete': False, 'errors': [result.stderr.strip()[-500:]]}, result
+
     def _execute(self, run: StudyRun, total: int) -> dict:
         summary = self._finished(run)
-        t0 = time.monotonic()
         resumed = summary is not None
+        result = None
         if summary is None:
-            d = self.run_dir(run)
-            d.mkdir(parents=True, exist_ok=True)
-            (d / 'study_run.json').write_text(json.dumps(run.config(), indent=2))
-            with self._lock:
-                if self._stopping:
-                    return {'complete': False, 'errors': ['the study was stopped']}
-                # KITE_PARENT_PID: the kite-run (and through it each node) ends itself
-                # when this study is gone, also after a kill -9 of it (ParentWatch).
-                proc = subprocess.Popen(kite_run_command() + run.argv(d), text=True,
-                                        stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                                        stdin=subprocess.DEVNULL,
-                                        env={**os.environ, PARENT_PID_ENV: str(os.getpid())})
-                self._procs.add(proc)
-            try:
-                stdout, stderr = proc.communicate()
-            finally:
+            summary, result = self._launch(run)
+            if result.stopped:
                 with self._lock:
-                    self._procs.discard(proc)
-            (d / 'kite-run.log').write_text(stdout + stderr)
-            try:
-                summary = json.loads((d / 'summary.json').read_text())
-            except (OSError, ValueError):
-                summary = {'complete': False, 'errors': [stderr.strip()[-500:]]}
+                    self._tally['stopped'] += 1
+                return summary
         with self._lock:
-            self._done += 1
-            how = f'{time.monotonic() - t0:.0f} s'
-            if resumed:
-                how = ('resumed' if same_code(recorded_code(self.run_dir(run)))
-                       else 'resumed, made by other code')
-            if summary.get('avg_thrust_kN') is not None:
-                inf = summary.get('infeasible_steps', 0)
-                text = (f"{summary['avg_thrust_kN']:.2f} kN, min h {summary['min_height_m']:.2f} m,"
-                        f" below h_min {summary['time_below_hmin_s']:.1f} s, infeasible {inf}, "
-                        f"solve median {summary['solve_time_s']['median'] * 1e3:.0f} ms")
-                if not clean(summary):
-                    text += (f"; INCOMPLETE ({summary.get('command_timeouts', 0)} command "
-                             "timeouts; it is run again on resume)")
-            else:
-                text = 'FAILED: ' + '; '.join(summary.get('errors', []))
-            print(f"[kite-study] {self._done}/{total} {run.run_id}: {text} ({how})", flush=True)
+            self._report(run, total, summary, result)
         return summary
+
+    def _report(self, run: StudyRun, total: int, summary: dict,
+                result: RunResult | None) -> None:
+        """The progress line of a run (under the lock): done / total, figures, ETA."""
+        self._done += 1
+        cost = self._cost.get(run.run_id, 0.0)
+        if result is None:
+            self._tally['resumed'] += 1
+            how = ('resumed' if same_code(recorded_code(self.run_dir(run)))
+                   else 'resumed, made by other code')
+        else:
+            self._tally['ran'] += 1
+            self._cost_done += cost
+            how = f'{result.wall_s:.0f} s'
+            if result.retries:
+                self._tally['retries'][run.run_id] = result.retries
+                how += f'; retried {result.retries}x, its worker was lost'
+        self._cost.pop(run.run_id, None)
+        if summary.get('avg_thrust_kN') is not None:
+            inf = summary.get('infeasible_steps', 0)
+            text = (f"{summary['avg_thrust_kN']:.2f} kN, min h {summary['min_height_m']:.2f} m,"
+                    f" below h_min {summary['time_below_hmin_s']:.1f} s, infeasible {inf}, "
+                    f"solve median {summary['solve_time_s']['median'] * 1e3:.0f} ms")
+            if not clean(summary):
+                text += (f"; INCOMPLETE ({summary.get('command_timeouts', 0)} command "
+                         "timeouts; it is run again on resume)")
+        else:
+            text = 'FAILED: ' + '; '.join(summary.get('errors', []))
+        if not clean(summary):
+            self._tally['failed'].append(run.run_id)
+        left = sum(self._cost.values())
+        eta = ''
+        if left > 0 and self._cost_done > 0:
+            eta = f'; ETA {_clock((time.monotonic() - self._t0) * left / self._cost_done)}'
+        print(f"[kite-study] {self._done}/{total} {run.run_id}: {text} ({how}){eta}", flush=True)
 
     def collect(self, runs: list[StudyRun]) -> list[dict]:
         """The summaries of the finished runs, without running anything; a run not
@@ -200,26 +261,42 @@ class Study:
     def run_all(self, runs: list[StudyRun]) -> list[dict]:
         """Run what is not finished, the most expensive designs first (so that with
         several jobs no long multi-stage run is left alone at the end); the summaries
-        come back in the order of ``runs``."""
+        come back in the order of ``runs``. OUT/engine.json says which engine ran,
+        how many runs ran, resumed, failed and were retried."""
         self.out.mkdir(parents=True, exist_ok=True)
-        order = sorted(range(len(runs)), key=lambda i: -expected_cost(runs[i]))
-        pool = ThreadPoolExecutor(max_workers=self.jobs)
+        self._t0 = time.monotonic()
+        self._cost = {r.run_id: expected_cost(r) for r in runs}
+        order = sorted(range(len(runs)), key=lambda i: -self._cost[runs[i].run_id])
+        if any(self._finished(r) is None for r in runs):
+            self.engine.prepare()
+        pool = ThreadPoolExecutor(max_workers=self.engine.slots(len(runs)))
         try:
             futures = {i: pool.submit(self._execute, runs[i], len(runs)) for i in order}
             return [futures[i].result() for i in range(len(runs))]
         except KeyboardInterrupt:
             # Ctrl-C or SIGTERM: stop the running kite-run processes (each stops its
-            # nodes); unfinished runs are run again on resume.
-            with self._lock:
-                self._stopping = True
-                running = list(self._procs)
-            for proc in running:
-                proc.send_signal(signal.SIGTERM)
-            print(f"[kite-study] stopped; {len(running)} running run(s) interrupted, "
-                  "the finished ones are kept (run the same command to resume)", flush=True)
+            # nodes) or cancel the tasks; unfinished runs are run again on resume.
+            running = self.engine.stop()
+            print(f"[kite-study] stopped; {running} running run(s) interrupted (Ray: "
+                  "with the queued ones, cancelled), the finished ones are kept (run the "
+                  "same command to resume)", flush=True)
             raise
         finally:
             pool.shutdown(wait=True, cancel_futures=True)
+            self._write_tally(len(runs))
+
+    def _write_tally(self, total: int) -> None:
+        """OUT/engine.json and its line: what this invocation ran, and where."""
+        t = self._tally
+        retries = sum(t['retries'].values())
+        info = {**self.engine.describe(), 'runs': total, 'ran': t['ran'],
+                'resumed': t['resumed'], 'failed': t['failed'], 'stopped': t['stopped'],
+                'retries': retries, 'retried_runs': t['retries'],
+                'wall_time_s': time.monotonic() - self._t0}
+        (self.out / 'engine.json').write_text(json.dumps(info, indent=2))
+        print(f"[kite-study] engine {self.engine.name}: {t['ran']} ran, {t['resumed']} resumed, "
+              f"{len(t['failed'])} failed or incomplete, {retries} retried after a lost "
+              f"worker, in {_clock(info['wall_time_s'])}", flush=True)
 
 
 # --------------------------------------------------------------------------- table 2
@@ -252,8 +329,9 @@ def grid_runs(controllers, cases, duration, wind, monitor) -> list[StudyRun]:
         true = true_parameters(case)
         for ctrl in controllers:
             name = Path(ctrl).stem
-            runs.append(StudyRun(run_id=f"{name}__{case_folder(case)}", controller=ctrl, true=true,
-                                 wind=case.get('wind', wind), duration=case.get('duration', duration),
+            runs.append(StudyRun(run_id=f"{name}__{case_folder(case)}", controller=ctrl,
+                                 true=true, wind=case.get('wind', wind),
+                                 duration=case.get('duration', duration),
                                  x0_deg=tuple(case.get('x0_deg', DEFAULT_X_INIT_DEG)),
                                  monitor=monitor))
     return runs

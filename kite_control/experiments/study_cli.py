@@ -11,8 +11,9 @@ from pathlib import Path
 
 from kite_control.cli import OneLineParser, check_out_dir
 from kite_control.design.settings import load_controller_settings
-from kite_control.experiments.study import (TABLE4_CONTROLLERS, Study, grid_runs, load_grid,
-                                            monitor_supported)
+from kite_control.experiments.engines import ENGINES, make_engine
+from kite_control.experiments.study import (TABLE4_CONTROLLERS, Study, engine_scope, grid_runs,
+                                            load_grid, monitor_supported)
 from kite_control.experiments.study_tables import table2, table4, tabulate
 from kite_control.tools.launch import stop_signals_as_interrupt
 from kite_plant.params import SettingsError, check_int, check_real
@@ -35,7 +36,15 @@ def main(argv: list[str] | None = None) -> None:
     sub = ap.add_subparsers(dest='study', required=True, parser_class=OneLineParser)
     common = argparse.ArgumentParser(add_help=False)
     common.add_argument('--out', type=Path, required=True, help='study folder')
-    common.add_argument('--jobs', type=int, default=1, help='runs in parallel (default 1)')
+    common.add_argument('--jobs', type=int, default=1,
+                        help='local engine: runs in parallel (default 1)')
+    common.add_argument('--engine', choices=ENGINES, default='local',
+                        help='local (default): kite-run processes on this machine; ray: '
+                             'one Ray task per run on a running cluster (--address)')
+    common.add_argument('--address', default=None,
+                        help="--engine ray: the cluster, e.g. auto, 127.0.0.1:6379 or "
+                             "ray://host:10001 (default $RAY_ADDRESS, else auto); no "
+                             "cluster is started")
     common.add_argument('--rerun-other-code', action='store_true',
                         help='run again the finished runs that other code made (their '
                              "run.json records the package's source fingerprint)")
@@ -62,26 +71,34 @@ def main(argv: list[str] | None = None) -> None:
             check_real('duration', args.duration, 0.0, 1e6, low_open=True)
         if getattr(args, 'monitor', 'observe') != 'observe' and not monitor_supported():
             raise SettingsError('monitor', args.monitor, "'observe' (no monitor node installed)")
-        if args.study == 'table2':
-            horizons = _horizons(args.horizons)
-            table2(args.out, args.jobs, horizons, args.duration, args.rerun_other_code)
-        elif args.study == 'table4':
-            controllers = [c for c in args.controllers.split(',') if c]
-            for c in controllers:
-                load_controller_settings(c)
-            table4(args.out, args.jobs, controllers, args.duration, args.monitor,
-                   report_only=args.report_only, rerun_other_code=args.rerun_other_code)
-        else:
-            controllers, cases, duration, wind = load_grid(args.file)
-            runs = grid_runs(controllers, cases, duration, wind, args.monitor)
-            args.out.mkdir(parents=True, exist_ok=True)
-            summaries = Study(args.out, args.jobs, args.rerun_other_code).run_all(runs)
-            tabulate(args.out, 'grid', runs, summaries)
+        if args.address is not None and args.engine != 'ray':
+            raise SettingsError('address', args.address, 'only with --engine ray')
+        with engine_scope(make_engine(args.engine, args.jobs, args.address)):
+            _run(args)
     except SettingsError as err:
         print(f'kite-study: {err}', file=sys.stderr)
         sys.exit(2)
     except KeyboardInterrupt:
         sys.exit(130)
+
+
+def _run(args: argparse.Namespace) -> None:
+    """The study a parsed command line asks for (on the engine in scope)."""
+    if args.study == 'table2':
+        horizons = _horizons(args.horizons)
+        table2(args.out, args.jobs, horizons, args.duration, args.rerun_other_code)
+    elif args.study == 'table4':
+        controllers = [c for c in args.controllers.split(',') if c]
+        for c in controllers:
+            load_controller_settings(c)
+        table4(args.out, args.jobs, controllers, args.duration, args.monitor,
+               report_only=args.report_only, rerun_other_code=args.rerun_other_code)
+    else:
+        controllers, cases, duration, wind = load_grid(args.file)
+        runs = grid_runs(controllers, cases, duration, wind, args.monitor)
+        args.out.mkdir(parents=True, exist_ok=True)
+        summaries = Study(args.out, args.jobs, args.rerun_other_code).run_all(runs)
+        tabulate(args.out, 'grid', runs, summaries)
 
 
 if __name__ == '__main__':
