@@ -31,7 +31,6 @@ from kite_control.design.factory import scenario_tree
 from kite_control.design.settings import load_controller_settings, load_yaml
 from kite_control.experiments.engines import (Engine, LocalEngine, RunResult, RunTask,
                                               unpack)
-from kite_control.experiments.engines import kite_run_command  # noqa: F401 (its old home)
 from kite_control.tools.provenance import same_code
 from kite_plant.params import KiteParameters, SettingsError, check_real
 from kite_plant.simulator import DEFAULT_X_INIT_DEG, check_x0_deg
@@ -206,7 +205,6 @@ class Study:
 
     def _execute(self, run: StudyRun, total: int) -> dict:
         summary = self._finished(run)
-        resumed = summary is not None
         result = None
         if summary is None:
             summary, result = self._launch(run)

@@ -156,19 +156,19 @@ class NMPCNode(Node):
 
     # --- hostile participants -------------------------------------------------------
     def refuse(self, reason: str, what: str) -> None:
-        note_refusal(self, self.guard, reason, what)
-        self.publish_diagnostics()
+        self.publish_diagnostics(force=note_refusal(self, self.guard, reason, what))
 
     def on_graph(self) -> None:
         """Note who publishes the state; report a second publisher on /diagnostics."""
         if self.sub_state is not None:
             note_publishers(self, self.guard, [self.sub_state.topic_name])
-        self.publish_diagnostics(periodic=True)
+        self.publish_diagnostics(force=True)
 
-    def publish_diagnostics(self, periodic: bool = False) -> None:
+    def publish_diagnostics(self, force: bool = False) -> None:
+        """/diagnostics on a change of level, and whenever ``force`` (1 Hz, a new refusal)."""
         level, msg = messages.guard_status(self.last_t or 0.0, 'kite_nmpc: state authentication',
                                            self.guard)
-        if periodic or level != self.diag_level:
+        if force or level != self.diag_level:
             self.diag_level = level
             self.pub_diag.publish(msg)
 

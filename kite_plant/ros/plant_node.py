@@ -266,18 +266,18 @@ class PlantNode(Node):
 
     # --- hostile participants -------------------------------------------------------
     def refuse(self, reason: str, what: str) -> None:
-        note_refusal(self, self.guard, reason, what)
-        self.publish_diagnostics()
+        self.publish_diagnostics(force=note_refusal(self, self.guard, reason, what))
 
     def on_graph(self) -> None:
         """Note who publishes on the plant's input; report it on /diagnostics."""
         note_publishers(self, self.guard, [self.sub_cmd.topic_name])
-        self.publish_diagnostics(periodic=True)
+        self.publish_diagnostics(force=True)
 
-    def publish_diagnostics(self, periodic: bool = False) -> None:
+    def publish_diagnostics(self, force: bool = False) -> None:
+        """/diagnostics on a change of level, and whenever ``force`` (1 Hz, a new refusal)."""
         level, msg = messages.guard_status(self.session.current.t,
                                            'kite_plant: command authentication', self.guard)
-        if periodic or level != self.diag_level:
+        if force or level != self.diag_level:
             self.diag_level = level
             self.pub_diag.publish(msg)
 

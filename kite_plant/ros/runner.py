@@ -165,13 +165,16 @@ def subscriber_nodes(node: Node, topic: str) -> int:
                 for i in node.get_subscriptions_info_by_topic(topic)})
 
 
-def note_refusal(node: Node, guard, reason: str, what: str) -> None:
+def note_refusal(node: Node, guard, reason: str, what: str) -> bool:
     """Count a refused input in ``guard`` (a :class:`kite_plant.guard.InputGuard`) and log
-    it as an error the first time and every 100th time."""
+    it as an error the first time and every 100th time; True then (the node says it on
+    /diagnostics too, whatever its level was)."""
     guard.refuse(reason, what, time.monotonic())
     n = guard.count(reason)
     if n == 1 or n % 100 == 0:
         node.get_logger().error(f"{what}: refused ({n} so far)")
+        return True
+    return False
 
 
 def note_publishers(node: Node, guard, topics: Sequence[str]) -> None:
