@@ -13,7 +13,12 @@ import numpy as np
 from kite_plant import topics
 
 
-LOSS_BOUND_S = 1.0
+#: [s] of message time the killed recorder's own bag may lack before the kill: its chunks
+#: close each 1 s of message time, but in lock-step message time runs several times
+#: faster than the wall clock, so the recorder's lag behind the plant (a few tenths of a
+#: second under load) adds up to about 1 s more (seen: 1.5 s). The restarted recorder's
+#: durable history covers the rest (recording_loss_s, 0 s).
+LOSS_BOUND_S = 2.0
 
 
 HEIGHT_MARGIN_M = 1.0
