@@ -225,9 +225,11 @@ def test_a_stale_command_applied_as_the_controllers_is_caught():
 
 # --------------------------------------------------------------------- over ROS
 
-def _loop_with(tmp_path, name, inject, auth='hmac', duration=12.0):
+def _loop_with(tmp_path, name, inject, auth='hmac', duration=30.0):
     """A lock-step standard_1 run with the monitor gating and a stranger on the domain
-    that calls ``inject(injector)`` once at t >= 3 s; returns (loop, record, diagnostics)."""
+    that calls ``inject(injector)`` once at t >= 3 s, once its publishers have matched;
+    returns (loop, record, diagnostics). 30 s of flight (about 6 s of wall time) leave
+    the stranger's discovery time to finish well before the end."""
     from kite_control.bags.reader import read_run
     cfg = RunConfig(controller='standard_1', out=tmp_path / name, duration=duration,
                     plot=False, quiet=True, auth=auth, command_timeout=10.0)
