@@ -46,7 +46,6 @@ from kite_plant import topics
 from kite_plant.auth import Authenticator
 from kite_plant.guard import InputGuard, StampJudge
 from kite_plant.heartbeat import AnswerWait
-from kite_plant.model import state_problem
 from kite_plant.params import PARAMETER_RANGES, TS_RANGE
 from kite_plant.ros import messages
 from kite_plant.ros.qos import CONTROL_QOS, SAMPLE_QOS
@@ -169,8 +168,6 @@ class MonitorNode(Node):
             self.refuse('forged_states', 'a state without a valid tag of the plant')
             return
         x, reason = messages.state_or_problem(msg)
-        if reason is None:
-            reason = state_problem(x)
         if reason is None:
             reanchors = self.judge.reanchors
             reason = self.judge.judge(t, now, self._clock_s())

@@ -33,7 +33,6 @@ from kite_control.design.settings import load_controller_settings
 from kite_plant import topics
 from kite_plant.auth import Authenticator
 from kite_plant.guard import InputGuard, StampJudge
-from kite_plant.model import state_problem
 from kite_plant.ros import messages
 from kite_plant.ros.qos import SAMPLE_QOS
 from kite_plant.ros.runner import (declare_choice, declare_float, declare_int, declare_string,
@@ -109,8 +108,6 @@ class NMPCNode(Node):
             self.refuse('forged_states', 'a state without a valid tag of the plant')
             return
         x, problem = messages.state_or_problem(msg)
-        if problem is None:
-            problem = state_problem(x)
         t = messages.stamp_seconds(msg.header.stamp)
         if problem is None:
             problem = self.judge.judge(t, time.monotonic())

@@ -14,6 +14,7 @@ from geometry_msgs.msg import PointStamped, Vector3Stamped, WrenchStamped
 from sensor_msgs.msg import JointState
 
 from kite_plant.auth import FRAME_TAG, STATUS_TAG_KEY, Authenticator, split_frame
+from kite_plant.model import state_problem
 from kite_plant.status import format_value
 from kite_plant.topics import SHIP_FRAME, STATE_JOINTS, STEERING_JOINT
 
@@ -63,11 +64,13 @@ def state_from_msg(msg: JointState) -> list[float]:
 
 
 def state_or_problem(msg: JointState) -> tuple[list[float] | None, str | None]:
-    """(x, None) of a well-formed state message, else (None, why)."""
+    """(x, None) of a well-formed, physical state message; (x, why) of one that is not
+    physical (:func:`kite_plant.model.state_problem`); (None, why) of a malformed one."""
     try:
-        return state_from_msg(msg), None
+        x = state_from_msg(msg)
     except ValueError as err:
         return None, str(err)
+    return x, state_problem(x)
 
 
 def position_msg(t: float, x, L: float) -> PointStamped:
