@@ -3,6 +3,7 @@
 
 import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -105,3 +106,70 @@ def test_the_report_counts_violations_and_pairs_thrust(tmp_path):
     for name in ('campaign.md', 'campaign.csv', 'campaign_min_height_cdf.png',
                  'campaign_scatter.png', 'campaign_paired.png'):
         assert (tmp_path / name).stat().st_size > 100
+
+
+def test_a_campaign_plan_flies_every_draw_paired_with_limits_and_realtime_twins():
+    from kite_control.experiments.campaign_study import CampaignPlan
+    draws = draw_campaign(3, seed=5, noise_std_deg=(0.2, 0.2, 0.5))
+    plan = CampaignPlan(draws=draws, controllers=['standard_1', 'multistage_1_fast'],
+                        realtime=['multistage_1_fast'], limits={'multistage_1_fast': 2},
+                        duration=20.0, seed=5)
+    lock, real = plan.runs()
+    assert [(d, r.controller) for d, r in lock] == [
+        ('draw0000', 'standard_1'), ('draw0001', 'standard_1'), ('draw0002', 'standard_1'),
+        ('draw0000', 'multistage_1_fast'), ('draw0001', 'multistage_1_fast')]
+    assert [r.run_id for _, r in real] == ['multistage_1_fast-realtime__draw0000',
+                                           'multistage_1_fast-realtime__draw0001']
+    tmp = Path('/nonexistent')
+    argv = real[0][1].argv(tmp)
+    assert argv[argv.index('--clock') + 1] == 'realtime'
+    a = lock[1][1].argv(tmp)
+    assert a[a.index('--wind-phase') + 1] == repr(draws[1].wind['phase'])
+    assert a[a.index('--noise-std') + 1] == '0.2,0.2,0.5'
+    assert int(a[a.index('--noise-seed') + 1]) == draws[1].noise_seed
+    assert len({d.noise_seed for d in draws}) == 3
+    # the noise is drawn apart: the rest of each draw is the same without it
+    plain = draw_campaign(3, seed=5)
+    assert [(d.E0, d.wind, d.x0_deg) for d in plain] == [(d.E0, d.wind, d.x0_deg) for d in draws]
+    assert 'noise_std_deg' not in plain[0].case()
+    plain_lock, _ = CampaignPlan(draws=plain, controllers=['standard_1']).runs()
+    assert '--noise-std' not in plain_lock[0][1].argv(tmp)
+    assert plan.labels == ['standard_1', 'multistage_1_fast', 'multistage_1_fast@realtime']
+
+
+def test_a_small_campaign_over_ros_writes_its_files_and_resumes(tmp_path):
+    import subprocess
+    import sys
+    out = tmp_path / 'campaign'
+    cmd = [sys.executable, '-m', 'kite_control.experiments.study_cli', 'campaign', '--draws',
+           '2', '--seed', '11', '--controllers', 'standard_1', '--duration', '15',
+           '--noise-std', '0.1,0.1,0.1', '--out', str(out), '--json']
+    first = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert first.returncode == 0, first.stderr
+    report = json.loads(first.stdout)
+    assert report['draws'] == {'inside': 2, 'outside': 0}
+    assert report['meta']['runs_finished'] == 2 == report['meta']['runs_planned']
+    fig = report['controllers']['standard_1']['inside']
+    assert fig['runs'] == 2 and fig['steps']['steps'] == 100
+    assert set(fig['violation']) == {'p', 'wilson_low', 'wilson_high'}
+    assert fig['paired_diff_kN']['pairs'] == 2 and fig['paired_diff_kN']['mean'] == 0.0
+    assert fig['thrust_kN']['mean'] > 0 and fig['solve_time_median_s'] > 0
+    for name in ('draws.yaml', 'campaign.json', 'campaign.csv', 'campaign.md',
+                 'campaign_min_height_cdf.png', 'campaign_scatter.png', 'campaign_paired.png'):
+        assert (out / name).stat().st_size > 0, name
+    draws = draw_campaign(2, seed=11, noise_std_deg=(0.1, 0.1, 0.1))
+    for d in draws:
+        run = json.loads((out / 'runs' / f'standard_1__{d.id}' / 'run.json').read_text())
+        assert run['true'] == {'E0': d.E0, 'c_tilde': d.c_tilde}
+        assert run['wind'] == d.wind and run['x0_deg'] == list(d.x0_deg)
+        assert run['noise_std_deg'] == [0.1, 0.1, 0.1] and run['noise_seed'] == d.noise_seed
+    rows = (out / 'campaign.csv').read_text().splitlines()
+    assert len(rows) == 3 and rows[0].startswith('draw,controller')
+    # Again: nothing is flown, the report is the same; another seed in this folder is refused.
+    again = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+    assert again.returncode == 0, again.stderr
+    assert again.stderr.count('(resumed)') + again.stdout.count('(resumed)') == 2
+    assert json.loads(again.stdout)['controllers'] == report['controllers']
+    other = subprocess.run([('12' if a == '11' else a) for a in cmd], capture_output=True, text=True,
+                           timeout=60)
+    assert other.returncode == 2 and 'out' in other.stderr and 'seed 11' in other.stderr

@@ -57,11 +57,16 @@ class Draw:
     x0_deg: tuple[float, float, float]
     outside: bool = False
     redrawn: int = 0
+    noise_std_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    noise_seed: int = 0
 
     def case(self) -> dict[str, Any]:
         """The draw as a case of a ``kite-study grid`` file."""
-        return {'id': self.id, 'E0': self.E0, 'c_tilde': self.c_tilde,
+        case = {'id': self.id, 'E0': self.E0, 'c_tilde': self.c_tilde,
                 'x0_deg': list(self.x0_deg), 'wind': self.wind}
+        if any(self.noise_std_deg):
+            case.update(noise_std_deg=list(self.noise_std_deg), noise_seed=self.noise_seed)
+        return case
 
 
 def _uniform(rng: np.random.Generator, bounds: tuple[float, float]) -> float:
@@ -119,10 +124,13 @@ def _start(rng: np.random.Generator, check: StartCheck) -> tuple[tuple[float, ..
     raise RuntimeError(f'no recoverable start in {MAX_REDRAWS} draws')
 
 
-def draw_campaign(n: int, seed: int, outside: float = 0.0,
-                  h_min: float = DEFAULTS.h_min) -> list[Draw]:
+def draw_campaign(n: int, seed: int, outside: float = 0.0, h_min: float = DEFAULTS.h_min,
+                  noise_std_deg: Sequence[float] = (0.0, 0.0, 0.0)) -> list[Draw]:
     """``n`` draws from ``seed``; ``round(outside * n)`` of them (chosen by the seed) fall
-    just outside the tree's box."""
+    just outside the tree's box. With ``noise_std_deg`` each draw measures its state with
+    that noise, from a seed of its own (drawn apart, so the rest of a draw does not
+    depend on the noise)."""
+    noise = tuple(float(v) for v in noise_std_deg)
     picks = np.random.default_rng([seed, 1]).permutation(n)[:int(round(outside * n))]
     out_set = {int(i) for i in picks}
     check = StartCheck(h_min)
@@ -134,7 +142,9 @@ def draw_campaign(n: int, seed: int, outside: float = 0.0,
         x0, redrawn = _start(rng, check)
         draws.append(Draw(id=f'draw{i:04d}', E0=E0, c_tilde=c, wind=wind,
                           x0_deg=tuple(round(v, 6) for v in x0), outside=i in out_set,
-                          redrawn=redrawn))
+                          redrawn=redrawn, noise_std_deg=noise,
+                          noise_seed=int(np.random.default_rng([seed, 2, i]).integers(
+                              0, 2 ** 31 - 1)) if any(noise) else 0))
     return draws
 
 

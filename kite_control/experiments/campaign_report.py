@@ -181,5 +181,6 @@ def plot_campaign(report: dict, draws: Sequence[Draw], results: Results, out: Pa
                    label=c)
     ax.axhline(0.0, color='k', lw=0.8)
     ax.set(ylabel=f'thrust - {ref} [kN]', title='paired thrust differences')
-    ax.legend(fontsize=8)
+    if len(controllers) > 1:
+        ax.legend(fontsize=8)
     FigureCanvasAgg(fig).print_png(str(out / 'campaign_paired.png'))

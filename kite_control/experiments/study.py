@@ -32,8 +32,8 @@ from kite_control.design.settings import load_controller_settings, load_yaml
 from kite_control.experiments.engines import (Engine, LocalEngine, RunResult, RunTask,
                                               unpack)
 from kite_control.tools.provenance import same_code
-from kite_plant.params import KiteParameters, SettingsError, check_real
-from kite_plant.simulator import DEFAULT_X_INIT_DEG, check_x0_deg
+from kite_plant.params import SEED_MAX, KiteParameters, SettingsError, check_int, check_real
+from kite_plant.simulator import DEFAULT_X_INIT_DEG, check_noise_std_deg, check_x0_deg
 from kite_plant.wind import wind_from_settings
 
 TABLE4_CONTROLLERS = ('standard_1', 'standard_2', 'standard_3', 'multistage_1', 'multistage_2')
@@ -63,6 +63,11 @@ class StudyRun:
     #: its retries took up to 73 s here); with kite-run's 30 s default the plant would
     #: hold the last command instead, and the figures would depend on the machine's load.
     command_timeout: float = 900.0
+    #: Measurement noise std [deg] of theta, phi, psi and its seed (none by default).
+    noise_std_deg: tuple = (0.0, 0.0, 0.0)
+    noise_seed: int = 0
+    #: ``lockstep`` (deterministic) or ``realtime`` (the wall clock at Ts).
+    clock: str = 'lockstep'
 
     def argv(self, out: Path) -> list[str]:
         a = ['--controller', self.controller, '--out', str(out), '--duration', str(self.duration),
@@ -77,21 +82,35 @@ class StudyRun:
         if w.get('kind', 'sinusoid') == 'sinusoid':
             a += ['--wind-amplitude', str(w.get('amplitude', 5.0)),
                   '--wind-frequency', str(w.get('frequency', 0.1))]
+            if w.get('phase'):
+                a += ['--wind-phase', str(w['phase'])]
         turb = w.get('turbulence') or {}
         if turb.get('intensity', 0.0) > 0:
             a += ['--turbulence', str(turb['intensity']),
                   '--turbulence-length', str(turb.get('length_scale', 200.0)),
                   '--seed', str(turb.get('seed', 0))]
+        if any(self.noise_std_deg):
+            a += ['--noise-std', ','.join(str(v) for v in self.noise_std_deg),
+                  '--noise-seed', str(self.noise_seed)]
+        if self.clock != 'lockstep':
+            a += ['--clock', self.clock]
         if monitor_supported():
             a += ['--monitor', self.monitor]
         return a
 
     def config(self) -> dict:
         """What defines the run, including the design's validated settings: a finished
-        run whose design file has changed since is run again, not reused."""
-        cfg = {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(self).items()}
+        run whose design file has changed since is run again, not reused. The fields
+        added after the first studies are left out at their defaults, so the runs of
+        those studies stay finished."""
+        cfg = {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(self).items()
+               if k not in _LATER_DEFAULTS or getattr(self, k) != _LATER_DEFAULTS[k]}
         cfg['design'] = json.loads(json.dumps(load_controller_settings(self.controller).as_dict()))
         return cfg
+
+
+#: The StudyRun fields added after the first studies, with their defaults.
+_LATER_DEFAULTS = {'noise_std_deg': (0.0, 0.0, 0.0), 'noise_seed': 0, 'clock': 'lockstep'}
 
 
 def recorded_code(run_dir: Path) -> dict | None:
@@ -307,8 +326,9 @@ def case_tag(true: dict) -> str:
     return '_'.join(f'{k}-{v:g}' for k, v in true.items())
 
 
-#: The keys of a case that are true plant parameters.
+#: The keys of a case that are true plant parameters, and the others a case may have.
 TRUE_KEYS = ('E0', 'c_tilde', 'L', 'A', 'h_min', 'rho')
+CASE_KEYS = ('x0_deg', 'wind', 'duration', 'id', 'noise_std_deg', 'noise_seed')
 
 
 def true_parameters(case: dict) -> dict:
@@ -331,7 +351,8 @@ def grid_runs(controllers, cases, duration, wind, monitor) -> list[StudyRun]:
                                  true=true, wind=case.get('wind', wind),
                                  duration=case.get('duration', duration),
                                  x0_deg=tuple(case.get('x0_deg', DEFAULT_X_INIT_DEG)),
-                                 monitor=monitor))
+                                 noise_std_deg=tuple(case.get('noise_std_deg', (0.0,) * 3)),
+                                 noise_seed=int(case.get('noise_seed', 0)), monitor=monitor))
     return runs
 
 
@@ -339,7 +360,8 @@ def grid_runs(controllers, cases, duration, wind, monitor) -> list[StudyRun]:
 
 def load_grid(path: Path) -> tuple[list, list, float, dict]:
     """A custom study: ``controllers`` (names or paths), ``cases`` (list of mappings with
-    E0, c_tilde and optionally L, A, h_min, rho, x0_deg, wind, duration, id),
+    E0, c_tilde and optionally L, A, h_min, rho, x0_deg, wind, duration, id,
+    noise_std_deg, noise_seed),
     ``duration`` [s] and ``wind`` (defaults for every case)."""
     data = load_yaml(path)
     controllers = data.get('controllers', list(TABLE4_CONTROLLERS))
@@ -362,17 +384,21 @@ def load_grid(path: Path) -> tuple[list, list, float, dict]:
                 wind_from_settings(case['wind'])
         except SettingsError as err:
             raise SettingsError(f'cases[{i}].{err.field}', err.value, err.allowed) from None
-        unknown = set(case) - set(TRUE_KEYS) - {'x0_deg', 'wind', 'duration', 'id'}
+        unknown = set(case) - set(TRUE_KEYS) - set(CASE_KEYS)
         if unknown:
             key = sorted(unknown)[0]
             raise SettingsError(f'cases[{i}].{key}', case[key],
-                                'one of E0, c_tilde, L, A, h_min, rho, x0_deg, wind, duration, id')
+                                f"one of {', '.join(TRUE_KEYS + CASE_KEYS)}")
         if 'id' in case and not (isinstance(case['id'], str) and case['id']
                                  and re.fullmatch(r'[A-Za-z0-9._+-]+', case['id'])):
             raise SettingsError(f'cases[{i}].id', case['id'],
                                 'a non-empty name of letters, digits and . _ + -')
         if 'x0_deg' in case:
             check_x0_deg(f'cases[{i}].x0_deg', case['x0_deg'])
+        if 'noise_std_deg' in case:
+            check_noise_std_deg(f'cases[{i}].noise_std_deg', case['noise_std_deg'])
+        if 'noise_seed' in case:
+            check_int(f'cases[{i}].noise_seed', case['noise_seed'], 0, SEED_MAX)
     folders = {}
     for i, case in enumerate(cases):
         j = folders.setdefault(case_folder(case), i)

@@ -1,22 +1,27 @@
 """``kite-study``: the closed-loop study of the published paper through the real nodes
-(table2, table4, grid), resumable; see :mod:`kite_control.experiments.study` for the
-runner and :mod:`kite_control.experiments.study_tables` for the tables.
+(table2, table4, grid) and the Monte Carlo campaign, resumable; see
+:mod:`kite_control.experiments.study` for the runner,
+:mod:`kite_control.experiments.study_tables` for the tables and
+:mod:`kite_control.experiments.campaign_study` for the campaign.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import sys
 from pathlib import Path
 
 from kite_control.cli import OneLineParser, check_out_dir
 from kite_control.design.settings import load_controller_settings
+from kite_control.experiments.campaign_study import plan_from_args, report_json, run_campaign
 from kite_control.experiments.engines import ENGINES, make_engine
 from kite_control.experiments.study import (TABLE4_CONTROLLERS, Study, engine_scope, grid_runs,
                                             load_grid, monitor_supported)
 from kite_control.experiments.study_tables import table2, table4, tabulate
 from kite_control.tools.launch import stop_signals_as_interrupt
-from kite_plant.params import SettingsError, check_int, check_real
+from kite_plant.params import SEED_MAX, SettingsError, check_int, check_real
+from kite_plant.simulator import check_noise_std_deg
 
 
 def _horizons(text: str) -> list[int]:
@@ -59,7 +64,30 @@ def main(argv: list[str] | None = None) -> None:
                     help='write the tables and figures from the runs finished so far; run nothing')
     g = sub.add_parser('grid', parents=[common], help='a custom grid file (YAML)')
     g.add_argument('file', type=Path, help='YAML with controllers, cases, duration, wind')
-    for p in (t4, g):
+    c = sub.add_parser('campaign', parents=[common],
+                       help='Monte Carlo draws of plant, wind and start, every controller '
+                            'flying every draw (paired)')
+    c.add_argument('--draws', type=int, required=True, help='number of draws')
+    c.add_argument('--seed', type=int, required=True, help='the draws are a pure function of it')
+    c.add_argument('--controllers', default='standard_1,multistage_1',
+                   help='comma-separated designs (default standard_1,multistage_1)')
+    c.add_argument('--realtime', default='',
+                   help='comma-separated designs of --controllers that also fly every draw on '
+                        'the wall clock (one run at a time, after the lock-step runs)')
+    c.add_argument('--limit', action='append', metavar='NAME=K',
+                   help='controller NAME flies only the first K draws (repeatable)')
+    c.add_argument('--reference', default='standard_1',
+                   help='the controller the paired thrust differences are taken to')
+    c.add_argument('--duration', type=float, default=150.0, help='run length [s] (default 150)')
+    c.add_argument('--outside', type=float, default=0.0,
+                   help="share of draws just outside the tree's box (default 0)")
+    c.add_argument('--noise-std', type=lambda t: [float(v) for v in t.split(',')],
+                   default=[0.0, 0.0, 0.0],
+                   help='measurement noise std "theta,phi,psi" [deg] (default none)')
+    c.add_argument('--json', action='store_true', help='print the report as JSON on stdout')
+    c.add_argument('--report-only', action='store_true',
+                   help='write the report from the runs finished so far; run nothing')
+    for p in (t4, g, c):
         p.add_argument('--monitor', choices=('observe', 'gate', 'off'), default='observe',
                        help='height-safety monitor mode in each run (default observe)')
     args = ap.parse_args(argv)
@@ -67,8 +95,13 @@ def main(argv: list[str] | None = None) -> None:
     try:
         check_out_dir('out', args.out)
         check_int('jobs', args.jobs, 1, 64)
-        if args.study in ('table2', 'table4'):
+        if args.study in ('table2', 'table4', 'campaign'):
             check_real('duration', args.duration, 0.0, 1e6, low_open=True)
+        if args.study == 'campaign':
+            check_int('draws', args.draws, 1, 100_000)
+            check_int('seed', args.seed, 0, SEED_MAX)
+            check_real('outside', args.outside, 0.0, 1.0)
+            args.noise_std = check_noise_std_deg('noise_std', args.noise_std)
         if getattr(args, 'monitor', 'observe') != 'observe' and not monitor_supported():
             raise SettingsError('monitor', args.monitor, "'observe' (no monitor node installed)")
         if args.address is not None and args.engine != 'ray':
@@ -93,6 +126,22 @@ def _run(args: argparse.Namespace) -> None:
             load_controller_settings(c)
         table4(args.out, args.jobs, controllers, args.duration, args.monitor,
                report_only=args.report_only, rerun_other_code=args.rerun_other_code)
+    elif args.study == 'campaign':
+        controllers = [c for c in args.controllers.split(',') if c]
+        if not controllers:
+            raise SettingsError('controllers', args.controllers, 'comma-separated design names')
+        for c in controllers + [args.reference]:
+            load_controller_settings(c)
+        if args.reference not in controllers:
+            raise SettingsError('reference', args.reference, f'one of {controllers}')
+        plan, outside = plan_from_args(args)
+        # With --json, stdout holds the report alone: progress lines go to stderr.
+        with contextlib.redirect_stdout(sys.stderr if args.json else sys.stdout):
+            report = run_campaign(args.out, plan, args.jobs, reference=args.reference,
+                                  report_only=args.report_only,
+                                  rerun_other_code=args.rerun_other_code, outside=outside)
+        if args.json:
+            print(report_json(report))
     else:
         controllers, cases, duration, wind = load_grid(args.file)
         runs = grid_runs(controllers, cases, duration, wind, args.monitor)

@@ -252,7 +252,8 @@ class ClosedLoop:
             json.dump({'controller': cfg.controller, 'true': cfg.true, 'wind': cfg.wind,
                        'x0_deg': list(cfg.x0_deg), 'duration_s': cfg.duration, 'Ts_s': cfg.Ts,
                        'clock': cfg.clock, 'monitor': cfg.monitor,
-                       'noise_std_deg': list(cfg.noise_std_deg), 'drift': cfg.drift,
+                       'noise_std_deg': list(cfg.noise_std_deg), 'noise_seed': cfg.noise_seed,
+                       'drift': cfg.drift,
                        'auth': cfg.auth, 'recovery_after': cfg.recovery_after,
                        'compute_slowdown': cfg.compute_slowdown, 'ros_args': cfg.ros_args,
                        'code': code_fingerprint()}, f, indent=2)
