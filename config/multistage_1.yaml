@@ -1,30 +1,28 @@
-# Robust multi-stage NMPC: the 8 corner scenarios, robust horizon 1 (SPEC section 3).
-# README, "Formulation", has the measurements behind each choice below.
+# Robust multi-stage NMPC as published (SPEC section 3): the 8 corner scenarios of the
+# box below, robust horizon 1, equal weights. docs/design.md, "Formulation", has the
+# measurements behind the implementation's choices below; multistage_1_weighted is the
+# tuned variant (weights 9 : 1 by v0, E >= 1) that the campaign compares with this one.
 name: multistage_1
 horizon: 40
 Ts: 0.3
 collocation: {scheme: radau, degree: 3, elements: 1}
 cost_sample: start
 # The plant's own h_min, no back-off: a 6 m back-off cost multistage_1 6.3 kN of its
-# average row (454.44 against 460.75 kN) and was not needed with the two choices below.
+# average row (454.44 against 460.75 kN).
 model: {E0: 5.0, c_tilde: 0.028, v0: 10.0, h_min: 100.0}
 uncertainty:
   E0: [3.0, 7.0]
   c_tilde: [0.005, 0.04]
   v0: [5.0, 15.0]
 robust_horizon: 1
-# E = E0 - c_tilde u^2 >= 1 in every scenario, one bound for every input: |u| <= 7.07,
-# the (3, 0.04) corner's. Where E < 0 the model flies the kite backwards, so a kite
-# pointing down climbs; plans leaned on that and the true kites between the corners
-# went down to 89.83 m.
-min_glide_ratio: 1.0
-# Weights 9 for v0 = 5 m/s and 1 for v0 = 15 m/s (tree order, v0 varying fastest),
-# proportional to 1 / v0^2: thrust scales with v0^2, and with equal weights the four
-# v0 = 15 scenarios carried 90 % of the objective (234.35 against 258.92 kN on the
-# nominal plant). Weighting c_tilde 12 : 23 as well moved thrust between the plants
-# (+7.4 % on the nominal one, -1.7 % on (5, 0.005)) and left the average row at 460.54.
-weights: [9, 1, 9, 1, 9, 1, 9, 1]
-solver: {backend: ipopt, tol: 1.0e-8, max_iter: 1000, first_max_iter: 3000}
+# IPOPT's adaptive barrier update (in-process loops on the CVODES plant, steps of both
+# updates interleaved, 2026-12-19): on kite-bench's plant and wind, 100 steps, 29 instead
+# of 56 iterations per step (median), 0.32 instead of 0.60 s, 0 retried steps against 6;
+# on (E0, c_tilde) = (3, 0.04) and (7, 0.005), 150 steps each, 0.36 against 0.76 s and
+# 0.42 against 0.59 s, 2 against 4 and 5 against 11 retried steps. The time goes to
+# IPOPT's linear algebra: function and derivative evaluations are 15 % of it.
+solver: {backend: ipopt, tol: 1.0e-8, max_iter: 1000, first_max_iter: 3000,
+         ipopt: {mu_strategy: adaptive}}
 fallback: shifted_plan
 # An exact L1 penalty (1 m below h_min costs like 100 kN of average thrust): a feasible
 # robust problem has the hard solution; where the true plant has left the tree's reach,

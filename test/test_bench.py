@@ -53,6 +53,11 @@ def test_json_has_ours_for_both_designs_with_every_figure(report):
                                                   abs=1e-9)   # the start is the lowest point
         assert s['failed_steps'] == 0 and s['infeasible_steps'] == 0
         assert s['warmup']['success'] is True
+        # Where the step's time went: IPOPT solves (at least one a step), iterations,
+        # and the evaluations' share of the solve time (the rest is linear algebra).
+        d = s['breakdown']
+        assert d['solves_per_step_mean'] >= 1.0 and d['iterations_per_step_median'] >= 1
+        assert d['retried_steps'] <= STEPS and 0.0 < d['evaluation_time_share'] < 1.0
     assert report['ours_paths']['ipopt'] == report['ours']
     assert report['config']['steps'] == STEPS
     assert report['config']['true'] == {'E0': 5.0, 'c_tilde': 0.028}
@@ -249,10 +254,10 @@ def test_dompc_after_warm_up_reaches_our_optimum_at_x_init(standard_pair):
 def test_dompc_multistage_tree_maps_onto_ours(glide):
     pytest.importorskip('do_mpc')
     from kite_control.experiments.dompc_peer import DompcNMPC
-    settings = dataclasses.replace(load_controller_settings('multistage_1'),
+    settings = dataclasses.replace(load_controller_settings('multistage_1_weighted'),
                                    min_glide_ratio=glide)
     ours, peer = build_controller(settings), DompcNMPC.from_settings(settings)
-    assert peer.weighted   # multistage_1 weighs its v0 = 5 and v0 = 15 scenarios 9 : 1
+    assert peer.weighted   # the variant weighs its v0 = 5 and v0 = 15 scenarios 9 : 1
     r = ours.step(X_INIT)
     assert r.success
     opt_x = peer.opt_x_from(ours.nlp, ours._w)

@@ -44,8 +44,20 @@ def test_design_with_single_values_reduces_to_the_nominal_controller():
     assert ctrl.step(X_INIT).u == pytest.approx(nominal().step(X_INIT).u, abs=1e-6)
 
 
+def test_multistage_designs_are_the_published_ones_and_the_tuned_variant_is_named_apart():
+    for name, N in (('multistage_1', 40), ('multistage_2', 60)):
+        s = load_controller_settings(name)
+        tree = ocp_description(s).tree
+        assert (s.horizon, tree.n_scenarios, s.robust_horizon) == (N, 8, 1)
+        assert s.weights is None and np.ptp(tree.weights) == 0 and s.min_glide_ratio is None
+        assert s.uncertainty == {'E0': [3.0, 7.0], 'c_tilde': [0.005, 0.04], 'v0': [5.0, 15.0]}
+    tuned = load_controller_settings('multistage_1_weighted')
+    assert tuned.weights == [9, 1] * 4 and tuned.min_glide_ratio == 1.0
+
+
 def test_multistage_1_keeps_h_min_in_every_scenario_and_shares_the_first_input():
-    ctrl = build_controller(load_controller_settings('multistage_1'))
+    # (the weighted variant: the shifted shared input is a weighted mean)
+    ctrl = build_controller(load_controller_settings('multistage_1_weighted'))
     r = ctrl.step(X_INIT)
     assert r.success
     xs, us = trajectories(ctrl.nlp, ctrl._w)

@@ -26,10 +26,10 @@ def test_shipped_designs_match_spec_section_3(name):
         assert s.uncertainty == {'E0': [3.0, 7.0], 'c_tilde': [0.005, 0.04], 'v0': [5.0, 15.0]}
         assert s.robust_horizon == 1
         assert s.height_constraint == 'soft' and s.soft_height_weight == 1.0
-        assert s.min_glide_ratio == 1.0  # E0 - c_tilde u^2 >= 1 in every scenario
+        assert s.weights is None        # published: equal weights
     else:
         assert s.height_constraint == 'hard'
-        assert s.min_glide_ratio is None
+    assert s.min_glide_ratio is None    # published: |u| <= 10 alone
     assert s.model.h_min == 100.0   # the plant's: no design backs off
 
 

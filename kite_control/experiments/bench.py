@@ -116,6 +116,8 @@ class Contender:
     thrust_N: list[float] = field(default_factory=list)
     heights_m: list[float] = field(default_factory=list)
     paced_s: list[float] = field(default_factory=list)      # time slept before each step
+    #: Per step, where an IPOPT step's time went (``EconomicNMPC.last_profile``).
+    profiles: list[dict] = field(default_factory=list)
     _last_start: float | None = field(default=None, init=False, repr=False)  # of the last step
 
     def take_step(self) -> None:
@@ -133,6 +135,9 @@ class Contender:
         t0 = time.perf_counter()
         r = self.controller.step(x)
         t_step = time.perf_counter() - t0
+        profile = getattr(self.controller, 'last_profile', None)
+        if isinstance(profile, dict):
+            self.profiles.append(dict(profile))
         # In lock-step the step or the preparation may wait for the background IPOPT
         # solve (another core's work, timed on its own): the foreground work excludes it.
         wait_step = float(getattr(self.controller, 'last_wait_s', 0.0)) if self.prepare else 0.0

@@ -27,6 +27,26 @@ def _stats(values: list[float]) -> dict[str, float | None]:
             'max': float(np.max(v)), 'mean': float(np.mean(v))}
 
 
+def breakdown(profiles: list[dict]) -> dict[str, Any]:
+    """Where an IPOPT path's step time went: solves per step (a softened step's retries
+    are more solves), iterations, the share of the steps that were retried and of the
+    solve time they took, and the share spent evaluating the NLP's functions and
+    derivatives (the rest is IPOPT's linear algebra and bookkeeping)."""
+    solves = np.array([p['solves'] for p in profiles], dtype=float)
+    iters = np.array([p['iterations'] for p in profiles], dtype=float)
+    solve_s = np.array([p['solve_s'] for p in profiles], dtype=float)
+    evaluation_s = np.array([p['evaluation_s'] for p in profiles], dtype=float)
+    total = float(solve_s.sum())
+    retried = solves > 1
+    return {'solves_per_step_mean': float(solves.mean()),
+            'iterations_per_step_median': float(np.median(iters)),
+            'iterations_per_step_mean': float(iters.mean()),
+            'iterations_per_solve_mean': float(iters.sum() / max(solves.sum(), 1.0)),
+            'retried_steps': int(retried.sum()),
+            'retried_steps_time_share': float(solve_s[retried].sum() / total) if total else None,
+            'evaluation_time_share': float(evaluation_s.sum() / total) if total else None}
+
+
 def summarize(c: Contender, h_min: float, Ts: float) -> dict[str, Any]:
     """The figures of one contender's closed loop (plain Python numbers)."""
     total, fb, solver = _stats(c.step_s), _stats(c.feedback_s), _stats(c.solver_s)
@@ -57,6 +77,8 @@ def summarize(c: Contender, h_min: float, Ts: float) -> dict[str, Any]:
         'warmup': c.warmup,
         **c.size,
     }
+    if c.profiles:
+        out['breakdown'] = breakdown(c.profiles)
     bg = getattr(c.controller, 'background_stats', None)
     if bg and (bg['solve_s'] or bg['merged'] or bg['discarded']):
         solve, wait = _stats(bg['solve_s']), _stats(c.wait_s)
@@ -138,6 +160,16 @@ def format_report(report: dict[str, Any]) -> str:
             f"{s['infeasible_steps']:>6} {s['fallback_steps']:>6}"
             + (f"  ({s['error']})" if s.get('error') else ''))
     for name, s in rows:
+        d = s.get('breakdown')
+        if d:
+            lines.append(
+                f"  {name} {s['implementation']}: {d['solves_per_step_mean']:.2f} IPOPT solves "
+                f"per step, {d['iterations_per_step_median']:.0f} iterations per step "
+                f"(median), {d['retried_steps']} steps retried taking "
+                f"{100 * (d['retried_steps_time_share'] or 0.0):.0f} % of the solve time; "
+                f"function and derivative evaluations "
+                f"{100 * (d['evaluation_time_share'] or 0.0):.0f} %, the rest IPOPT's "
+                f"linear algebra")
         b = s.get('background')
         if b:
             text = (f"  {name} {s['implementation']}: background IPOPT solves {b['merged']} "

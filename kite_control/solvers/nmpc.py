@@ -34,6 +34,14 @@ HEIGHT_MODES = ('hard', 'soften_on_failure', 'soft')
 SOFT_VIOLATION_TOL_M = 1e-3
 #: How many other guesses a softened step can be retried from (see ``EconomicNMPC._retry``).
 MAX_SOFT_RETRIES = 8
+#: CasADi's timers of the NLP's function and derivative evaluations inside an IPOPT solve.
+EVALUATION_TIMERS = ('t_wall_nlp_f', 't_wall_nlp_g', 't_wall_nlp_grad_f', 't_wall_nlp_jac_g',
+                     't_wall_nlp_hess_l')
+
+
+def empty_profile() -> dict:
+    """A step's profile before its first solve."""
+    return {'solves': 0, 'iterations': 0, 'solve_s': 0.0, 'evaluation_s': 0.0}
 
 
 @dataclass(frozen=True)
@@ -236,6 +244,12 @@ class EconomicNMPC:
         self._w: np.ndarray | None = None       # last accepted solution
         self._plan: np.ndarray | None = None    # remaining inputs of the last good plan
         self._lam_g: np.ndarray | None = None
+        #: Where the last step's time went: IPOPT ``solves`` (the first one and its
+        #: retries or re-solves), their ``iterations``, ``solve_s`` [s] and of it
+        #: ``evaluation_s`` [s] in function and derivative evaluations (the rest is
+        #: IPOPT's linear algebra and bookkeeping).
+        self.last_profile: dict = empty_profile()
+        self._profile: dict = empty_profile()
 
     @property
     def u_max(self) -> float:
@@ -260,7 +274,17 @@ class EconomicNMPC:
         sol = solver(x0=w0, p=x0, lbx=self.nlp.lbw, ubx=self.nlp.ubw,
                      lbg=self.nlp.lbg, ubg=self.nlp.ubg)
         elapsed = time.perf_counter() - t0
-        return sol, solver.stats(), elapsed
+        stats = solver.stats()
+        self._note_solve(stats, elapsed)
+        return sol, stats, elapsed
+
+    def _note_solve(self, stats: dict, elapsed: float) -> None:
+        """Add one IPOPT solve to the step's profile (see :attr:`last_profile`)."""
+        p = self._profile
+        p['solves'] += 1
+        p['iterations'] += max(int(stats.get('iter_count', 0)), 0)
+        p['solve_s'] += elapsed
+        p['evaluation_s'] += sum(float(stats.get(k, 0.0)) for k in EVALUATION_TIMERS)
 
     def _seed_slacks(self, w: np.ndarray) -> np.ndarray:
         """The guess ``w`` with each height slack set to the violation it implies."""
@@ -338,6 +362,7 @@ class EconomicNMPC:
         sol = solver(x0=np.clip(w0_full, nlp.lbw, nlp.ubw), p=x0, lbx=nlp.lbw, ubx=nlp.ubw,
                      lbg=nlp.lbg, ubg=nlp.ubg)
         elapsed = time.perf_counter() - t0
+        self._note_solve(solver.stats(), elapsed)
         w = np.asarray(sol['x']).ravel()
         if not solver.stats().get('success', False) or not np.isfinite(w).all():
             return None, elapsed
@@ -367,6 +392,7 @@ class EconomicNMPC:
                                  f"got shape {guess.shape}")
         first = self._w is None and guess is None
         elapsed = 0.0
+        self._profile = empty_profile()
         if guess is not None:
             w0 = np.clip(guess, self.nlp.lbw, self.nlp.ubw)
         elif not first:
@@ -454,6 +480,7 @@ class EconomicNMPC:
                 self._w = w if finite else None
         b = self.u_first_max
         u = float(np.clip(u if math.isfinite(u) else 0.0, -b, b))
+        self.last_profile = self._profile
         return StepResult(u=u, status=status, success=success, infeasible=infeasible,
                           fallback=fallback, iterations=iterations, solve_time_s=elapsed,
                           predicted_min_height_m=pred_min_h,
