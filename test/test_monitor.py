@@ -135,3 +135,52 @@ def test_a_certified_command_is_not_overridden_by_the_worst_case_prediction():
     m2 = HeightMonitor(MonitorSettings())
     m2.state(0.0, [math.asin(95.0 / 400.0), 0.0, 0.0])
     assert m2.decide(0.0, True, certified=True).override
+
+
+def test_a_measured_wind_outside_the_box_widens_the_worst_case_and_voids_certificates():
+    m = HeightMonitor(MonitorSettings())
+    x = np.radians([26.0, 20.0, 150.0])      # 161 m, heading down
+    inside = m.predicted_min_height(x, 0.0)
+    m.wind(0.0, 10.0)
+    m.wind(0.3, 10.0)
+    assert m.v0_range() == (5.0, 15.0)       # 10 +- 0.5 m/s lies inside the box
+    assert m.predicted_min_height(x, 0.0) == inside
+    assert m.certifies(dict(ROBUST))
+    # 16.9 m/s, rising 1 m/s per sample: covered with 0.5 m/s + (1 / 0.3) m/s^2 * 1 s.
+    for k, v in enumerate((13.9, 14.9, 15.9, 16.9)):
+        m.wind(0.6 + 0.3 * k, v)
+    lo, hi = m.v0_range()
+    assert lo == 5.0 and hi == pytest.approx(16.9 + 0.5 + 1.0 / 0.3)
+    assert m.predicted_min_height(x, 0.0) < inside - 1.0    # the faster wind dives faster
+    assert not m.certifies(dict(ROBUST))     # a plan for [5, 15] m/s does not cover it
+    m.state(1.5, x)
+    assert m.decide(0.0, True).values['v0_high'] == pytest.approx(hi)
+    # A calm below the box widens it downwards; a bad reading is ignored.
+    m2 = HeightMonitor(MonitorSettings())
+    m2.wind(0.0, 3.0)
+    m2.wind(0.3, float('nan'))
+    assert m2.v0_range() == (2.5, 15.0)
+
+
+def test_the_override_is_handed_back_only_while_the_kite_is_not_losing_height():
+    m = HeightMonitor(MonitorSettings(hold_samples=0))
+    m.state(0.0, SAFE)
+    assert m.decide(None, controller_healthy=False).override
+    # Healthy and high, but falling: held.
+    falling = np.radians([39.0, 0.0, 0.0])
+    m.state(0.3, falling)
+    assert m.decide(1.0, True).override
+    m.state(0.6, SAFE)                       # climbing again: handed back
+    assert not m.decide(1.0, True).override
+
+
+@pytest.mark.parametrize('mode,samples', [('hold', 2), ('worst', 1)])
+def test_a_longer_lookahead_sees_the_dive_the_one_sample_hold_misses(mode, samples):
+    # (Off by default: held once more on the nominal plant, gating standard_1 cost 30 %
+    # of its thrust, 175.96 against 249.78 kN over 150 s.)
+    x0 = np.radians([30.0, 30.0, 180.0])    # 173 m, diving
+    plain = HeightMonitor(MonitorSettings()).predicted_min_height(x0, 0.0)
+    ahead = HeightMonitor(MonitorSettings(lookahead_samples=samples, lookahead_input=mode))
+    assert plain > 100.0 > ahead.predicted_min_height(x0, 0.0)
+    with pytest.raises(SettingsError, match='lookahead_input'):
+        MonitorSettings(lookahead_input='guess')

@@ -99,3 +99,26 @@ def test_a_command_that_overtakes_its_state_is_kept_for_it():
     finally:
         node.destroy_node()
         rclpy.shutdown(context=ctx)
+
+
+def test_the_measured_wind_is_taken_up_one_sample_late_in_lockstep_whatever_its_order(observer):
+    """A wind reading widens the worst case's v0 range (here 17 m/s, beyond the box's
+    15). In lock-step a decision uses the readings of the samples before its state, so
+    whether this sample's reading came before the state or after it does not matter."""
+    seen = []
+    observer.answer = (lambda orig: lambda u, healthy, certified=False: (
+        orig(u, healthy, certified), seen.append(observer.last.values['v0_high'])))(
+        observer.answer)
+    for k, v in enumerate((10.0, 17.0, 17.0)):
+        state = messages.state_msg(0.3 * k, SAFE)
+        wind = messages.wind_msg(0.3 * k, v)
+        if k == 1:
+            observer.on_state(state)       # this sample's reading after its state
+            observer.on_wind(wind)
+        else:
+            observer.on_wind(wind)
+            observer.on_state(state)
+        observer.on_command(messages.steering_msg(state.header.stamp, 0.0))
+    assert seen[0] == 15.0 and seen[1] == 15.0          # 10 m/s: inside the box
+    assert seen[2] == pytest.approx(17.0 + 0.5 + 7.0 / 0.3)   # 17 m/s, rising 7 m/s a sample
+    assert observer.winds == [(pytest.approx(0.6), 17.0)]     # kept for the next decision

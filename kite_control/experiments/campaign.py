@@ -105,7 +105,9 @@ class StartCheck:
     def __init__(self, h_min: float = DEFAULTS.h_min) -> None:
         from kite_control.safety.monitor import HeightMonitor, MonitorSettings
         self.h_min = h_min
-        self.monitor = HeightMonitor(MonitorSettings(h_min=h_min))
+        # The plain one-sample hold, pinned: the draws do not move with the monitor's
+        # defaults.
+        self.monitor = HeightMonitor(MonitorSettings(h_min=h_min, lookahead_samples=0))
 
     def __call__(self, x0_deg: Sequence[float]) -> bool:
         x = np.radians(np.asarray(x0_deg, dtype=float))

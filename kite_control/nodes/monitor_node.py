@@ -36,12 +36,14 @@ import sys
 import time
 
 from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import Vector3Stamped
 from rclpy.clock import Clock, ClockType
 from rclpy.duration import Duration
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
 
-from kite_control.safety.monitor import ERROR, STALE, HeightMonitor, MonitorSettings, _RANK
+from kite_control.safety.monitor import (ERROR, LOOKAHEAD_INPUTS, MAX_LOOKAHEAD, STALE,
+                                         HeightMonitor, MonitorSettings, _RANK)
 from kite_plant import topics
 from kite_plant.auth import Authenticator
 from kite_plant.guard import InputGuard, StampJudge
@@ -57,6 +59,8 @@ from kite_plant.status import status_values
 #: A command may come this many samples ahead of the state the monitor holds (its state
 #: is still on the way) and is kept for it.
 EARLY_SAMPLES = 2
+#: Wind readings kept before a decision takes them up.
+WIND_BUFFER = 64
 NMPC_COMMAND, MONITOR_STATUS, DIAGNOSTICS = (topics.NMPC_COMMAND, topics.MONITOR_STATUS,
                                              topics.DIAGNOSTICS)
 
@@ -97,7 +101,20 @@ class MonitorNode(Node):
             k_psi=declare_float(self, 'k_psi', d.k_psi, 0.001, 1000.0, 'recovery gain [1/rad]'),
             k_phi=declare_float(self, 'k_phi', d.k_phi, 0.0, 100.0, 'recovery phi gain [-]'),
             u_max=declare_float(self, 'u_max', d.u_max, 0.001, 100.0, 'input bound [-]'),
-            L=declare_float(self, 'L', d.L, *PARAMETER_RANGES['L'][:2], 'tether length [m]'))
+            L=declare_float(self, 'L', d.L, *PARAMETER_RANGES['L'][:2], 'tether length [m]'),
+            lookahead_samples=declare_int(self, 'lookahead_samples', d.lookahead_samples, 0,
+                                          MAX_LOOKAHEAD, 'samples after the command\'s own '
+                                          'before the recovery law in the prediction'),
+            lookahead_input=declare_choice(self, 'lookahead_input', d.lookahead_input,
+                                           LOOKAHEAD_INPUTS, 'what flies those samples'),
+            wind_margin_mps=declare_float(self, 'wind_margin_mps', d.wind_margin_mps, 0.0,
+                                          60.0, 'the measured wind widens v0_range by this '
+                                          '[m/s] ...'),
+            wind_rate_horizon_s=declare_float(self, 'wind_rate_horizon_s',
+                                              d.wind_rate_horizon_s, 0.0, 60.0,
+                                              '... plus its rate of change times this [s]'))
+        self.use_wind = declare_choice(self, 'use_wind', 'on', ('on', 'off'),
+                                       'on: the worst case covers the wind on /kite/wind') == 'on'
         self.answer_timeout = declare_float(
             self, 'answer_timeout_s', 20.0, 0.001, 3600.0,
             'lock-step: wall time to wait for the controller (keep it under the plant\'s '
@@ -135,6 +152,7 @@ class MonitorNode(Node):
         self.published_t: float | None = None  # stamp of the last state answered
         self.seen_command = False
         self.certificates: dict[float, bool] = {}   # state stamp -> controller's plan certifies
+        self.winds: list[tuple[float, float]] = []  # (stamp, v0) readings not yet taken up
         self.last_state_wall: float | None = None
         self.level = STALE
         self.last = None
@@ -153,6 +171,9 @@ class MonitorNode(Node):
                                                 CONTROL_QOS)
         self.sub_beat = self.create_subscription(
             DiagnosticArray, topics.CONTROLLER_HEARTBEAT, self.on_heartbeat, CONTROL_QOS)
+        if self.use_wind:
+            self.sub_wind = self.create_subscription(Vector3Stamped, topics.WIND, self.on_wind,
+                                                     CONTROL_QOS)
         self.listening = True
         self.get_logger().info('output matched; listening')
 
@@ -314,7 +335,30 @@ class MonitorNode(Node):
                 messages.steering_msg(stamp, u), self.auth, 'monitor', self.pub_cmd.topic_name))
         self.published_t = t
 
+    def on_wind(self, msg: Vector3Stamped) -> None:
+        """A wind reading, kept until a decision takes it up (:meth:`_take_winds`). A
+        reading only ever widens the worst case's wind range, so an unauthenticated one
+        can make the monitor override more, never less."""
+        t = messages.stamp_seconds(msg.header.stamp)
+        self.winds.append((t, float(msg.vector.x)))
+        del self.winds[:-WIND_BUFFER]
+
+    def _take_winds(self, t: float) -> None:
+        """Feed the monitor the readings a decision on the state at ``t`` may use: in
+        lock-step those of the samples before (published a round trip before this state,
+        so the same ones whatever the message order; the decision does not depend on
+        whether this sample's reading came first), in real time up to ``t``."""
+        last = t - 0.5 * self.settings.Ts if self.clock_mode == 'lockstep' else t + 1e-6
+        keep = []
+        for tw, v in sorted(self.winds):
+            if tw <= last:
+                self.monitor.wind(tw, v)
+            else:
+                keep.append((tw, v))
+        self.winds = keep
+
     def answer(self, u: float | None, healthy: bool, certified: bool = False) -> None:
+        self._take_winds(self.pending[1])
         n_switches = len(self.monitor.switches)
         self._publish_decision(self.monitor.decide(u, healthy, certified), n_switches)
         while self.deferred and self._decided():

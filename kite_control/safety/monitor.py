@@ -4,20 +4,23 @@ recovery law when the kite is predicted to cross h_min or the controller is unhe
 
 Checks per state: finite and physical (``state_problem``), not stale, time not going backwards, height against
 ``h_min + warn_margin_m`` (WARN) and ``h_min`` (ERROR), and a prediction: the model is
-integrated (RK4) for every corner of the box of ``E0``, ``c_tilde``, ``v0`` with the
-current command held for one sample and the recovery law flying for ``prediction_s``
-after it; its minimum is the predicted worst-case height. A command whose prediction
-stays above h_min leaves the kite recoverable whatever the parameters in the box. Checks per command: finite, within ``[-u_max, u_max]``, fresh (a command is
+integrated (RK4) for every corner of the box of ``E0``, ``c_tilde``, ``v0`` (its v0 range
+widened to cover the measured wind, with a margin for its rate of change) with the
+current command held for one sample, then ``lookahead_samples`` more (the dive a controller's next input can start before the next
+check; by default the command held once more), and the recovery law flying for ``prediction_s`` after it; its minimum is the
+predicted worst-case height. A command whose prediction stays above h_min leaves the
+kite recoverable whatever the parameters in the box and whatever the controller does
+next. Checks per command: finite, within ``[-u_max, u_max]``, fresh (a command is
 stale when none arrived for ``stale_command_s``, default 2 Ts).
 
 A robust controller's own plan can stand in for the prediction: a successful solve of a
 scenario tree that covers the monitor's box, with every scenario above h_min, certifies
 its command (the controller publishes its status before its command).
 
-Recovery law: :mod:`kite_plant.recovery` (heading turned up, toward psi = 0). Hand back: the override holds until the height is
-at least ``h_min + safe_band_m``, the worst-case prediction with the controller's
-command stays above h_min, and the controller has been healthy, for ``hold_samples``
-consecutive samples (hysteresis). Every switch is logged with its reason.
+Recovery law: :mod:`kite_plant.recovery` (heading turned up, toward psi = 0). Hand
+back: the override holds until the height is at least ``h_min + safe_band_m`` and not
+falling, the worst-case prediction with the controller's command stays above h_min, and
+the controller has been healthy, for ``hold_samples`` consecutive samples (hysteresis). Every switch is logged with its reason.
 """
 
 from __future__ import annotations
@@ -35,6 +38,13 @@ from kite_plant.params import (DEFAULTS, PARAMETER_RANGES, TS_DEFAULT, TS_RANGE,
 from kite_plant.recovery import RecoveryLaw
 
 OK, WARN, ERROR, STALE = 'OK', 'WARN', 'ERROR', 'STALE'
+#: How the prediction flies the samples after the command's own (MonitorSettings).
+LOOKAHEAD_INPUTS = ('hold', 'worst')
+MAX_LOOKAHEAD = 3
+#: How many wind readings the rate of change is taken over.
+WIND_READINGS = 4
+#: The lowest wind the widened range goes down to [m/s] (the model's v0 must be > 0).
+MIN_WIND_MPS = 0.5
 _RANK = {OK: 0, WARN: 1, ERROR: 2, STALE: 3}
 
 
@@ -61,6 +71,15 @@ class MonitorSettings:
     k_phi: float = 1.0
     u_max: float = DEFAULTS.u_max
     L: float = DEFAULTS.L
+    #: Samples after the command's own before the recovery law takes over in the
+    #: prediction, flown with ``lookahead_input``: ``hold`` the command again, ``worst``
+    #: the worst of -u_max, 0 and u_max for each (0: the plain one-sample hold).
+    lookahead_samples: int = 0
+    lookahead_input: str = 'hold'
+    #: The measured wind widens the box's v0 range to ``v0 +- (wind_margin_mps + rate *
+    #: wind_rate_horizon_s)``, the rate the largest |dv0/dt| of the last readings.
+    wind_margin_mps: float = 0.5
+    wind_rate_horizon_s: float = 1.0
 
     def __post_init__(self) -> None:
         check_real('h_min', self.h_min, *PARAMETER_RANGES['h_min'][:2])
@@ -71,6 +90,12 @@ class MonitorSettings:
         check_int('hold_samples', self.hold_samples, 0, 1000)
         check_real('k_psi', self.k_psi, 0.0, 1000.0, low_open=True)
         check_real('k_phi', self.k_phi, 0.0, 100.0)
+        check_int('lookahead_samples', self.lookahead_samples, 0, MAX_LOOKAHEAD)
+        if self.lookahead_input not in LOOKAHEAD_INPUTS:
+            raise SettingsError('lookahead_input', self.lookahead_input,
+                                f'one of {list(LOOKAHEAD_INPUTS)}')
+        check_real('wind_margin_mps', self.wind_margin_mps, 0.0, 60.0)
+        check_real('wind_rate_horizon_s', self.wind_rate_horizon_s, 0.0, 60.0)
         for name in ('E0_range', 'c_tilde_range', 'v0_range'):
             lo, hi = getattr(self, name)
             if not (math.isfinite(lo) and math.isfinite(hi)) or lo > hi:
@@ -108,8 +133,8 @@ class HeightMonitor:
     def __post_init__(self) -> None:
         s = self.settings
         self.model = KiteModel.create(KiteParameters(h_min=s.h_min, L=s.L, u_max=s.u_max))
-        self.corners = np.array(list(itertools.product(s.E0_range, s.c_tilde_range,
-                                                       s.v0_range)), dtype=float)
+        self.corners = self._corners(s.v0_range)
+        self._winds: list[tuple[float, float]] = []   # the last (t, v0) readings
         self._law = RecoveryLaw(s.k_psi, s.k_phi, s.u_max)
         self._rollout = self._build_rollout()
         self.overriding = False
@@ -122,6 +147,12 @@ class HeightMonitor:
         self.rejected_states = 0
         self.rejected_commands = 0
         self.x: np.ndarray | None = None
+        self._last_height: float | None = None
+
+    def _corners(self, v0_range: tuple[float, float]) -> np.ndarray:
+        s = self.settings
+        return np.array(list(itertools.product(s.E0_range, s.c_tilde_range, v0_range)),
+                        dtype=float)
 
     # --- inputs -------------------------------------------------------------------
     def check_command(self, u: float) -> str | None:
@@ -147,10 +178,36 @@ class HeightMonitor:
         self.last_state_t, self.x = t, x
         return None
 
+    def wind(self, t: float, v0: float) -> None:
+        """Register the measured wind at the boat [m/s]: the worst case then covers it
+        (see :meth:`v0_range`). A reading that is not finite and positive is ignored."""
+        if not (math.isfinite(v0) and v0 > 0 and math.isfinite(t)):
+            return
+        if self._winds and t <= self._winds[-1][0]:
+            self._winds = [w for w in self._winds if w[0] < t]
+        self._winds = (self._winds + [(float(t), float(v0))])[-WIND_READINGS:]
+        self.corners = self._corners(self.v0_range())
+
+    def v0_range(self) -> tuple[float, float]:
+        """The wind range of the worst case [m/s]: the box's, widened to cover the last
+        reading with a margin for how fast the wind has been changing (a wind outside the
+        box must not make the prediction optimistic; a reading only ever widens it)."""
+        s = self.settings
+        lo, hi = s.v0_range
+        if not self._winds:
+            return lo, hi
+        rate = max((abs(b[1] - a[1]) / (b[0] - a[0])
+                    for a, b in zip(self._winds, self._winds[1:]) if b[0] > a[0]), default=0.0)
+        v = self._winds[-1][1]
+        m = s.wind_margin_mps + rate * s.wind_rate_horizon_s
+        return min(lo, max(v - m, MIN_WIND_MPS)), max(hi, v + m)
+
     # --- prediction and recovery ----------------------------------------------------
     def _build_rollout(self) -> ca.Function:
-        """CasADi function (x, u) -> worst-case min height: u held for one sample, then
-        the recovery law for prediction_s, RK4 at 0.05 s, every corner of the box."""
+        """CasADi function (x, u, P) -> worst-case min height over the corners P (3 x 8):
+        u held for one sample, then ``lookahead_samples`` more of u (``hold``) or of each
+        of -u_max, 0, u_max (``worst``), then the recovery law for prediction_s; RK4 at
+        0.05 s."""
         s = self.settings
         n_cmd = max(1, int(math.ceil(s.Ts / 0.05)))
         n_rec = int(math.ceil(s.prediction_s / 0.05))
@@ -169,28 +226,46 @@ class HeightMonitor:
         def height(xk):
             return s.L * ca.sin(xk[0]) * ca.cos(xk[1])
 
-        xk, hmin = x, height(x)
-        for _ in range(n_cmd):
-            xk = rk4(xk, u, s.Ts / n_cmd)
-            hmin = ca.fmin(hmin, height(xk))
+        def hold(xk, uk, hmin):
+            for _ in range(n_cmd):
+                xk = rk4(xk, uk, s.Ts / n_cmd)
+                hmin = ca.fmin(hmin, height(xk))
+            return xk, hmin
+
         step = ca.Function('recovery_step', [x, p], [rk4(x, self._law.expression(x), 0.05)])
         traj = step.mapaccum('recovery_rollout', n_rec)
-        X = traj(xk, ca.repmat(p, 1, n_rec)) if n_rec else ca.SX(3, 0)
-        if n_rec:
-            hmin = ca.fmin(hmin, ca.mmin(s.L * ca.sin(X[0, :]) * ca.cos(X[1, :])))
+
+        def recover(xk, hmin):
+            if not n_rec:
+                return hmin
+            X = traj(xk, ca.repmat(p, 1, n_rec))
+            return ca.fmin(hmin, ca.mmin(s.L * ca.sin(X[0, :]) * ca.cos(X[1, :])))
+
+        def ahead(xk, hmin, k):
+            if k == 0:
+                return recover(xk, hmin)
+            if s.lookahead_input == 'hold':
+                return ahead(*hold(xk, u, hmin), k - 1)
+            branches = [ahead(*hold(xk, v, hmin), k - 1) for v in (-s.u_max, 0.0, s.u_max)]
+            return ca.fmin(ca.fmin(branches[0], branches[1]), branches[2])
+
+        hmin = ahead(*hold(x, u, height(x)), s.lookahead_samples)
         per_corner = ca.Function('corner_min_height', [x, u, p], [hmin])
-        all_corners = per_corner.map(len(self.corners))
-        P = ca.DM(self.corners.T)
-        worst = ca.mmin(all_corners(x, u, P))
-        return ca.Function('worst_case_min_height', [x, u], [worst]).expand()
+        n = len(self.corners)
+        P = ca.SX.sym('P', 3, n)
+        worst = ca.mmin(per_corner.map(n)(x, u, P))
+        return ca.Function('worst_case_min_height', [x, u, P], [worst]).expand()
 
     def predicted_min_height(self, x: np.ndarray, u: float) -> float:
-        """Worst-case height over the corners of the parameter box when ``u`` is held for
-        one sample and the recovery law flies afterwards for ``prediction_s`` (RK4).
+        """Worst-case height over the corners of the parameter box (its v0 range widened
+        to the measured wind, :meth:`v0_range`) when ``u`` is held for one sample, then
+        (``lookahead_samples``) the worst admissible input for one more, and the recovery
+        law flies afterwards for ``prediction_s`` (RK4).
 
         Above h_min means: applying ``u`` now still leaves the kite recoverable.
         """
-        value = float(self._rollout(np.asarray(x, dtype=float), float(u)))
+        value = float(self._rollout(np.asarray(x, dtype=float), float(u),
+                                    ca.DM(self.corners.T)))
         return value if math.isfinite(value) else -math.inf
 
     def recovery_input(self, x: np.ndarray) -> float:
@@ -201,7 +276,8 @@ class HeightMonitor:
     def certifies(self, status: dict) -> bool:
         """Whether a controller status certifies its command: a successful robust solve
         (no fallback) whose plan keeps h_min in every scenario, over a box of scenarios
-        that contains the monitor's box. Such a plan is itself a recovery for every
+        that contains the monitor's box (its v0 range widened to the measured wind: a
+        plan for [5, 15] m/s does not speak for a kite in 17 m/s). Such a plan is itself a recovery for every
         corner, and a better one than the recovery law."""
         s = self.settings
         try:
@@ -210,7 +286,7 @@ class HeightMonitor:
                     and status['predicted_min_height_m'] >= s.h_min - 0.01):
                 return False
             for name, (lo, hi) in (('E0', s.E0_range), ('c_tilde', s.c_tilde_range),
-                                   ('v0', s.v0_range)):
+                                   ('v0', self.v0_range())):
                 if status[f'{name}_low'] > lo or status[f'{name}_high'] < hi:
                     return False
         except (KeyError, TypeError):
@@ -255,6 +331,9 @@ class HeightMonitor:
             return Decision(0.0, False, STALE, 'no state yet', {})
         x = self.x
         height = float(self.model.height_value(x))
+        # Not handed back while the kite is losing height (level or climbing only).
+        climbing = self._last_height is None or height >= self._last_height
+        self._last_height = height
         reasons: list[str] = []
         healthy = controller_healthy and u_ctrl is not None
         if not healthy:
@@ -282,7 +361,8 @@ class HeightMonitor:
             self._healthy_run = 0
             self.switches.append((t, 'override: ' + self.override_reason))
         elif self.overriding:
-            safe = height >= s.h_min + s.safe_band_m and not predicted_crossing and healthy
+            safe = (height >= s.h_min + s.safe_band_m and not predicted_crossing and healthy
+                    and climbing)
             self._healthy_run = self._healthy_run + 1 if safe else 0
             if self._healthy_run > s.hold_samples:
                 self.overriding = False
@@ -304,6 +384,8 @@ class HeightMonitor:
                   'certified': bool(certified and healthy), 'u': u,
                   'override': self.overriding, 'overrides': self.overrides,
                   'rejected_states': self.rejected_states,
-                  'rejected_commands': self.rejected_commands}
+                  'rejected_commands': self.rejected_commands,
+                  'v0_low': float(self.corners[:, 2].min()),
+                  'v0_high': float(self.corners[:, 2].max())}
         return Decision(u=u, override=self.overriding, level=level, message=message,
                         values=values)
