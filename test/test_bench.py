@@ -18,6 +18,7 @@ from kite_control.design.factory import build_controller
 from kite_control.design.settings import load_controller_settings
 from kite_control.experiments import bench, bench_report
 from kite_control.experiments.bench import benchmark, format_report, main
+from kite_plant.params import SettingsError
 
 STEPS = 3
 SUMMARY_KEYS = {'median_s', 'p95_s', 'max_s', 'avg_thrust_kN', 'min_height_m',
@@ -299,3 +300,56 @@ def test_bench_with_dompc_reports_its_figures_and_the_ratio():
     # Same formulation, same plant, two steps from x_init: the same inputs to 1e-3,
     # so the same thrust to well under 0.1 kN.
     assert d['avg_thrust_kN'] == pytest.approx(r['ours']['standard_1']['avg_thrust_kN'], abs=0.1)
+
+
+def test_the_slow_computer_emulation_stretches_steps_preparations_and_background_solves():
+    """--compute-slowdown F: each step and preparation takes F times its compute time
+    (waits for the background solve excluded), each background solve ends F times its
+    compute time after it started."""
+    from kite_control.solvers.fast.background import BackgroundSolve
+    from kite_control.solvers.nmpc import StepResult
+
+    took = []
+
+    class Controller:
+        last_wait_s = 0.0
+
+        def step(self, x):
+            t0 = time.perf_counter()
+            time.sleep(0.02)
+            self.last_wait_s = 0.01
+            took.append(time.perf_counter() - t0)
+            return StepResult(u=0.0, status='fake', success=True, infeasible=False,
+                              fallback=False, iterations=1, solve_time_s=0.02,
+                              predicted_min_height_m=110.0, predicted_avg_thrust_kN=250.0)
+
+        def prepare(self):
+            t0 = time.perf_counter()
+            time.sleep(0.02)
+            self.last_wait_s = 0.0
+            took.append(time.perf_counter() - t0)
+
+    ctrl = Controller()
+    c = bench.Contender('ours_fast_slowed', 'fake', ctrl, bench.make_plant(0.3), 0.0,
+                        lambda r: r.solve_time_s, prepare=ctrl.prepare, slowdown=3.0)
+    t0 = time.perf_counter()
+    c.take_step()
+    wall = time.perf_counter() - t0
+    work_step, work_prep = took[0] - 0.01, took[1]
+    assert c.feedback_s[0] == pytest.approx(3 * work_step, abs=3e-3)
+    assert c.step_s[0] == pytest.approx(3 * (work_step + work_prep), abs=6e-3)
+    assert wall >= c.step_s[0] + 0.01 - 1e-3                          # it really slept
+    job = BackgroundSolve(time.sleep, (0.05,), target=3, slowdown=3.0)
+    assert not job.wait(0.1) and job.wait(1.0)
+    assert job.elapsed_s == pytest.approx(0.15, abs=0.03)
+
+
+def test_bench_flies_the_fast_path_slowed_beside_the_unslowed_one():
+    r = benchmark(['standard_1'], 2, use_fast=True, use_dompc=False, slowdown=4.0)
+    assert r['config']['compute_slowdown'] == 4.0
+    fast, slow = r['ours_paths']['fast']['standard_1'], r['fast_slowed']['standard_1']
+    assert fast['compute_slowdown'] == 1.0 and slow['compute_slowdown'] == 4.0
+    assert slow['steps'] == fast['steps'] == 2 and slow['avg_thrust_kN'] > 0
+    assert 'standard_1: fast path 4x slowed against unslowed' in format_report(r)
+    with pytest.raises(SettingsError, match='compute_slowdown'):
+        benchmark(['standard_1'], 2, use_fast=True, use_dompc=False, slowdown=0.5)

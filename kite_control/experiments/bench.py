@@ -67,7 +67,7 @@ from kite_control.design.settings import (ControllerSettings, available_designs,
 from kite_control.experiments.bench_report import (PATHS, ratio, format_report, json_ready,
                                                    summarize)
 from kite_control.solvers.nmpc import StepResult
-from kite_plant.params import KiteParameters, SettingsError
+from kite_plant.params import KiteParameters, SettingsError, check_real
 from kite_plant.simulator import DEFAULT_X_INIT_DEG, PlantSimulator
 from kite_plant.wind import SinusoidWind
 
@@ -118,6 +118,9 @@ class Contender:
     paced_s: list[float] = field(default_factory=list)      # time slept before each step
     #: Per step, where an IPOPT step's time went (``EconomicNMPC.last_profile``).
     profiles: list[dict] = field(default_factory=list)
+    #: The slow-computer emulation: each step and preparation takes this many times its
+    #: compute time (a sleep after it, counted as the controller's time per sample).
+    slowdown: float = 1.0
     _last_start: float | None = field(default=None, init=False, repr=False)  # of the last step
 
     def take_step(self) -> None:
@@ -134,7 +137,7 @@ class Contender:
         x = self.plant.current.y
         t0 = time.perf_counter()
         r = self.controller.step(x)
-        t_step = time.perf_counter() - t0
+        t_step = self._slowed(time.perf_counter() - t0)
         profile = getattr(self.controller, 'last_profile', None)
         if isinstance(profile, dict):
             self.profiles.append(dict(profile))
@@ -146,8 +149,8 @@ class Contender:
         if self.prepare is not None:
             t0 = time.perf_counter()
             self.prepare()
-            t_prep = time.perf_counter() - t0
             wait_prep = float(getattr(self.controller, 'last_wait_s', 0.0))
+            t_prep = self._slowed(time.perf_counter() - t0, wait_prep)
         self.results.append(r)
         self.feedback_s.append(t_step - wait_step)
         self.wait_s.append(wait_step + wait_prep)
@@ -155,6 +158,18 @@ class Contender:
         self.solver_s.append(float(self.solver_time(r)))
         self.thrust_N.append(tr.thrust)
         self.heights_m.append(tr.next.height)
+
+
+    def _slowed(self, elapsed: float, wait: float | None = None) -> float:
+        """``elapsed`` [s] as the emulated slower computer takes it (the lock-step wait
+        for the background solve, ``wait``, is not compute): sleeps the difference."""
+        if self.slowdown <= 1.0:
+            return elapsed
+        if wait is None:
+            wait = float(getattr(self.controller, 'last_wait_s', 0.0)) if self.prepare else 0.0
+        extra = (self.slowdown - 1.0) * max(elapsed - wait, 0.0)
+        time.sleep(extra)
+        return elapsed + extra
 
 
 def make_plant(Ts: float) -> PlantSimulator:
@@ -187,10 +202,12 @@ def _nlp_size(controller: Any) -> dict:
 
 def build_contenders(settings: ControllerSettings, use_fast: bool, use_dompc: bool,
                      notes: dict[str, str], log: Callable[[str], None],
-                     fast_clock: str = 'realtime') -> list[Contender]:
+                     fast_clock: str = 'realtime', slowdown: float = 1.0) -> list[Contender]:
     """The implementations available for ``settings``; why others are missing goes to
     ``notes`` (keys ``fast``, ``do_mpc``). ``fast_clock``: the fast path runs as under
-    ``kite-run --clock`` (``realtime``: no step or preparation waits for IPOPT)."""
+    ``kite-run --clock`` (``realtime``: no step or preparation waits for IPOPT).
+    ``slowdown`` > 1: the fast path flies a second loop beside, with every step,
+    preparation and background solve taking that many times its compute time."""
     out: list[Contender] = []
     name = settings.name
     ipopt_settings = dataclasses.replace(
@@ -223,6 +240,17 @@ def build_contenders(settings: ControllerSettings, use_fast: bool, use_dompc: bo
                                      pace_s=settings.Ts if fast_clock == 'realtime' else None,
                                      size=_nlp_size(fast)))
                 log(f'[{name}] ours (fast) built in {setup:.1f} s')
+                if slowdown > 1.0:
+                    slow = build_controller(fast_settings(settings),
+                                            realtime=fast_clock == 'realtime')
+                    slow.set_compute_slowdown(slowdown)
+                    out.append(Contender(
+                        'ours_fast_slowed', f'ours (fast, {slowdown:g}x slower)', slow,
+                        make_plant(settings.Ts), setup, lambda r: r.solve_time_s,
+                        prepare=slow.prepare,
+                        pace_s=settings.Ts if fast_clock == 'realtime' else None,
+                        size=_nlp_size(slow), slowdown=slowdown))
+                    log(f'[{name}] ours (fast) with the {slowdown:g}x slowdown built')
     else:
         notes['fast'] = 'skipped (--no-fast)'
 
@@ -268,9 +296,10 @@ def warm_up(c: Contender) -> None:
 
 def run_design(settings: ControllerSettings, steps: int, use_fast: bool, use_dompc: bool,
                notes: dict[str, str], log: Callable[[str], None],
-               fast_clock: str = 'realtime') -> list[Contender]:
+               fast_clock: str = 'realtime', slowdown: float = 1.0) -> list[Contender]:
     """Build, warm up and run every contender of one design, steps interleaved."""
-    contenders = build_contenders(settings, use_fast, use_dompc, notes, log, fast_clock)
+    contenders = build_contenders(settings, use_fast, use_dompc, notes, log, fast_clock,
+                                  slowdown)
     for c in contenders:
         warm_up(c)
         w = c.warmup
@@ -331,10 +360,12 @@ class BenchInterrupted(Exception):
 
 def benchmark(designs: list[str], steps: int, use_fast: bool = True, use_dompc: bool = True,
               log: Callable[[str], None] = lambda s: None,
-              fast_clock: str = 'realtime') -> dict[str, Any]:
+              fast_clock: str = 'realtime', slowdown: float = 1.0) -> dict[str, Any]:
     """Run the benchmark; the JSON-ready report (see the module docstring)."""
     if fast_clock not in FAST_CLOCKS:
         raise SettingsError('fast_clock', fast_clock, f'one of {list(FAST_CLOCKS)}')
+    check_real('compute_slowdown', slowdown, 1.0, 100.0)
+    slowed: dict[str, Any] = {}
     notes: dict[str, str] = {}
     ours: dict[str, Any] = {}
     paths: dict[str, dict[str, Any]] = {p: {} for p in PATHS}
@@ -348,6 +379,7 @@ def benchmark(designs: list[str], steps: int, use_fast: bool = True, use_dompc: 
         'plant': 'PlantSimulator (CVODES, abstol = reltol = 1e-10) for every implementation',
         'warm_up': 't = 0 solved once per controller before timing, untimed',
         'fast_clock': fast_clock,
+        'compute_slowdown': slowdown,
         'designs': {},
     }
     interrupted = None
@@ -357,7 +389,7 @@ def benchmark(designs: list[str], steps: int, use_fast: bool = True, use_dompc: 
         config['Ts'] = settings.Ts
         try:
             contenders = run_design(settings, steps, use_fast, use_dompc, notes, log,
-                                    fast_clock)
+                                    fast_clock, slowdown)
         except BenchInterrupted as stop:
             contenders = stop.contenders
             interrupted = settings.name
@@ -376,6 +408,8 @@ def benchmark(designs: list[str], steps: int, use_fast: bool = True, use_dompc: 
         ours[settings.name] = best
         if 'do_mpc' in summaries:
             peer[settings.name] = summaries['do_mpc']
+        if 'ours_fast_slowed' in summaries:
+            slowed[settings.name] = summaries['ours_fast_slowed']
         d = summaries.get('do_mpc')
         ratios[settings.name] = {
             f'{stat}_{base}': ratio(d and d[f'{stat}_s'], s and s[f'{stat}_s'])
@@ -394,6 +428,7 @@ def benchmark(designs: list[str], steps: int, use_fast: bool = True, use_dompc: 
         'do_mpc': peer or None,
         'ratio_do_mpc_over_ours': {n: ratios[n]['median_best'] for n in ratios},
         'ours_paths': {p: (paths[p] or None) for p in PATHS},
+        'fast_slowed': slowed or None,
         'ratios': ratios,
         'notes': notes,
         'config': config,
@@ -443,6 +478,10 @@ def parser() -> argparse.ArgumentParser:
                     help='run the fast path as under kite-run --clock realtime (default: no '
                          'step waits for IPOPT) or lockstep (a step outside the tolerances is '
                          're-solved by IPOPT; the preparation waits for the background solve)')
+    ap.add_argument('--compute-slowdown', type=float, default=1.0, metavar='F',
+                    help='also fly the fast path as on a computer F times slower (every '
+                         'step, preparation and background IPOPT solve takes F times its '
+                         'compute time), beside the unslowed one (default 1: off)')
     ap.add_argument('--quiet', action='store_true', help='no progress lines')
     return ap
 
@@ -465,7 +504,8 @@ def main(argv: list[str] | None = None) -> None:
         for name in args.designs:  # fail on a bad design before any long work
             load_controller_settings(name)
         report = benchmark(args.designs, args.steps, use_fast=not args.no_fast,
-                           use_dompc=not args.no_dompc, log=log, fast_clock=args.fast_clock)
+                           use_dompc=not args.no_dompc, log=log, fast_clock=args.fast_clock,
+                           slowdown=args.compute_slowdown)
     except SettingsError as err:
         print(f'kite-bench: {err}', file=sys.stderr)
         sys.exit(2)

@@ -56,7 +56,9 @@ def summarize(c: Contender, h_min: float, Ts: float) -> dict[str, Any]:
     infeasible = sum(r.infeasible for r in res)
     out: dict[str, Any] = {
         'implementation': c.label,
-        'path': {'ours_ipopt': 'ipopt', 'ours_fast': 'fast', 'do_mpc': 'do-mpc'}[c.key],
+        'path': {'ours_ipopt': 'ipopt', 'ours_fast': 'fast', 'ours_fast_slowed': 'fast',
+                 'do_mpc': 'do-mpc'}[c.key],
+        'compute_slowdown': c.slowdown,
         'steps': n,
         'median_s': total['median'], 'p95_s': total['p95'], 'max_s': total['max'],
         'mean_s': total['mean'],
@@ -147,6 +149,9 @@ def format_report(report: dict[str, Any]) -> str:
             s = (report['ours_paths'].get(path) or {}).get(name)
             if s:
                 rows.append((name, s))
+        s = (report.get('fast_slowed') or {}).get(name)
+        if s:
+            rows.append((name, s))
         s = (report['do_mpc'] or {}).get(name)
         if s:
             rows.append((name, s))
@@ -189,6 +194,16 @@ def format_report(report: dict[str, Any]) -> str:
                          f"{_fmt(pace['slept_median_s'], '.3f')} s median, not counted); "
                          f"{pace['steps_past_Ts']} of {max(s['steps'] - 1, 0)} steps found "
                          f"Ts already gone (the other implementations' steps took longer)")
+    for name, slow in (report.get('fast_slowed') or {}).items():
+        fast = (report['ours_paths'].get('fast') or {}).get(name)
+        if fast:
+            lines.append(
+                f"{name}: fast path {slow['compute_slowdown']:g}x slowed against unslowed, "
+                f"side by side: step median {_fmt(slow['median_s'], '.4f')} against "
+                f"{_fmt(fast['median_s'], '.4f')} s, thrust {_fmt(slow['avg_thrust_kN'], '.2f')} "
+                f"against {_fmt(fast['avg_thrust_kN'], '.2f')} kN, infeasible "
+                f"{slow['infeasible_steps']} against {fast['infeasible_steps']}, min height "
+                f"{_fmt(slow['min_height_m'], '.2f')} against {_fmt(fast['min_height_m'], '.2f')} m")
     lines.append('')
     lines.append('warm-up solve at t = 0 (untimed):')
     for name, s in rows:

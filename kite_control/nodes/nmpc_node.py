@@ -64,10 +64,12 @@ class NMPCNode(Node):
         self.auth = Authenticator.from_file(key_file) if key_file else None
         self.slowdown = declare_float(
             self, 'compute_slowdown', 1.0, 1.0, 100.0,
-            'test and benchmark knob: each step takes this many times its compute time '
-            '(a sleep after the solve; 1 = off)')
+            'test and benchmark knob: each step, preparation and background solve takes '
+            'this many times its compute time (a sleep after it; 1 = off)')
         self.settings = load_controller_settings(design)
         self.controller = build_controller(self.settings, realtime=clock_mode == 'realtime')
+        if self.slowdown > 1.0 and hasattr(self.controller, 'set_compute_slowdown'):
+            self.controller.set_compute_slowdown(self.slowdown)
         tree = self.controller.desc.tree
         lo, hi = tree.branch_values.min(axis=0), tree.branch_values.max(axis=0)
         #: The parameter box the plan is robust over (every corner is a scenario).
@@ -119,8 +121,7 @@ class NMPCNode(Node):
         self.heartbeat.working(msg.header.stamp)
         t0 = time.monotonic()
         result = self.controller.step(x)
-        if self.slowdown > 1.0:
-            time.sleep((self.slowdown - 1.0) * (time.monotonic() - t0))
+        self._slow_down(t0)
         self.heartbeat.idle()
         level = 'OK' if result.success else ('ERROR' if result.infeasible else 'WARN')
         # The status goes out before the command, so a monitor that acts on the command
@@ -149,7 +150,16 @@ class NMPCNode(Node):
         self.steps += 1
         prepare = getattr(self.controller, 'prepare', None)
         if prepare is not None:
+            t0 = time.monotonic()
             prepare()
+            self._slow_down(t0)
+
+    def _slow_down(self, t0: float) -> None:
+        """The slow-computer emulation: sleep ``compute_slowdown - 1`` times the compute
+        time since ``t0`` (a lock-step wait for the background solve is not compute)."""
+        if self.slowdown > 1.0:
+            work = time.monotonic() - t0 - float(getattr(self.controller, 'last_wait_s', 0.0))
+            time.sleep((self.slowdown - 1.0) * max(work, 0.0))
 
     # --- hostile participants -------------------------------------------------------
     def refuse(self, reason: str, what: str) -> None:

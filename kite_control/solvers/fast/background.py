@@ -35,10 +35,14 @@ def background_counts() -> dict:
 
 class BackgroundSolve:
     """One call of ``fn(*args)`` in a daemon thread, due at sample ``target``. CasADi
-    releases the GIL while IPOPT runs, so the real-time iterations go on beside it."""
+    releases the GIL while IPOPT runs, so the real-time iterations go on beside it.
+    ``slowdown`` > 1 (a test and benchmark knob) makes it end that many times its
+    compute time after it started, as on a slower computer."""
 
-    def __init__(self, fn: Callable[..., Any], args: tuple, target: int) -> None:
+    def __init__(self, fn: Callable[..., Any], args: tuple, target: int,
+                 slowdown: float = 1.0) -> None:
         self.target = target
+        self.slowdown = slowdown
         self.result = None
         self.error: BaseException | None = None
         self.elapsed_s = math.nan
@@ -50,6 +54,9 @@ class BackgroundSolve:
     def _run(self, fn: Callable[..., Any], args: tuple) -> None:
         try:
             self.result = fn(*args)
+            if self.slowdown > 1.0:
+                # The slow-computer emulation: the solve ends as late as it would there.
+                time.sleep((self.slowdown - 1.0) * (time.perf_counter() - self._t0))
         except BaseException as err:  # handed to the main thread at the merge
             self.error = err
         finally:
@@ -81,6 +88,8 @@ class BackgroundPlanner:
         self._thread_ws: Workspace | None = None   # the background thread's, made there
         self.job: BackgroundSolve | None = None
         self.stats = background_counts()
+        #: The slow-computer emulation of the background solves (1 = off).
+        self.slowdown = 1.0
 
     def reset_stats(self) -> None:
         self.stats = background_counts()
@@ -159,7 +168,8 @@ class BackgroundPlanner:
         x_target = ev.maps.shifted(plan).X[0].copy()   # the root: no simulation needed
         self.bridge.ensure()
         plan = plan.copy() if plan is it else plan   # the thread's own
-        self.job = BackgroundSolve(self.solve_ahead, (x_target, plan), j + lead)
+        self.job = BackgroundSolve(self.solve_ahead, (x_target, plan), j + lead,
+                                   self.slowdown)
 
     def solve_ahead(self, x_target: np.ndarray,
                     plan: Iterate) -> tuple[StepResult, Iterate | None]:

@@ -167,6 +167,14 @@ class FastEconomicNMPC:
         """Counts of the background solves (``background.background_counts``)."""
         return self.background.stats
 
+    def set_compute_slowdown(self, factor: float) -> None:
+        """The slow-computer emulation (a test and benchmark knob, 1 = off): each
+        background IPOPT solve ends ``factor`` times its compute time after it started.
+        (The caller slows the steps and preparations it times itself.)"""
+        if not (math.isfinite(factor) and 1.0 <= factor <= 100.0):
+            raise ValueError(f'compute slowdown must be in [1, 100], got {factor}')
+        self.background.slowdown = float(factor)
+
     def lead(self) -> int:
         """Samples ahead the next background solve is for (``BackgroundPlanner.lead``)."""
         return self.background.lead()
