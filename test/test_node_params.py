@@ -39,3 +39,36 @@ def test_a_set_at_run_time_of_a_start_up_parameter_is_refused_with_a_reason():
         node.destroy_node()
     finally:
         rclpy.shutdown()
+
+
+def test_the_monitor_takes_its_run_time_thresholds_and_refuses_the_rest():
+    """The monitor's thresholds change at run time through the parameter service (the
+    next decision uses them, the change is counted and logged); its box and prediction
+    settings are read-only; a value out of range is refused with the range."""
+    import math
+
+    import rclpy
+    from rclpy.parameter import Parameter
+
+    from kite_control.nodes.monitor_node import RUNTIME_PARAMETERS, MonitorNode
+    rclpy.init()
+    try:
+        node = MonitorNode()
+        assert {'warn_margin_m', 'safe_band_m', 'hold_samples'} <= set(RUNTIME_PARAMETERS)
+        m = node.monitor
+        m.state(0.0, [math.asin(105.0 / 400.0), 0.0, 0.0])    # 105 m, heading up
+        assert m.decide(0.0, True).level == 'WARN'             # within 10 m of h_min
+        (ok,) = node.set_parameters([Parameter('warn_margin_m', value=2.0)])
+        assert ok.successful
+        assert node.monitor is m and m.settings.warn_margin_m == 2.0
+        m.state(0.3, [math.asin(105.0 / 400.0), 0.0, 0.0])
+        assert m.decide(0.0, True).level == 'OK'
+        assert [text for _, text in node.parameter_changes] == ['warn_margin_m: 10.0 -> 2.0']
+        (ro,) = node.set_parameters([Parameter('E0_range', value=[4.0, 6.0])])
+        assert ro.successful is False and 'read-only' in ro.reason
+        assert m.settings.E0_range == (3.0, 7.0)
+        (bad,) = node.set_parameters([Parameter('hold_samples', value=5000)])
+        assert bad.successful is False and m.settings.hold_samples == 3
+        node.destroy_node()
+    finally:
+        rclpy.shutdown()

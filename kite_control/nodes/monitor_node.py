@@ -32,11 +32,13 @@ ERROR on /diagnostics.
 
 from __future__ import annotations
 
+import dataclasses
 import sys
 import time
 
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import Vector3Stamped
+from rcl_interfaces.msg import SetParametersResult
 from rclpy.clock import Clock, ClockType
 from rclpy.duration import Duration
 from rclpy.node import Node
@@ -48,7 +50,7 @@ from kite_plant import topics
 from kite_plant.auth import Authenticator
 from kite_plant.guard import InputGuard, StampJudge
 from kite_plant.heartbeat import AnswerWait
-from kite_plant.params import PARAMETER_RANGES, TS_RANGE
+from kite_plant.params import PARAMETER_RANGES, TS_RANGE, SettingsError
 from kite_plant.ros import messages
 from kite_plant.ros.qos import CONTROL_QOS, SAMPLE_QOS
 from kite_plant.ros.runner import (declare_choice, declare_float, declare_floats, declare_int,
@@ -59,6 +61,10 @@ from kite_plant.status import status_values
 #: A command may come this many samples ahead of the state the monitor holds (its state
 #: is still on the way) and is kept for it.
 EARLY_SAMPLES = 2
+#: The monitor's thresholds a ``ros2 param set`` changes while it runs (the rest of its
+#: settings shape its compiled prediction, or are the design's: read-only).
+RUNTIME_PARAMETERS = ('warn_margin_m', 'safe_band_m', 'hold_samples', 'stale_command_s',
+                      'stale_state_s', 'wind_margin_mps', 'wind_rate_horizon_s')
 #: Wind readings kept before a decision takes them up.
 WIND_BUFFER = 64
 NMPC_COMMAND, MONITOR_STATUS, DIAGNOSTICS = (topics.NMPC_COMMAND, topics.MONITOR_STATUS,
@@ -81,7 +87,7 @@ class MonitorNode(Node):
             h_min=declare_float(self, 'h_min', d.h_min, *PARAMETER_RANGES['h_min'][:2],
                                 'minimum height [m]'),
             warn_margin_m=declare_float(self, 'warn_margin_m', d.warn_margin_m, 0.0, 1000.0,
-                                        'WARN below h_min + this [m]'),
+                                        'WARN below h_min + this [m]', runtime=True),
             prediction_s=declare_float(self, 'prediction_s', d.prediction_s, 0.0, 60.0,
                                        'recovery flight in the worst-case prediction [s]'),
             E0_range=tuple(declare_floats(self, 'E0_range', d.E0_range, 'E0 [low, high]', 2)),
@@ -91,13 +97,14 @@ class MonitorNode(Node):
                                           2)),
             Ts=Ts,
             stale_command_s=declare_float(self, 'stale_command_s', 2 * Ts, 0.001, 3600.0,
-                                          'real-time: a command older than this is stale [s]'),
+                                          'real-time: a command older than this is stale [s]',
+                                          runtime=True),
             stale_state_s=declare_float(self, 'stale_state_s', 2 * Ts, 0.001, 3600.0,
-                                        'a state older than this is stale [s]'),
+                                        'a state older than this is stale [s]', runtime=True),
             safe_band_m=declare_float(self, 'safe_band_m', d.safe_band_m, 0.0, 1000.0,
-                                      'hand back above h_min + this [m]'),
+                                      'hand back above h_min + this [m]', runtime=True),
             hold_samples=declare_int(self, 'hold_samples', d.hold_samples, 0, 1000,
-                                     'healthy samples before handing back'),
+                                     'healthy samples before handing back', runtime=True),
             k_psi=declare_float(self, 'k_psi', d.k_psi, 0.001, 1000.0, 'recovery gain [1/rad]'),
             k_phi=declare_float(self, 'k_phi', d.k_phi, 0.0, 100.0, 'recovery phi gain [-]'),
             u_max=declare_float(self, 'u_max', d.u_max, 0.001, 100.0, 'input bound [-]'),
@@ -109,10 +116,11 @@ class MonitorNode(Node):
                                            LOOKAHEAD_INPUTS, 'what flies those samples'),
             wind_margin_mps=declare_float(self, 'wind_margin_mps', d.wind_margin_mps, 0.0,
                                           60.0, 'the measured wind widens v0_range by this '
-                                          '[m/s] ...'),
+                                          '[m/s] ...', runtime=True),
             wind_rate_horizon_s=declare_float(self, 'wind_rate_horizon_s',
                                               d.wind_rate_horizon_s, 0.0, 60.0,
-                                              '... plus its rate of change times this [s]'))
+                                              '... plus its rate of change times this [s]',
+                                              runtime=True))
         self.use_wind = declare_choice(self, 'use_wind', 'on', ('on', 'off'),
                                        'on: the worst case covers the wind on /kite/wind') == 'on'
         self.answer_timeout = declare_float(
@@ -134,6 +142,9 @@ class MonitorNode(Node):
                                        'law on them')
         self.monitor = HeightMonitor(settings)
         self.settings = settings
+        #: The parameter sets applied at run time: (ROS time [s], 'name: old -> new').
+        self.parameter_changes: list[tuple[float, str]] = []
+        self.add_on_set_parameters_callback(self.on_set_parameters)
         self.guard = InputGuard('kite_monitor')
         self.judge = StampJudge(Ts, lockstep=self.clock_mode == 'lockstep')
         self.refused_run = 0   # refused physical, authentic states in a row
@@ -374,10 +385,34 @@ class MonitorNode(Node):
         self.last = decision
         self.pub_status.publish(messages.status_array(
             stamp, 'kite_monitor', decision.level, decision.message,
-            {**decision.values, **self.guard.values(), 'mode': self.mode}))
+            {**decision.values, **self.guard.values(), 'mode': self.mode,
+             'parameter_changes': len(self.parameter_changes)}))
         if decision.level != self.level:
             self.level = decision.level
             self.publish_diagnostics()
+
+    # --- parameters at run time -------------------------------------------------------
+    def on_set_parameters(self, params) -> SetParametersResult:
+        """A set of the thresholds in :data:`RUNTIME_PARAMETERS` takes effect at the next
+        decision, is logged, counted in the status (``parameter_changes``) and reported
+        on /diagnostics; a value the monitor's settings refuse is refused with their
+        reason. (Every other parameter is read-only: rclpy refuses it before this.)"""
+        changes = {p.name: p.value for p in params if p.name in RUNTIME_PARAMETERS}
+        if not changes:
+            return SetParametersResult(successful=True)
+        try:
+            new = dataclasses.replace(self.settings, **changes)
+        except (SettingsError, TypeError, ValueError) as err:
+            return SetParametersResult(successful=False, reason=str(err))
+        t = self.get_clock().now().nanoseconds * 1e-9
+        for name, value in changes.items():
+            text = f'{name}: {getattr(self.settings, name)} -> {value}'
+            self.parameter_changes.append((t, text))
+            self.get_logger().info(f'parameter set at t = {t:.1f} s: {text}')
+        self.settings = self.monitor.settings = new
+        self.publish_diagnostics(message='parameters set: ' + '; '.join(
+            text for _, text in self.parameter_changes[-len(changes):]))
+        return SetParametersResult(successful=True)
 
     # --- hostile participants -------------------------------------------------------
     def refuse(self, reason: str, what: str) -> None:

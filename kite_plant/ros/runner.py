@@ -33,21 +33,24 @@ SETTINGS_ERRORS = (SettingsError, InvalidParameterValueException, InvalidParamet
 READ_ONLY = True
 
 
-def _descriptor(description: str, **ranges) -> ParameterDescriptor:
-    return ParameterDescriptor(description=description, read_only=READ_ONLY, **ranges)
+def _descriptor(description: str, runtime: bool = False, **ranges) -> ParameterDescriptor:
+    return ParameterDescriptor(description=description + (' (settable at run time)'
+                                                           if runtime else ''),
+                               read_only=READ_ONLY and not runtime, **ranges)
 
 
 def declare_float(node: Node, name: str, default: float, low: float, high: float,
-                  description: str) -> float:
-    """Declare a read-only double parameter with a FloatingPointRange; return its value."""
-    desc = _descriptor(description, floating_point_range=[
+                  description: str, runtime: bool = False) -> float:
+    """Declare a double parameter with a FloatingPointRange, read-only unless ``runtime``
+    (then the node's on-set callback applies a set); return its value."""
+    desc = _descriptor(description, runtime, floating_point_range=[
         FloatingPointRange(from_value=float(low), to_value=float(high))])
     return float(node.declare_parameter(name, float(default), desc).value)
 
 
 def declare_int(node: Node, name: str, default: int, low: int, high: int,
-                description: str) -> int:
-    desc = _descriptor(description, integer_range=[
+                description: str, runtime: bool = False) -> int:
+    desc = _descriptor(description, runtime, integer_range=[
         IntegerRange(from_value=int(low), to_value=int(high), step=1)])
     return int(node.declare_parameter(name, int(default), desc).value)
 
