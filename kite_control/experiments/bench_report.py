@@ -12,7 +12,7 @@ import numpy as np
 from kite_control.analysis.figures import HEIGHT_TOLERANCE_M
 
 if TYPE_CHECKING:   # (bench imports this module)
-    from kite_control.experiments.bench import Contender
+    from kite_control.experiments.bench_contender import Contender
 
 #: The two ways our controllers are solved.
 PATHS = ('ipopt', 'fast')

@@ -21,10 +21,10 @@ from kite_control.cli import check_out_dir
 from kite_control.design.settings import available_designs, load_controller_settings
 from kite_control.tools.launch import (DomainLock, NodeProcess, check_domain_id, node_command,
                                        ros_environment)
+from kite_control.tools.loop_nodes import loop_nodes, recorder_parameters
 from kite_control.tools.provenance import code_fingerprint
-from kite_plant import topics
 from kite_plant.auth import write_key
-from kite_plant.params import (SEED_MAX, TS_DEFAULT, TS_RANGE, UNCERTAINTY_BOX, KiteParameters,
+from kite_plant.params import (SEED_MAX, TS_DEFAULT, TS_RANGE, KiteParameters,
                                SettingsError, check_int, check_real)
 from kite_plant.simulator import DEFAULT_X_INIT_DEG, check_drift, check_noise_std_deg, check_x0_deg
 
@@ -160,12 +160,6 @@ def validate(cfg: RunConfig) -> None:
                             f"{design.name} samples at {design.Ts:g} s")
 
 
-def monitor_box(controller: str) -> dict[str, list[float]]:
-    """The monitor's parameter box: the design's tree's, else the published one."""
-    box = load_controller_settings(controller).box() or UNCERTAINTY_BOX
-    return {f'{name}_range': [float(lo), float(hi)] for name, (lo, hi) in box.items()}
-
-
 def _write_params(path: Path, node: str, params: dict) -> Path:
     with open(path, 'w', encoding='utf-8') as f:
         yaml.safe_dump({node: {'ros__parameters': params}}, f, sort_keys=False)
@@ -213,41 +207,15 @@ class ClosedLoop:
         self.expected_exits: set[str] = set()
         self.say = (lambda *a: None) if cfg.quiet else (
             lambda *a: print('[kite-run]', *a, flush=True))
-        # Who listens to what: the recorder hears everything; the monitor hears the state
-        # and the controller's command (gate: on its own topic, remapped), feeds the plant.
-        plant_params = cfg.plant_parameters()
-        plant_params['state_subscribers'] = 2 + int(self.monitor)
         # The run's secret: states, commands and statuses are signed with it (a folder
         # of its own, mode 0700, outside OUT so that no results folder carries it).
         self.key_file = (write_key(tempfile.mkdtemp(prefix='kite_key_'))
                          if cfg.auth == 'hmac' else None)
-        auth = {'auth_key_file': str(self.key_file) if self.key_file else ''}
-        self.params = {
-            'plant': _write_params(out / 'params' / 'plant.yaml', 'kite_plant',
-                                   {**plant_params, **auth, 'use_sim_time': False,
-                                    'command_signer': 'monitor' if self.gate else 'controller'}),
-            'controller': _write_params(
-                out / 'params' / 'nmpc.yaml', 'kite_nmpc',
-                {'design': cfg.controller, 'clock_mode': cfg.clock,
-                 'command_subscribers': 2 + int(cfg.monitor == 'observe'),
-                 'status_subscribers': 1, **auth, 'use_sim_time': False,
-                 'compute_slowdown': float(cfg.compute_slowdown)}),
-        }
-        self.recorded = list(topics.RECORDED_TOPICS)
-        if self.monitor:
-            self.recorded += list(topics.MONITOR_TOPICS)
-        if self.gate:
-            self.recorded.append(topics.NMPC_COMMAND)
-        self.params['recorder'] = self.recorder_params(self.bag, 'recorder')
-        true = KiteParameters(**cfg.true)
-        self.params['monitor'] = _write_params(
-            out / 'params' / 'monitor.yaml', 'kite_monitor',
-            {'mode': 'gate' if self.gate else 'observe', 'clock_mode': cfg.clock,
-             'Ts': cfg.Ts, 'h_min': true.h_min, 'L': true.L, 'u_max': true.u_max,
-             'output_subscribers': 2, 'use_sim_time': self.lockstep,
-             'answer_timeout_s': 2.0 * cfg.command_timeout / 3.0,
-             'startup_timeout_s': 2.0 * cfg.startup_timeout() / 3.0, **auth,
-             **monitor_box(cfg.controller), **cfg.monitor_params})
+        self.nodes = loop_nodes(cfg, self.bag, str(self.key_file) if self.key_file else '')
+        self.recorded = list(self.nodes['recorder'].parameters['topics'])
+        self.params = {role: _write_params(out / 'params' / spec.params_file, spec.name,
+                                           spec.parameters)
+                       for role, spec in self.nodes.items()}
         with open(out / 'run.json', 'w', encoding='utf-8') as f:
             json.dump({'controller': cfg.controller, 'true': cfg.true, 'wind': cfg.wind,
                        'x0_deg': list(cfg.x0_deg), 'duration_s': cfg.duration, 'Ts_s': cfg.Ts,
@@ -268,12 +236,10 @@ class ClosedLoop:
             self.key_file = None
 
     def recorder_params(self, bag: Path, name: str) -> Path:
-        signers = topics.SIGNERS_GATED if self.gate else topics.SIGNERS_DIRECT
-        return _write_params(self.out / 'params' / f'{name}.yaml', 'kite_recorder',
-                             {'output': str(bag.resolve()), 'topics': self.recorded,
-                              'use_sim_time': self.lockstep,
-                              'auth_key_file': str(self.key_file) if self.key_file else '',
-                              'signers': [f'{t}:{r}' for t, r in signers.items()]})
+        """The parameter file of another recorder of this loop, recording to ``bag``."""
+        params = recorder_parameters(self.cfg, bag,
+                                     str(self.key_file) if self.key_file else '')
+        return _write_params(self.out / 'params' / f'{name}.yaml', 'kite_recorder', params)
 
     @property
     def domain(self) -> int:
@@ -285,13 +251,12 @@ class ClosedLoop:
             print(f'[kite-run] {line.split("] ")[-1]}', flush=True)
 
     def start_node(self, name: str, params: Path | None = None) -> NodeProcess:
-        exe = {'plant': 'plant_node', 'controller': 'nmpc_node', 'monitor': 'monitor_node'
-               }.get(name, 'recorder_node')
-        extra = (['-r', f'{topics.STEERING_CMD}:={topics.NMPC_COMMAND}']
-                 if name == 'controller' and self.gate else [])
-        argv = node_command(exe) + ['--ros-args', '--params-file',
-                                    str(params or self.params[name]), *extra,
-                                    *self.cfg.ros_args]
+        spec = self.nodes.get(name, self.nodes['recorder'])   # (recorder_2: a recorder)
+        extra = [a for src, dst in spec.remappings for a in ('-r', f'{src}:={dst}')]
+        argv = node_command(spec.executable) + ['--ros-args', '--params-file',
+                                                str(params or self.params[name]), *extra,
+                                                *self.cfg.ros_args]
+        exe = spec.executable
         self._starts[name] = self._starts.get(name, 0) + 1
         n = self._starts[name]
         log = self.out / 'logs' / (f'{name}.log' if n == 1 else f'{name}.{n}.log')
