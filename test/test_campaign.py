@@ -115,15 +115,16 @@ def test_a_campaign_plan_flies_every_draw_paired_with_limits_and_realtime_twins(
                         realtime=['multistage_1_fast'], limits={'multistage_1_fast': 2},
                         duration=20.0, seed=5)
     lock, real = plan.runs()
-    assert [(d, r.controller) for d, r in lock] == [
-        ('draw0000', 'standard_1'), ('draw0001', 'standard_1'), ('draw0002', 'standard_1'),
-        ('draw0000', 'multistage_1_fast'), ('draw0001', 'multistage_1_fast')]
+    assert [(d, r.controller) for d, r in lock] == [   # draw by draw: complete pairs first
+        ('draw0000', 'standard_1'), ('draw0000', 'multistage_1_fast'),
+        ('draw0001', 'standard_1'), ('draw0001', 'multistage_1_fast'),
+        ('draw0002', 'standard_1')]
     assert [r.run_id for _, r in real] == ['multistage_1_fast-realtime__draw0000',
                                            'multistage_1_fast-realtime__draw0001']
     tmp = Path('/nonexistent')
     argv = real[0][1].argv(tmp)
     assert argv[argv.index('--clock') + 1] == 'realtime'
-    a = lock[1][1].argv(tmp)
+    a = lock[2][1].argv(tmp)   # draw0001
     assert a[a.index('--wind-phase') + 1] == repr(draws[1].wind['phase'])
     assert a[a.index('--noise-std') + 1] == '0.2,0.2,0.5'
     assert int(a[a.index('--noise-seed') + 1]) == draws[1].noise_seed
@@ -168,7 +169,7 @@ def test_a_small_campaign_over_ros_writes_its_files_and_resumes(tmp_path):
     # Again: nothing is flown, the report is the same; another seed in this folder is refused.
     again = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
     assert again.returncode == 0, again.stderr
-    assert again.stderr.count('(resumed)') + again.stdout.count('(resumed)') == 2
+    assert again.stderr.count('(resumed') == 2   # (', made by other code' while edited)
     assert json.loads(again.stdout)['controllers'] == report['controllers']
     other = subprocess.run([('12' if a == '11' else a) for a in cmd], capture_output=True, text=True,
                            timeout=60)

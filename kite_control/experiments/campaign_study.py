@@ -49,22 +49,22 @@ class CampaignPlan:
         """Every controller of the report: the lock-step ones, then the real-time ones."""
         return list(self.controllers) + [c + REALTIME_SUFFIX for c in self.realtime]
 
-    def _draws_of(self, controller: str) -> list[Draw]:
-        return self.draws[:self.limits.get(controller, len(self.draws))]
-
     def runs(self) -> tuple[list[tuple[str, StudyRun]], list[tuple[str, StudyRun]]]:
-        """(lock-step runs, real-time runs), each as (draw id, run) with the run's label."""
+        """(lock-step runs, real-time runs), each as (draw id, run), draw by draw: every
+        controller's run of a draw before the next draw's."""
         lock, real = [], []
-        for c in self.controllers:
-            cases = [d.case() for d in self._draws_of(c)]
-            lock += [(case['id'], r) for case, r in
-                     zip(cases, grid_runs([c], cases, self.duration, {}, self.monitor))]
-        for c in self.realtime:
-            cases = [d.case() for d in self._draws_of(c)]
-            for case, r in zip(cases, grid_runs([c], cases, self.duration, {}, self.monitor)):
-                real.append((case['id'], dataclasses.replace(
-                    r, clock='realtime',
-                    run_id=r.run_id.replace('__', REALTIME_SUFFIX.replace('@', '-') + '__', 1))))
+        for i, draw in enumerate(self.draws):
+            case = draw.case()
+            for c in self.controllers:
+                if i < self.limits.get(c, len(self.draws)):
+                    (r,) = grid_runs([c], [case], self.duration, {}, self.monitor)
+                    lock.append((draw.id, r))
+            for c in self.realtime:
+                if i < self.limits.get(c, len(self.draws)):
+                    (r,) = grid_runs([c], [case], self.duration, {}, self.monitor)
+                    real.append((draw.id, dataclasses.replace(
+                        r, clock='realtime', run_id=r.run_id.replace(
+                            '__', REALTIME_SUFFIX.replace('@', '-') + '__', 1))))
         return lock, real
 
 
@@ -115,11 +115,13 @@ def run_campaign(out: Path, plan: CampaignPlan, jobs: int, reference: str = 'sta
     t0 = time.monotonic()
     try:
         if not report_only:
-            Study(out, jobs, rerun_other_code).run_all([r for _, r in lock])
+            Study(out, jobs, rerun_other_code).run_all([r for _, r in lock],
+                                                       costliest_first=False)
             if real:
                 # On the wall clock a run measures the machine: one at a time, alone.
                 engine = LocalEngine(1) if jobs > 1 else None
-                Study(out, 1, rerun_other_code, engine=engine).run_all([r for _, r in real])
+                Study(out, 1, rerun_other_code, engine=engine).run_all(
+                    [r for _, r in real], costliest_first=False)
     finally:
         report = _report(out, plan, lock, real, reference, outside,
                          time.monotonic() - t0, rerun_other_code)

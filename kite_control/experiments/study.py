@@ -275,15 +275,18 @@ class Study:
         (or not yet) finished is ``{'complete': False, 'pending': True}``."""
         return [self._finished(r) or {'complete': False, 'pending': True} for r in runs]
 
-    def run_all(self, runs: list[StudyRun]) -> list[dict]:
+    def run_all(self, runs: list[StudyRun], costliest_first: bool = True) -> list[dict]:
         """Run what is not finished, the most expensive designs first (so that with
-        several jobs no long multi-stage run is left alone at the end); the summaries
-        come back in the order of ``runs``. OUT/engine.json says which engine ran,
-        how many runs ran, resumed, failed and were retried."""
+        several jobs no long multi-stage run is left alone at the end), or with
+        ``costliest_first=False`` in the order given (a campaign flies draw by draw, so
+        that a campaign stopped part way has complete pairs); the summaries come back
+        in the order of ``runs``. OUT/engine.json says which engine ran, how many runs
+        ran, resumed, failed and were retried."""
         self.out.mkdir(parents=True, exist_ok=True)
         self._t0 = time.monotonic()
         self._cost = {r.run_id: expected_cost(r) for r in runs}
-        order = sorted(range(len(runs)), key=lambda i: -self._cost[runs[i].run_id])
+        order = (sorted(range(len(runs)), key=lambda i: -self._cost[runs[i].run_id])
+                 if costliest_first else list(range(len(runs))))
         if any(self._finished(r) is None for r in runs):
             self.engine.prepare()
         pool = ThreadPoolExecutor(max_workers=self.engine.slots(len(runs)))
@@ -407,4 +410,3 @@ def load_grid(path: Path) -> tuple[list, list, float, dict]:
                                 f'a name no other case has (cases[{j}] would share its run '
                                 f'folders, {case_folder(case)!r})')
     return controllers, cases, duration, wind
-
