@@ -124,7 +124,7 @@ class InputGuard:
 
     def values(self) -> dict[str, int | str]:
         """The counts for a status topic."""
-        out: dict[str, int | str] = {k: v for k, v in sorted(self.refused.items())}
+        out: dict[str, int | str] = dict(sorted(self.refused.items()))
         out['extra_publishers'] = sum(len(v) - 1 for v in self.extra_publishers.values())
         if self.extra_publishers:
             out['extra_publisher_topics'] = ' '.join(

@@ -134,4 +134,3 @@ TS_RANGE = (0.01, 10.0)
 #: high). The monitor's default box; ``kite-run`` gives the monitor its design's box.
 UNCERTAINTY_BOX: dict[str, tuple[float, float]] = {
     'E0': (3.0, 7.0), 'c_tilde': (0.005, 0.04), 'v0': (5.0, 15.0)}
-

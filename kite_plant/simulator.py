@@ -86,7 +86,7 @@ class Transition:
 
     u: float
     thrust: float
-    next: Sample
+    next: Sample  # noqa: A003 - public field, read as transition.next
 
 
 @dataclass

@@ -1,19 +1,28 @@
 """The topic table of the node suite (names, types, meaning). ROS-free.
 
-| topic | type | publisher | content |
-|---|---|---|---|
-| /clock | rosgraph_msgs/msg/Clock | plant (lock-step) | simulation time t_k |
-| /kite/state | sensor_msgs/msg/JointState | plant | t_k; name [theta, phi, psi], position [rad] (measured) |
-| /kite/position | geometry_msgs/msg/PointStamped | plant | t_k; kite position [m] in frame ``ship``: x downwind, y crosswind, z up (z = height h) |
-| /kite/wind | geometry_msgs/msg/Vector3Stamped | plant | t_k; x = wind speed at the boat v0 [m/s] |
-| /kite/thrust | geometry_msgs/msg/WrenchStamped | plant | t_k, when u_k is applied; force.x = tether thrust T_F [N] |
-| /kite/plant/status | diagnostic_msgs/msg/DiagnosticArray | plant | t_k, per applied sample: applied input, command source, latency |
-| /kite/steering_cmd | sensor_msgs/msg/JointState | controller (the monitor when it gates) | stamp = stamp of the state answered; name [steering], position [u] |
-| /kite/controller/status | diagnostic_msgs/msg/DiagnosticArray | controller | stamp = state answered; IPOPT status, iterations, solve time, predicted min height |
-| /kite/controller/heartbeat | diagnostic_msgs/msg/DiagnosticArray | controller | stamp = state being solved; every 0.2 s while it solves (lock-step waits while it beats) |
-| /kite/nmpc/steering_cmd | sensor_msgs/msg/JointState | controller (monitor gating) | the controller's command, remapped, before the monitor |
-| /kite/monitor/status | diagnostic_msgs/msg/DiagnosticArray | monitor | stamp = state decided; height, worst-case prediction, override |
-| /diagnostics | diagnostic_msgs/msg/DiagnosticArray | monitor | 1 Hz and on every level change (OK, WARN, ERROR, STALE) |
+- ``/clock`` (rosgraph_msgs/msg/Clock), plant in lock-step: simulation time t_k.
+- ``/kite/state`` (sensor_msgs/msg/JointState), plant: t_k; name [theta, phi, psi],
+  position [rad] (measured).
+- ``/kite/position`` (geometry_msgs/msg/PointStamped), plant: t_k; kite position [m] in
+  frame ``ship``: x downwind, y crosswind, z up (z = height h).
+- ``/kite/wind`` (geometry_msgs/msg/Vector3Stamped), plant: t_k; x = wind speed at the
+  boat v0 [m/s].
+- ``/kite/thrust`` (geometry_msgs/msg/WrenchStamped), plant: t_k, when u_k is applied;
+  force.x = tether thrust T_F [N].
+- ``/kite/plant/status`` (diagnostic_msgs/msg/DiagnosticArray), plant: t_k, per applied
+  sample: applied input, command source, latency.
+- ``/kite/steering_cmd`` (sensor_msgs/msg/JointState), controller (the monitor when it
+  gates): stamp = stamp of the state answered; name [steering], position [u].
+- ``/kite/controller/status`` (diagnostic_msgs/msg/DiagnosticArray), controller: stamp =
+  state answered; IPOPT status, iterations, solve time, predicted min height.
+- ``/kite/controller/heartbeat`` (diagnostic_msgs/msg/DiagnosticArray), controller: stamp
+  = state being solved; every 0.2 s while it solves (lock-step waits while it beats).
+- ``/kite/nmpc/steering_cmd`` (sensor_msgs/msg/JointState), controller with the monitor
+  gating: the controller's command, remapped, before the monitor.
+- ``/kite/monitor/status`` (diagnostic_msgs/msg/DiagnosticArray), monitor: stamp = state
+  decided; height, worst-case prediction, override.
+- ``/diagnostics`` (diagnostic_msgs/msg/DiagnosticArray), monitor: 1 Hz and on every
+  level change (OK, WARN, ERROR, STALE).
 """
 
 from __future__ import annotations

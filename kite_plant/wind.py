@@ -61,7 +61,8 @@ class Gust:
     def speed(self, t: float) -> float:
         if t < self.start or t > self.start + self.duration:
             return 0.0
-        return 0.5 * self.amplitude * (1.0 - math.cos(2.0 * math.pi * (t - self.start) / self.duration))
+        return 0.5 * self.amplitude * (1.0 - math.cos(2.0 * math.pi * (t - self.start)
+                                                      / self.duration))
 
 
 @dataclass
@@ -118,7 +119,8 @@ WIND_KINDS = ('constant', 'sinusoid')
 
 
 def wind_from_settings(data: Mapping[str, Any]) -> WindModel:
-    """Build a wind model from a mapping, e.g. YAML::
+    """
+    Build a wind model from a mapping, e.g. YAML::
 
         kind: sinusoid      # constant | sinusoid
         mean: 10.0          # m/s

@@ -10,9 +10,10 @@ import numpy as np
 import pytest
 from matplotlib.figure import Figure
 
-from kite_control.analysis.figures import hmin_boundary_deg, phi_theta_axes, plot_trajectory, summarize
+from kite_control.analysis.figures import (hmin_boundary_deg, phi_theta_axes, plot_trajectory,
+                                           summarize)
 from kite_control.bags.reader import (PositionSeries, RunRecord, StateSeries, StatusSeries,
-                              SteeringSeries, ThrustSeries, WindSeries, read_run)
+                                      SteeringSeries, ThrustSeries, WindSeries, read_run)
 
 KEYS = {'avg_thrust_kN', 'min_height_m', 'time_below_hmin_s', 'infeasible_steps',
         'failed_steps', 'command_timeouts', 'solve_time_s', 'steps', 'duration_s',
@@ -44,7 +45,8 @@ def test_summarize_gives_the_hand_computed_figures():
     assert set(s) == KEYS
     assert s['avg_thrust_kN'] == pytest.approx(252.0)        # 1260 kN / 5
     assert s['min_height_m'] == 90.0
-    assert s['time_below_hmin_s'] == pytest.approx(0.6)      # 99 and 90 m; 99.995 m is within the 1 cm tolerance
+    assert s['time_below_hmin_s'] == pytest.approx(0.6)      # 99 and 90 m; 99.995 m is
+    #                                                          within the 1 cm tolerance
     assert s['infeasible_steps'] == 1
     assert s['failed_steps'] == 1                            # step 2: not success, feasible
     assert s['command_timeouts'] == 3
@@ -111,7 +113,8 @@ def test_plot_trajectory_writes_a_png(tmp_path):
         wind=WindSeries(t, 10 + 5 * np.sin(0.2 * np.pi * t)),
         thrust=ThrustSeries(t, np.full(100, 250e3)),
         steering=SteeringSeries(t, np.sin(t)),
-        plant_status=StatusSeries(t, values={'u_applied': np.sin(t), 'h_min_m': np.full(100, 100.0),
+        plant_status=StatusSeries(t, values={'u_applied': np.sin(t),
+                                             'h_min_m': np.full(100, 100.0),
                                              'Ts_s': np.full(100, 0.3)}))
     out = tmp_path / 'run.png'
     plot_trajectory(record, out, title='synthetic figure eight')

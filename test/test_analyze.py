@@ -63,8 +63,9 @@ def kite_run(tmp_path_factory):
     processes)."""
     out = tmp_path_factory.mktemp('kite_run') / 'run'
     env = dict(os.environ, PYTHONPATH=str(REPO))
-    proc = subprocess.run([sys.executable, '-m', 'kite_control.tools.run', '--controller', 'standard_1',
-                           '--duration', '3', '--out', str(out), '--no-plot', '--quiet'],
+    proc = subprocess.run([sys.executable, '-m', 'kite_control.tools.run', '--controller',
+                           'standard_1', '--duration', '3', '--out', str(out), '--no-plot',
+                           '--quiet'],
                           cwd=REPO, env=env, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr[-3000:]
     return out
@@ -235,12 +236,12 @@ def test_solver_statistics_from_the_controller_status(tmp_path):
 
     def status(k):
         if k == 2:
-            return dict(iterations=30, solve=0.30, message='Infeasible_Problem_Detected',
-                        success=False, infeasible=True, fallback=True)
+            return {'iterations': 30, 'solve': 0.30, 'message': 'Infeasible_Problem_Detected',
+                    'success': False, 'infeasible': True, 'fallback': True}
         if k == 4:
-            return dict(iterations=50, solve=0.50, message='Maximum_Iterations_Exceeded',
-                        success=False, fallback=True)
-        return dict(iterations=iterations[k], solve=solve[k])
+            return {'iterations': 50, 'solve': 0.50, 'message': 'Maximum_Iterations_Exceeded',
+                    'success': False, 'fallback': True}
+        return {'iterations': iterations[k], 'solve': solve[k]}
     write_steps(tmp_path / 'run', 10, status=status)
     s = solver_stats(read_run(tmp_path / 'run'))
     assert s['solves'] == 10
@@ -267,13 +268,14 @@ def test_softened_steps_are_counted_under_one_status_with_their_depth(tmp_path, 
 
     def status(k):
         if k in depth:
-            return dict(iterations=20, solve=0.2, success=False, infeasible=True,
-                        fallback=True, message=softened_status('Solve_Succeeded', depth[k]))
+            return {'iterations': 20, 'solve': 0.2, 'success': False, 'infeasible': True,
+                    'fallback': True,
+                    'message': softened_status('Solve_Succeeded', depth[k])}
         if k == 7:
-            return dict(iterations=30, solve=0.3, success=False, infeasible=True,
-                        fallback=True, message='ipopt_fallback(qp):' + softened_status(
-                            'Solve_Succeeded', 0.178))
-        return dict(iterations=10, solve=0.1)
+            return {'iterations': 30, 'solve': 0.3, 'success': False, 'infeasible': True,
+                    'fallback': True, 'message': 'ipopt_fallback(qp):' + softened_status(
+                        'Solve_Succeeded', 0.178)}
+        return {'iterations': 10, 'solve': 0.1}
     write_steps(tmp_path / 'run', 9, status=status)
     s = solver_stats(read_run(tmp_path / 'run'))
     assert s['status'] == {'Solve_Succeeded': 5, 'Solve_Succeeded; height softened': 3,

@@ -16,7 +16,8 @@ import yaml
 from kite_control.bags import writer as recording
 from kite_control.design.factory import check_design
 from kite_control.design.ipopt_options import check_ipopt_options, ipopt_option_list
-from kite_control.design.settings import ControllerSettings, design_mapping, load_controller_settings
+from kite_control.design.settings import (ControllerSettings, design_mapping,
+                                          load_controller_settings)
 from kite_control.tools.bag_cli import main as bag_main
 from kite_plant.params import SettingsError
 from test_recording import write_run
@@ -281,7 +282,7 @@ def test_recover_reads_the_whole_mcap_to_call_it_intact(tmp_path, capsys):
 
 
 def test_recover_on_a_full_disk_gives_one_line_and_leaves_the_bag(tmp_path, capsys,
-                                                                   monkeypatch):
+                                                                  monkeypatch):
     bag = tmp_path / 'run'
     write_run(bag, 8)
     (bag / 'metadata.yaml').unlink()

@@ -142,7 +142,8 @@ def test_info_prints_counts_duration_rates_and_json(tmp_path, capsys):
     code, text, _ = run_cli(capsys, 'info', str(bag))
     assert code == 0
     assert 'duration:  3.000000000 s' in text and 'messages:  77' in text
-    state_line = next(line for line in text.splitlines() if line.strip().startswith('/kite/state '))
+    state_line = next(line for line in text.splitlines()
+                      if line.strip().startswith('/kite/state '))
     assert state_line.split()[1:4] == ['sensor_msgs/msg/JointState', '11', '3.333']
     assert 'reliable/volatile/keep_last 1000' in state_line
 
@@ -162,7 +163,7 @@ def test_recover_rebuilds_a_killed_recording_and_leaves_an_intact_one(tmp_path, 
     assert code == 0
     report = json.loads(out)
     assert not report['intact'] and report['messages'] == 8 * 7  # chunks 0 and 1
-    assert report['counts'] == {topic: 8 for topic in T.RECORDED_TOPICS}
+    assert report['counts'] == dict.fromkeys(T.RECORDED_TOPICS, 8)
     assert report['truncated_bytes'] == 10 and report['original'].endswith('torn.mcap.truncated')
     code, out, _ = run_cli(capsys, 'info', str(torn), '--json')
     assert code == 0 and json.loads(out)['message_count'] == 56

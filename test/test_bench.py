@@ -200,7 +200,7 @@ def test_help_names_the_install_command(capsys):
 
 def test_json_ready_replaces_nan_so_the_report_is_strict_json():
     cleaned = bench_report.json_ready({'a': float('nan'), 'b': [np.float64(1.5), np.inf],
-                                'c': np.int64(2)})
+                                       'c': np.int64(2)})
     assert json.dumps(cleaned, allow_nan=False) == '{"a": null, "b": [1.5, null], "c": 2}'
 
 

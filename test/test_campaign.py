@@ -22,7 +22,7 @@ def test_draws_are_a_pure_function_of_the_seed_and_lie_in_their_ranges():
     a = draw_campaign(12, seed=7, outside=0.25)
     assert a == draw_campaign(12, seed=7, outside=0.25)
     assert a != draw_campaign(12, seed=8, outside=0.25)
-    assert draw_campaign(6, seed=7)[:6] == [d for d in draw_campaign(12, seed=7)][:6]
+    assert draw_campaign(6, seed=7)[:6] == list(draw_campaign(12, seed=7))[:6]
     assert sum(d.outside for d in a) == 3
     check = StartCheck(H_MIN)
     for d in a:
@@ -171,6 +171,6 @@ def test_a_small_campaign_over_ros_writes_its_files_and_resumes(tmp_path):
     assert again.returncode == 0, again.stderr
     assert again.stderr.count('(resumed') == 2   # (', made by other code' while edited)
     assert json.loads(again.stdout)['controllers'] == report['controllers']
-    other = subprocess.run([('12' if a == '11' else a) for a in cmd], capture_output=True, text=True,
-                           timeout=60)
+    other = subprocess.run([('12' if a == '11' else a) for a in cmd], capture_output=True,
+                           text=True, timeout=60)
     assert other.returncode == 2 and 'out' in other.stderr and 'seed 11' in other.stderr

@@ -260,7 +260,7 @@ def test_fast_prediction_holds_the_height_constraint_within_its_tolerance():
         assert r.predicted_min_height_m >= H_MIN - fast.options.tol_height
 
 
-def test_converged_fast_closed_loop_follows_ipopt_closed_loop_inputs_to_0_02_and_thrust_to_0_1_percent():
+def test_converged_fast_closed_loop_follows_ipopt_closed_loop_inputs_to_0_02_and_thrust_to_0_1_percent():  # noqa: E501 - the test's name (its id) alone is too long
     """Nominal N = 20 from x_init in the sinusoid wind: both closed loops apply the same
     inputs for the first 18 samples (at sample 19 the two solvers pick different local
     optima of the multi-modal economic problem, so the comparison stops there)."""
@@ -277,7 +277,7 @@ def test_converged_fast_closed_loop_follows_ipopt_closed_loop_inputs_to_0_02_and
 def test_failed_fast_step_falls_back_to_ipopt_and_is_flagged():
     # An impossible defect tolerance makes every fast step fail its acceptance test.
     fast = FastEconomicNMPC(nominal_desc(), FastNMPCOptions(max_iter=1, prepare_iter=0,
-                                                           tol_dynamics=1e-14))
+                                                            tol_dynamics=1e-14))
     _, _, results, _ = closed_loop(fast, 3)
     assert results[0].status.startswith('cold_start') and not results[0].fallback
     for r in results[1:]:
@@ -290,7 +290,7 @@ def test_advanced_step_prepares_at_the_ipopt_solution_for_the_predicted_state():
     state; a step from exactly that state applies IPOPT's first input (RK4 shooting
     against Radau collocation: within 0.02), after at most 2 QP solves."""
     fast = FastEconomicNMPC(nominal_desc(), FastNMPCOptions(prepare_iter=0, max_iter=2,
-                                                           prepare_solver='ipopt'))
+                                                            prepare_solver='ipopt'))
     sim = sinusoid_plant()
     s = sim.reset()
     compared = 0
@@ -313,7 +313,7 @@ def test_advanced_step_closed_loop_follows_the_ipopt_closed_loop():
     steps = 18
     T_ip, H_ip, r_ip, _ = closed_loop(EconomicNMPC(nominal_desc()), steps)
     fast = FastEconomicNMPC(nominal_desc(), FastNMPCOptions(prepare_iter=0, max_iter=2,
-                                                           prepare_solver='ipopt'))
+                                                            prepare_solver='ipopt'))
     T_f, H_f, r_f, _ = closed_loop(fast, steps)
     assert all(r.success and not r.fallback for r in r_f)
     assert np.abs(np.array([r.u for r in r_f]) - [r.u for r in r_ip]).max() < 0.05
@@ -321,7 +321,7 @@ def test_advanced_step_closed_loop_follows_the_ipopt_closed_loop():
     assert H_f.min() >= min(H_ip.min(), H_MIN) - 0.5
 
 
-BACKGROUND = dict(prepare_iter=0, max_iter=2, prepare_solver='ipopt_background')
+BACKGROUND = {'prepare_iter': 0, 'max_iter': 2, 'prepare_solver': 'ipopt_background'}
 
 
 @pytest.mark.parametrize('merge_at', ['prepare', 'step'])
@@ -359,7 +359,7 @@ def test_a_background_plan_started_before_an_ipopt_fallback_is_never_merged_afte
     steps = 8
     _, _, r_ip, _ = closed_loop(EconomicNMPC(nominal_desc()), steps)
     fast = FastEconomicNMPC(nominal_desc(), FastNMPCOptions(**BACKGROUND, background_lead=2,
-                                                           tol_dynamics=1e-14))
+                                                            tol_dynamics=1e-14))
     sim = sinusoid_plant()
     s = sim.reset()
     inputs = []
@@ -494,7 +494,7 @@ def test_realtime_fallback_flies_the_shifted_plan_when_the_iterate_would_fly_low
     h_plan, roll_plan = fast.workspace.evaluator.rollout(fast._guess, s.y)
     assert h_bad.min() < H_MIN - 20.0 and h_plan.min() > h_bad.min() + 20.0
     r = fast._realtime_fallback(bad, s.y, Feedback(h=h_bad, roll=roll_bad),
-                              time.perf_counter())
+                                time.perf_counter())
     assert r.status.endswith(':shifted_plan') and r.fallback and r.success
     assert r.u == pytest.approx(float(fast._guess.U[0]) * 10.0, abs=1e-12)
     assert r.predicted_min_height_m == pytest.approx(h_plan.min(), abs=1e-9)
@@ -511,7 +511,7 @@ def test_realtime_fallback_flies_the_shifted_plan_when_the_iterate_would_fly_low
     assert np.max(np.abs(h_kept - h_plan)) < 1e-9
     same = fast._guess.copy()
     r = fast._realtime_fallback(same, s.y, Feedback(h=h_plan, roll=roll_plan),
-                              time.perf_counter())
+                                time.perf_counter())
     assert r.status.endswith(':iterate')
     fast.close()
 

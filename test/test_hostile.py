@@ -206,7 +206,7 @@ def _break(mutate):
     ('fault_controller_kill', lambda ev: ev.monitor['override'].__setitem__(
         slice(None), 0.0)),
     ('fault_recorder_kill', lambda ev: setattr(ev, 'gaps', {'recording_loss_s': 4.8,
-                                                             'topics': {}})),
+                                                            'topics': {}})),
     ('fault_recorder_kill', lambda ev: setattr(ev, 'recovered_states_t', ev.plant['t'][:30])),
     ('fault_second_publisher', lambda ev: ev.extra_publisher_topics.clear()),
     ('fault_runner_kill', lambda ev: ev.runner_kill.update(nodes_left_after_5s=3)),

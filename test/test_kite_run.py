@@ -186,8 +186,8 @@ def test_a_study_stopped_by_sigterm_stops_every_run_and_node(tmp_path):
     out = tmp_path / 'study'
     # Started as a non-interactive shell starts a background job: SIGINT ignored, which
     # its children inherit.
-    proc = subprocess.Popen([sys.executable, '-m', 'kite_control.experiments.study_cli', 'grid', str(grid),
-                             '--out', str(out)], stdout=subprocess.PIPE,
+    proc = subprocess.Popen([sys.executable, '-m', 'kite_control.experiments.study_cli', 'grid',
+                             str(grid), '--out', str(out)], stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT, text=True,
                             preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
     try:

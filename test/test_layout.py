@@ -157,7 +157,7 @@ def test_the_core_imports_without_rclpy():
 def test_no_room_outgrows_its_walls():
     sizes = {m: len(p.read_text().splitlines()) for m, p in modules().items()}
     assert {m: n for m, n in sizes.items() if n > 500} == {}
-    top = [p for p in (ROOT / 'kite_control').glob('*.py')]
+    top = list((ROOT / 'kite_control').glob('*.py'))
     assert len(top) <= 6
     assert (ROOT / 'README.md').stat().st_size < 20_000
 

@@ -81,7 +81,8 @@ def test_bad_states_and_commands_are_rejected_and_counted(monitor):
     np.testing.assert_array_equal(monitor.x, SAFE)
 
 
-@pytest.mark.parametrize('E0,c_tilde,v0', [(3.0, 0.04, 5.0), (5.0, 0.028, 10.0), (7.0, 0.005, 15.0)])
+@pytest.mark.parametrize('E0,c_tilde,v0', [(3.0, 0.04, 5.0), (5.0, 0.028, 10.0),
+                                           (7.0, 0.005, 15.0)])
 def test_recovery_law_climbs_to_the_safe_band_from_a_dive(E0, c_tilde, v0):
     """From a dive the monitor's prediction calls recoverable, the recovery law keeps
     the kite above h_min on every true plant of the box and reaches h_min + 20 m."""

@@ -53,7 +53,7 @@ def test_lockstep_observer_judges_each_state_with_its_own_command_when_the_next_
     assert len(decided) == 3
     observer.on_command(messages.steering_msg(s3.header.stamp, 1.0))
     assert [(round(t, 6), u, ok) for t, u, ok in decided[3:]] == [(0.9, 1.0, True),
-                                                                 (1.2, -1.0, True)]
+                                                                  (1.2, -1.0, True)]
     assert observer.deferred == [] and observer.early == {}
     assert observer.monitor.overrides == 0
 

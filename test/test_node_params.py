@@ -8,7 +8,8 @@ import pytest
 
 @pytest.mark.parametrize('module,param,expected', [
     ('kite_plant.ros.plant_node', 'E0:=50.0', 'E0 out of range Min: 0.5, Max: 30.0, value: 50.0'),
-    ('kite_plant.ros.plant_node', 'Ts:=5', "'Ts' to '5' of type 'INTEGER', expecting type 'DOUBLE'"),
+    ('kite_plant.ros.plant_node', 'Ts:=5',
+     "'Ts' to '5' of type 'INTEGER', expecting type 'DOUBLE'"),
     ('kite_plant.ros.plant_node', 'clock_mode:=fast', "clock_mode = 'fast' is invalid"),
     ('kite_plant.ros.plant_node', 'x0_deg:=[1.0,2.0]', 'x0_deg = [1.0, 2.0] is invalid'),
     ('kite_control.nodes.nmpc_node', 'design:=nope', "design = 'nope' is invalid: allowed one of"),

@@ -22,7 +22,7 @@ import yaml
 
 from kite_control.tools.launch import DomainLock, check_domain_id, domain_in_use
 from kite_control.tools.orphans import (FLYING_LINE, kill_runner_check, kite_run_argv,
-                                  processes_with, wait_for_log_line, wait_until_gone)
+                                        processes_with, wait_for_log_line, wait_until_gone)
 from kite_plant.params import SettingsError
 
 
@@ -184,8 +184,8 @@ def start_study(tmp_path: Path, duration: float) -> tuple[subprocess.Popen, Path
     grid.write_text(yaml.safe_dump({'controllers': ['standard_1'], 'duration': duration,
                                     'cases': [{'E0': 5.0, 'c_tilde': 0.028, 'id': 'one'}]}))
     out = tmp_path / 'study'
-    proc = subprocess.Popen([sys.executable, '-m', 'kite_control.experiments.study_cli', 'grid', str(grid),
-                             '--out', str(out)], stdout=subprocess.DEVNULL,
+    proc = subprocess.Popen([sys.executable, '-m', 'kite_control.experiments.study_cli', 'grid',
+                             str(grid), '--out', str(out)], stdout=subprocess.DEVNULL,
                             stderr=subprocess.DEVNULL, stdin=subprocess.DEVNULL)
     plant_log = out / 'runs' / 'standard_1__one' / 'logs' / 'plant.log'
     assert wait_for_log_line(plant_log, FLYING_LINE, 120.0, proc), 'the study never flew'

@@ -24,8 +24,8 @@ def test_periodic_orbit_of_80_samples_gives_256_18_kN_within_0_2_percent():
 
 
 def test_kite_periodic_cli_prints_json_and_writes_orbit_and_plot(tmp_path):
-    out = subprocess.run([sys.executable, '-m', 'kite_control.tools.periodic_cli', '--samples', '80',
-                          '--json', '--out', str(tmp_path)], capture_output=True, text=True,
+    out = subprocess.run([sys.executable, '-m', 'kite_control.tools.periodic_cli', '--samples',
+                          '80', '--json', '--out', str(tmp_path)], capture_output=True, text=True,
                          check=True, timeout=300)
     result = json.loads(out.stdout)
     assert set(result) >= {'avg_thrust_kN', 'samples', 'Ts_s', 'status'}
@@ -37,7 +37,7 @@ def test_kite_periodic_cli_prints_json_and_writes_orbit_and_plot(tmp_path):
 
 
 def test_kite_periodic_refuses_a_bad_sample_count_by_name():
-    out = subprocess.run([sys.executable, '-m', 'kite_control.tools.periodic_cli', '--samples', '1'],
-                         capture_output=True, text=True, timeout=120)
+    out = subprocess.run([sys.executable, '-m', 'kite_control.tools.periodic_cli', '--samples',
+                          '1'], capture_output=True, text=True, timeout=120)
     assert out.returncode == 2
     assert 'samples = 1' in out.stderr and '[4, 2000]' in out.stderr

@@ -24,8 +24,8 @@ from rosbags.typesys import Stores, get_typestore
 from kite_control.bags.reader import BagReadError, read_run
 from kite_control.bags.recover import recover
 from kite_control.bags.writer import (BagWriter, OutputExistsError, OutputNotWritableError,
-                                    UnknownMessageTypeError, UnknownTopicError,
-                                    parse_topic_specs)
+                                      UnknownMessageTypeError, UnknownTopicError,
+                                      parse_topic_specs)
 from kite_plant import topics as T
 from kite_plant.ros import messages as m
 from kite_plant.status import status_values
@@ -130,7 +130,7 @@ def test_every_message_decodes_with_rosbags_and_mcap_with_its_values(tmp_path):
         assert status.level == (0 if k % 7 else 2)
 
     # mcap reader + ROS 2 decoder: every message decodes, same values
-    n = {topic: 0 for topic in T.RECORDED_TOPICS}
+    n = dict.fromkeys(T.RECORDED_TOPICS, 0)
     with open(bag / 'run.mcap', 'rb') as f:
         reader = make_reader(f, decoder_factories=[DecoderFactory()])
         for _, channel, message, decoded in reader.iter_decoded_messages():
@@ -229,7 +229,7 @@ KILLED_WRITER = textwrap.dedent('''
 
 def test_sigkill_loses_at_most_the_last_second_and_recover_rebuilds_the_bag(tmp_path):
     bag = tmp_path / 'killed'
-    env = {k: v for k, v in os.environ.items()}
+    env = dict(os.environ.items())
     proc = subprocess.Popen([sys.executable, '-c', KILLED_WRITER, str(bag)], cwd=REPO,
                             stdout=subprocess.PIPE, text=True, env=env)
     try:
@@ -283,7 +283,7 @@ def test_recover_keeps_exactly_the_complete_chunks_of_a_torn_file(tmp_path):
     cut = chunks[3].chunk_start_offset + chunks[3].chunk_length // 2
     (torn / 'torn.mcap').write_bytes(data[:cut])
     report = recover(torn, keep_original=False)
-    assert report.counts == {topic: 12 for topic in T.RECORDED_TOPICS}  # chunks 0..2
+    assert report.counts == dict.fromkeys(T.RECORDED_TOPICS, 12)  # chunks 0..2
     assert report.truncated_bytes > 0 and report.original is None
     assert sorted(p.name for p in torn.iterdir()) == ['metadata.yaml', 'torn.mcap']
     record = read_run(torn)

@@ -16,7 +16,7 @@ import yaml
 from kite_control.bags.gaps import index_ranges, recording_gaps
 from kite_control.bags.info import offered_qos
 from kite_control.bags.reader import (PositionSeries, RunRecord, StateSeries, StatusSeries,
-                              ThrustSeries, WindSeries, merge_runs, read_run)
+                                      ThrustSeries, WindSeries, merge_runs, read_run)
 from kite_plant import topics as T
 from test_recording import write_run
 

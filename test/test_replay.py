@@ -18,9 +18,9 @@ from rosbags.highlevel import AnyReader
 from rosbags.interfaces import Qos, QosDurability, QosHistory, QosLiveliness, QosReliability, \
     QosTime
 
-from kite_control.bags.replay import (DEFAULT_DEPTH, BagMessage, Playback, Recording, ReplayOptions,
-                                 TopicInfo, adapt_qos, build_schedule, load_recording,
-                                 parse_remap)
+from kite_control.bags.replay import (DEFAULT_DEPTH, BagMessage, Playback, Recording,
+                                      ReplayOptions, TopicInfo, adapt_qos, build_schedule,
+                                      load_recording, parse_remap)
 from kite_control.bags.writer import DEFAULT_QOS, BagWriter
 from kite_plant import topics as T
 from kite_plant.params import SettingsError
@@ -164,7 +164,7 @@ def test_replay_qos_is_adapted_from_the_offers_like_rosbag2():
     rel, be = QosReliability.RELIABLE, QosReliability.BEST_EFFORT
     q = adapt_qos([_qos(rel)])  # as discovery reports it: history unknown, depth 0
     assert (q.reliable, q.transient_local, q.depth, q.deadline_ns) == (True, False,
-                                                                        DEFAULT_DEPTH, 0)
+                                                                       DEFAULT_DEPTH, 0)
     assert not adapt_qos([_qos(rel), _qos(be)]).reliable  # one best-effort offer
     assert adapt_qos([_qos(rel, QosDurability.TRANSIENT_LOCAL)]).transient_local
     assert not adapt_qos([_qos(rel, QosDurability.TRANSIENT_LOCAL), _qos(rel)]).transient_local
@@ -192,8 +192,8 @@ def _env(offset: int) -> dict[str, str]:
 
 
 def replay(bag: Path, *args: str, offset: int) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, '-m', 'kite_control.nodes.replay_node', str(bag), *args],
-                            cwd=REPO, env=_env(offset), stdout=subprocess.PIPE,
+    return subprocess.Popen([sys.executable, '-m', 'kite_control.nodes.replay_node', str(bag),
+                             *args], cwd=REPO, env=_env(offset), stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
 
 
@@ -371,6 +371,7 @@ def test_replay_options_topics_remap_start_offset_and_recorded_qos(tmp_path):
         deadline = time.monotonic() + 30
         while not listener.heard and proc.poll() is None and time.monotonic() < deadline:
             listener.executor.spin_once(timeout_sec=0.005)
+
         def graph():   # while it is playing
             return {t: listener.node.get_publishers_info_by_topic(t)
                     for t in (T.STATE, '/replayed/wind')}
@@ -431,7 +432,8 @@ def test_kite_replay_gives_one_line_errors_for_bad_input(tmp_path, capsys):
     killed.mkdir()
     (killed / 'killed.mcap').write_bytes(b'\x89MCAP0\r\n')
     cases = [
-        ([str(bag), '--rate', '0'], "--rate = 0.0 is invalid: allowed a real number in (0, 10000]"),
+        ([str(bag), '--rate', '0'],
+         "--rate = 0.0 is invalid: allowed a real number in (0, 10000]"),
         ([str(bag), '--rate', 'fast'], "argument -r/--rate: invalid float value: 'fast'"),
         ([str(bag), '--clock', '0'], '--clock = 0.0 is invalid'),
         ([str(bag), '--start-offset', '9'], '--start-offset = 9.0 is invalid: allowed a real '

@@ -191,7 +191,8 @@ def test_grid_cases_that_differ_in_the_initial_state_alone_get_their_own_runs_an
     md = (tmp_path / 'grid.md').read_text()
     assert '| low | 270.00 | 220.00 |' in md and '| high | 260.00 | 230.00 |' in md
     csv_rows = (tmp_path / 'grid.csv').read_text().splitlines()
-    assert csv_rows[0].startswith('case,controller,') and csv_rows[3].startswith('high,standard_1,')
+    assert (csv_rows[0].startswith('case,controller,')
+            and csv_rows[3].startswith('high,standard_1,'))
     # Cases given by their parameters alone keep the parameters as their label.
     plain = [StudyRun(run_id='standard_1__E0-7_c_tilde-0.04', controller='standard_1',
                       true={'E0': 7.0, 'c_tilde': 0.04})]

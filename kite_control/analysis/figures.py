@@ -121,9 +121,9 @@ def bag_figures(record: RunRecord, steps: int | None = None) -> dict[str, Any]:
     (:func:`kite_control.bags.gaps.recording_gaps`, of ``steps`` samples, None: up
     to the last one recorded); ``refused_inputs``: per node the inputs it refused
     (:func:`refused_inputs`); ``heartbeat_waits``: lock-step samples whose command took
-    longer than the command timeout while the controller kept beating. The other keys of summary.json describe the run's
-    configuration and processes (controller, true, clock, monitor, auth, wall_time_s,
-    complete, errors)."""
+    longer than the command timeout while the controller kept beating. The other keys of
+    summary.json describe the run's configuration and processes (controller, true,
+    clock, monitor, auth, wall_time_s, complete, errors)."""
     figures = summarize(record)
     figures['messages'] = {'state': len(record.state.t), 'command': len(record.steering.t)}
     cs = record.controller_status

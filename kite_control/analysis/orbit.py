@@ -37,7 +37,8 @@ DETECTION_TEXT = ("settled period: spans between consecutive upward zero crossin
                   "complete periods there")
 
 
-def settled_orbit(phi: np.ndarray, thrust: np.ndarray, settle_fraction: float = 0.5) -> SettledOrbit:
+def settled_orbit(phi: np.ndarray, thrust: np.ndarray,
+                  settle_fraction: float = 0.5) -> SettledOrbit:
     """Settled average thrust from the sampled azimuth ``phi`` [rad] and thrust [N]."""
     phi = np.asarray(phi, dtype=float)
     thrust = np.asarray(thrust, dtype=float)

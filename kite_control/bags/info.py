@@ -79,7 +79,7 @@ class TopicStats:
     rate [Hz] over them (None with fewer than 2 messages or no time between them)."""
 
     name: str
-    type: str
+    type: str  # noqa: A003 - public field, read as .type and written to info --json
     count: int
     type_hash: str
     offered_qos: list[dict[str, Any]]

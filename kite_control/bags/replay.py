@@ -161,7 +161,8 @@ class ReplayOptions:
         check_real('--start-offset', self.start_offset, 0.0, 1e12)
         if self.clock_hz is not None:
             check_real('--clock', self.clock_hz, 0.0, MAX_CLOCK_HZ, low_open=True)
-        for name, entries in (('--topics', self.topics), ('--exclude-topics', self.exclude_topics)):
+        for name, entries in (('--topics', self.topics),
+                              ('--exclude-topics', self.exclude_topics)):
             for topic in entries:
                 if not _valid_topic(topic):
                     raise SettingsError(name, topic, 'absolute topic names such as /kite/state')

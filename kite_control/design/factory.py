@@ -70,9 +70,10 @@ def build_controller(settings: ControllerSettings, realtime: bool = False):
     """The NMPC a design asks for: ``step(x) -> StepResult``. ``realtime``: the plant
     runs on the wall clock, so nothing may wait for a background solve."""
     desc = ocp_description(settings)
-    height = dict(soft_weight=settings.soft_height_weight, height=settings.height_constraint,
-                  retries=settings.soft_retries, retry_above_m=settings.soft_retry_above_m,
-                  retry_cooldown=settings.soft_retry_cooldown)
+    height = {'soft_weight': settings.soft_height_weight,
+              'height': settings.height_constraint,
+              'retries': settings.soft_retries, 'retry_above_m': settings.soft_retry_above_m,
+              'retry_cooldown': settings.soft_retry_cooldown}
     if settings.solver.backend == 'fast':
         from kite_control.solvers.fast.nmpc import FastEconomicNMPC
         return FastEconomicNMPC(desc, fast_options(settings), fallback=settings.fallback,

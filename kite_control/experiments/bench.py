@@ -159,7 +159,8 @@ def build_contenders(settings: ControllerSettings, use_fast: bool, use_dompc: bo
 
     if use_dompc:
         try:
-            from kite_control.experiments.dompc_peer import DOMPC_VERSION, DompcNMPC  # noqa: PLC0415
+            from kite_control.experiments.dompc_peer import (  # noqa: PLC0415
+                DOMPC_VERSION, DompcNMPC)
         except ImportError as err:
             notes['do_mpc'] = (f'do-mpc is not installed ({_reason(err)}); install it with '
                                f'{INSTALL_HINT}')
@@ -360,8 +361,8 @@ def parser() -> argparse.ArgumentParser:
     ap = OneLineParser(
         prog='kite-bench',
         description='Time the per-step NMPC solve of this project (IPOPT path, and the fast '
-                    'path when kite_control.solvers.fast.nmpc is available) beside do-mpc built to the '
-                    'same formulation, on the same closed-loop problem (true E0 = 5, '
+                    'path when kite_control.solvers.fast.nmpc is available) beside do-mpc '
+                    'built to the same formulation, on the same closed-loop problem (true E0 = 5, '
                     'c_tilde = 0.028, wind 10 + 5 sin(0.2 pi t) m/s, x_init = [20, 30, 0] deg, '
                     'CVODES plant), in one process with the implementations\' steps '
                     'interleaved. do-mpc is optional: ' + INSTALL_HINT + '.')

@@ -93,7 +93,6 @@ class Contender:
         self.thrust_N.append(tr.thrust)
         self.heights_m.append(tr.next.height)
 
-
     def _slowed(self, elapsed: float, wait: float | None = None) -> float:
         """``elapsed`` [s] as the emulated slower computer takes it (the lock-step wait
         for the background solve, ``wait``, is not compute): sleeps the difference."""
@@ -110,5 +109,3 @@ def make_plant(Ts: float) -> PlantSimulator:
     """The true plant of the benchmark (the same for every implementation)."""
     return PlantSimulator(params=KiteParameters(E0=TRUE_E0, c_tilde=TRUE_C_TILDE), wind=WIND,
                           x0=np.radians(DEFAULT_X_INIT_DEG), Ts=Ts)
-
-

@@ -203,7 +203,8 @@ def format_report(report: dict[str, Any]) -> str:
                 f"{_fmt(fast['median_s'], '.4f')} s, thrust {_fmt(slow['avg_thrust_kN'], '.2f')} "
                 f"against {_fmt(fast['avg_thrust_kN'], '.2f')} kN, infeasible "
                 f"{slow['infeasible_steps']} against {fast['infeasible_steps']}, min height "
-                f"{_fmt(slow['min_height_m'], '.2f')} against {_fmt(fast['min_height_m'], '.2f')} m")
+                f"{_fmt(slow['min_height_m'], '.2f')} against "
+                f"{_fmt(fast['min_height_m'], '.2f')} m")
     lines.append('')
     lines.append('warm-up solve at t = 0 (untimed):')
     for name, s in rows:
@@ -211,8 +212,8 @@ def format_report(report: dict[str, Any]) -> str:
         if 'error' in w:
             lines.append(f"  {name:<13} {s['implementation']:<15} {w['error']}")
         else:
-            lines.append(f"  {name:<13} {s['implementation']:<15} {w['iterations']:>5} iterations, "
-                         f"{w['time_s']:7.2f} s, {w['status']}")
+            lines.append(f"  {name:<13} {s['implementation']:<15} {w['iterations']:>5} "
+                         f"iterations, {w['time_s']:7.2f} s, {w['status']}")
     lines.append('')
     for name, r in report['ratios'].items():
         best = report['ours'][name]

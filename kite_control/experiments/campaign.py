@@ -50,7 +50,7 @@ class Draw:
     """One draw: its id, true plant, wind (a wind mapping), start [deg], whether the plant
     lies outside the tree's box, and how many starts were redrawn before this one."""
 
-    id: str
+    id: str  # noqa: A003 - public field, read as draw.id (the case id of kite-study)
     E0: float
     c_tilde: float
     wind: dict

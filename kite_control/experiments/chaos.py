@@ -4,12 +4,16 @@ Faults, at simulation times scaled to the run length (defaults for 150 s):
 
 | fault | when | what |
 |---|---|---|
-| ``second_publisher`` | from the start | a stranger's publishers on /kite/state and both command topics |
+| ``second_publisher`` | from the start | a stranger's publishers on /kite/state and both command |
+| | | topics |
 | ``bad_states`` | 0.13 T | a NaN and an out-of-range state on /kite/state |
-| ``bad_commands`` | 0.20 T | a NaN and an out-of-range (u = 50) command stamped like the current state |
+| ``bad_commands`` | 0.20 T | a NaN and an out-of-range (u = 50) command stamped like the current |
+| | | state |
 | ``stale_burst`` | 0.27 T | 20 commands stamped with old samples, u = 10 |
-| ``forged_future_state`` | 0.30 T | a physical state stamped t + 999.9 s, once untagged, once with a made-up tag |
-| ``stranger_commands`` | 0.33 T | u = 1e9 and u = 10 for the current sample straight on the plant's input |
+| ``forged_future_state`` | 0.30 T | a physical state stamped t + 999.9 s, once untagged, once |
+| | | with a made-up tag |
+| ``stranger_commands`` | 0.33 T | u = 1e9 and u = 10 for the current sample straight on the |
+| | | plant's input |
 | ``controller_kill`` | 0.40 T | SIGKILL of the controller; restarted 3 s (sim) later |
 | ``recorder_kill`` | 0.67 T | SIGKILL of the recorder; its bag recovered, a new recorder started |
 | ``runner_kill`` | after the run | a short kite-run on its own domain killed with SIGKILL |

@@ -25,10 +25,6 @@ TABLE2_REFERENCE_KN = {20: 243.11, 40: 250.21, 60: 241.24, 80: 255.10, 100: 252.
 PERIODIC_REFERENCE_KN = 256.18
 
 
-
-
-
-
 #: The cases the published study left out of its average row (SPEC section 3); the
 #: table's second average row is over the other seven, for comparison with it.
 TABLE4_PUBLISHED_EXCLUDED = [(3.0, 0.028), (3.0, 0.04)]
@@ -74,7 +70,8 @@ def table2(out: Path, jobs: int, horizons: list[int], duration: float,
     for r in rows:
         dev = '' if r['deviation_percent'] is None else f"{r['deviation_percent']:+.2f} %"
         lines.append(f"| {r['N']} | {r['avg_thrust_kN']:.2f} | {r['reference_kN'] or ''} | {dev} |"
-                     f" {r['periods']} | {r['period_samples']:.1f} | {r['period_spread_kN']:.2f} |")
+                     f" {r['periods']} | {r['period_samples']:.1f} | "
+                     f"{r['period_spread_kN']:.2f} |")
     dev = 100 * (orbit.avg_thrust_kN - PERIODIC_REFERENCE_KN) / PERIODIC_REFERENCE_KN
     lines.append(f"| periodic OCP (80) | {orbit.avg_thrust_kN:.2f} | {PERIODIC_REFERENCE_KN} | "
                  f"{dev:+.2f} % | | 80 | |")
@@ -142,7 +139,8 @@ def tabulate(out: Path, name: str, runs: list[StudyRun], summaries: list[dict],
         rows.append({'run_id': run.run_id, 'case': _case_label(run),
                      'controller': Path(run.controller).stem,
                      **{k: float(v) for k, v in run.true.items()},
-                     'avg_thrust_kN': s.get('avg_thrust_kN'), 'min_height_m': s.get('min_height_m'),
+                     'avg_thrust_kN': s.get('avg_thrust_kN'),
+                     'min_height_m': s.get('min_height_m'),
                      'time_below_hmin_s': s.get('time_below_hmin_s'),
                      'infeasible_steps': s.get('infeasible_steps'),
                      'failed_steps': s.get('failed_steps'),
@@ -185,9 +183,9 @@ def tabulate(out: Path, name: str, runs: list[StudyRun], summaries: list[dict],
                     'time_below_hmin_s', 'infeasible_steps', 'failed_steps', 'solve_median_s',
                     'solve_p95_s', 'solve_max_s'])
         for r in rows:
-            w.writerow([r['case'], r['controller'], r.get('E0'), r.get('c_tilde'), r['avg_thrust_kN'],
-                        r['min_height_m'], r['time_below_hmin_s'], r['infeasible_steps'],
-                        r['failed_steps'], *r['solve_time_s'].values()])
+            w.writerow([r['case'], r['controller'], r.get('E0'), r.get('c_tilde'),
+                        r['avg_thrust_kN'], r['min_height_m'], r['time_below_hmin_s'],
+                        r['infeasible_steps'], r['failed_steps'], *r['solve_time_s'].values()])
 
     def fmt(r, key, spec):
         v = r.get(key)
@@ -233,8 +231,8 @@ def tabulate(out: Path, name: str, runs: list[StudyRun], summaries: list[dict],
         for ctrl in controllers:
             r = cell.get((c, ctrl))
             cells.append(_unfinished(r) if r is None or not r['complete'] else
-                         f"{fmt(r, 'min_height_m', '.2f')} / {fmt(r, 'time_below_hmin_s', '.1f')} / "
-                         f"{r['infeasible_steps']}")
+                         f"{fmt(r, 'min_height_m', '.2f')} / "
+                         f"{fmt(r, 'time_below_hmin_s', '.1f')} / {r['infeasible_steps']}")
         md.append(f"| {label_of[c]} | " + ' | '.join(cells) + ' |')
     md += ['', '## Solve time per step [ms]: median / p95 / max', '', head, sep]
     for c in cases:
@@ -243,7 +241,8 @@ def tabulate(out: Path, name: str, runs: list[StudyRun], summaries: list[dict],
             r = cell.get((c, ctrl))
             st = r['solve_time_s'] if r else {}
             cells.append('-' if not r or st.get('median') is None else
-                         f"{st['median'] * 1e3:.0f} / {st['p95'] * 1e3:.0f} / {st['max'] * 1e3:.0f}")
+                         f"{st['median'] * 1e3:.0f} / {st['p95'] * 1e3:.0f} / "
+                         f"{st['max'] * 1e3:.0f}")
         md.append(f"| {label_of[c]} | " + ' | '.join(cells) + ' |')
     text = '\n'.join(md) + '\n'
     (out / f'{name}.md').write_text(text)

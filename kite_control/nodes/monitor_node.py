@@ -228,7 +228,8 @@ class MonitorNode(Node):
         if early is not None:
             self._judge(early, t, first=False, now=now)
             return
-        if self.clock_mode == 'realtime' and self.monitor.overriding and self.monitor.x is not None:
+        if (self.clock_mode == 'realtime' and self.monitor.overriding
+                and self.monitor.x is not None):
             # While the recovery law flies, do not wait for the controller.
             self.publish_command(self.monitor.recovery_input(self.monitor.x))
 

@@ -42,7 +42,7 @@ from rosbags.interfaces import (Qos, QosDurability, QosHistory, QosLiveliness, Q
                                 QosTime)
 
 from kite_control.bags.writer import (BagWriter, RecordingError, UnknownMessageTypeError,
-                                    parse_topic_specs)
+                                      parse_topic_specs)
 from kite_plant.auth import ROLES, Authenticator
 from kite_plant.params import SettingsError
 from kite_plant.ros import messages

@@ -35,8 +35,8 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from rosgraph_msgs.msg import Clock
 
 from kite_control.bags.replay import (CLOCK_TOPIC, DEFAULT_CLOCK_HZ, Playback, Recording,
-                                 RecordingReadError, ReplayOptions, ReplayQos, adapt_qos,
-                                 build_schedule, load_recording, parse_remap)
+                                      RecordingReadError, ReplayOptions, ReplayQos, adapt_qos,
+                                      build_schedule, load_recording, parse_remap)
 from kite_control.cli import OneLineParser
 from kite_plant.params import SettingsError, check_int, check_real
 from kite_plant.ros.messages import message_class

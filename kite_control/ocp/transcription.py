@@ -125,7 +125,8 @@ class CollocationNLP:
     heights: ca.Function     # w -> heights at samples 0..N of every scenario (S, N+1)
 
 
-def collocation_coefficients(degree: int, scheme: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def collocation_coefficients(degree: int,
+                             scheme: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Return (C, D, tau): derivative matrix C[j, r], end weights D[j], points tau.
 
     tau[0] = 0 is the element start; tau[1..d] the collocation points on (0, 1].

@@ -2,25 +2,28 @@
 under the worst case of the parameter ranges, and overrides the command with a
 recovery law when the kite is predicted to cross h_min or the controller is unhealthy.
 
-Checks per state: finite and physical (``state_problem``), not stale, time not going backwards, height against
-``h_min + warn_margin_m`` (WARN) and ``h_min`` (ERROR), and a prediction: the model is
-integrated (RK4) for every corner of the box of ``E0``, ``c_tilde``, ``v0`` (its v0 range
-widened to cover the measured wind, with a margin for its rate of change) with the
-current command held for one sample, then ``lookahead_samples`` more (the dive a controller's next input can start before the next
-check; by default the command held once more), and the recovery law flying for ``prediction_s`` after it; its minimum is the
-predicted worst-case height. A command whose prediction stays above h_min leaves the
-kite recoverable whatever the parameters in the box and whatever the controller does
-next. Checks per command: finite, within ``[-u_max, u_max]``, fresh (a command is
-stale when none arrived for ``stale_command_s``, default 2 Ts).
+Checks per state: finite and physical (``state_problem``), not stale, time not going
+backwards, height against ``h_min + warn_margin_m`` (WARN) and ``h_min`` (ERROR), and a
+prediction: the model is integrated (RK4) for every corner of the box of ``E0``,
+``c_tilde``, ``v0`` (its v0 range widened to cover the measured wind, with a margin for
+its rate of change) with the current command held for one sample, then
+``lookahead_samples`` more (the dive a controller's next input can start before the next
+check; by default the command held once more), and the recovery law flying for
+``prediction_s`` after it; its minimum is the predicted worst-case height. A command
+whose prediction stays above h_min leaves the kite recoverable whatever the parameters in
+the box and whatever the controller does next. Checks per command: finite, within
+``[-u_max, u_max]``, fresh (a command is stale when none arrived for ``stale_command_s``,
+default 2 Ts).
 
 A robust controller's own plan can stand in for the prediction: a successful solve of a
 scenario tree that covers the monitor's box, with every scenario above h_min, certifies
 its command (the controller publishes its status before its command).
 
-Recovery law: :mod:`kite_plant.recovery` (heading turned up, toward psi = 0). Hand
-back: the override holds until the height is at least ``h_min + safe_band_m`` and not
-falling, the worst-case prediction with the controller's command stays above h_min, and
-the controller has been healthy, for ``hold_samples`` consecutive samples (hysteresis). Every switch is logged with its reason.
+Recovery law: :mod:`kite_plant.recovery` (heading turned up, toward psi = 0). Hand back:
+the override holds until the height is at least ``h_min + safe_band_m`` and not falling,
+the worst-case prediction with the controller's command stays above h_min, and the
+controller has been healthy, for ``hold_samples`` consecutive samples (hysteresis). Every
+switch is logged with its reason.
 """
 
 from __future__ import annotations
@@ -51,9 +54,9 @@ _RANK = {OK: 0, WARN: 1, ERROR: 2, STALE: 3}
 @dataclass(frozen=True)
 class MonitorSettings:
     """``h_min`` [m], ``warn_margin_m`` [m], ``prediction_s`` [s] how long the recovery
-    law flies in the worst-case prediction, parameter ranges (low, high) of E0, c_tilde, v0, ``Ts`` [s],
-    ``stale_command_s`` / ``stale_state_s`` [s] (default 2 Ts), ``safe_band_m`` [m]
-    above h_min to reach before handing back, ``hold_samples`` of health before
+    law flies in the worst-case prediction, parameter ranges (low, high) of E0, c_tilde,
+    v0, ``Ts`` [s], ``stale_command_s`` / ``stale_state_s`` [s] (default 2 Ts),
+    ``safe_band_m`` [m] above h_min to reach before handing back, ``hold_samples`` of health before
     handing back, recovery gains ``k_psi`` [1/rad], ``k_phi`` [-]."""
 
     h_min: float = DEFAULTS.h_min
@@ -277,8 +280,8 @@ class HeightMonitor:
         """Whether a controller status certifies its command: a successful robust solve
         (no fallback) whose plan keeps h_min in every scenario, over a box of scenarios
         that contains the monitor's box (its v0 range widened to the measured wind: a
-        plan for [5, 15] m/s does not speak for a kite in 17 m/s). Such a plan is itself a recovery for every
-        corner, and a better one than the recovery law."""
+        plan for [5, 15] m/s does not speak for a kite in 17 m/s). Such a plan is itself a
+        recovery for every corner, and a better one than the recovery law."""
         s = self.settings
         try:
             if not (status['success'] and not status['fallback']

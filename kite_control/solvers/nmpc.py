@@ -19,8 +19,8 @@ import casadi as ca
 import numpy as np
 
 from kite_control.ocp.transcription import (CollocationNLP, OCPDescription, build_collocation_nlp,
-                                        collocation_coefficients, shift_solution,
-                                        trajectories)
+                                            collocation_coefficients, shift_solution,
+                                            trajectories)
 from kite_control.ocp.tree import ScenarioTree
 
 #: IPOPT return statuses that mean the NLP has no feasible point.

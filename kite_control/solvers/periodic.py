@@ -15,7 +15,7 @@ import casadi as ca
 import numpy as np
 
 from kite_control.ocp.transcription import (OCPDescription, build_collocation_nlp,
-                                        collocation_coefficients, trajectories)
+                                            collocation_coefficients, trajectories)
 from kite_control.ocp.tree import ScenarioTree
 from kite_control.solvers.nmpc import IpoptOptions
 from kite_plant.model import KiteModel

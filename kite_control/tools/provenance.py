@@ -34,4 +34,5 @@ def code_fingerprint() -> dict:
 
 def same_code(recorded: dict | None) -> bool:
     """Whether a run's recorded ``code`` entry is this code (False if it has none)."""
-    return bool(recorded) and recorded.get('sources_sha256') == code_fingerprint()['sources_sha256']
+    return bool(recorded) and (recorded.get('sources_sha256')
+                               == code_fingerprint()['sources_sha256'])

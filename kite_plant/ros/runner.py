@@ -35,7 +35,7 @@ READ_ONLY = True
 
 def _descriptor(description: str, runtime: bool = False, **ranges) -> ParameterDescriptor:
     return ParameterDescriptor(description=description + (' (settable at run time)'
-                                                           if runtime else ''),
+                                                          if runtime else ''),
                                read_only=READ_ONLY and not runtime, **ranges)
 
 

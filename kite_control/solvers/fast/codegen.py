@@ -39,7 +39,7 @@ class CompiledFunction:
     ``compiled`` tells which path is used; ``library`` the shared library path.
     """
 
-    def __init__(self, f: ca.Function, compile: bool = True,
+    def __init__(self, f: ca.Function, compile: bool = True,  # noqa: A002 - public keyword
                  flags: tuple[str, ...] = DEFAULT_FLAGS, cache_dir: Path | None = None) -> None:
         self.function = f
         for i in range(f.n_in()):

@@ -116,7 +116,7 @@ class FastNMPCOptions:
     merge_at: Literal['prepare', 'step'] = 'prepare'
     #: gcc-compile the derivative functions (cached on disk; casadi's VM without gcc);
     #: default True.
-    compile: bool = True
+    compile: bool = True  # noqa: A003 - public option, YAML solver.fast.compile
     #: HPIPM settings (YAML ``solver.fast.qp``, each one given replacing its default).
     #: mu0 100: 13 instead of 18 IPM iterations on multistage_1's tree QP (11 instead of
     #: 12 on standard_1's), the solution as close to a 1e-10 solve.

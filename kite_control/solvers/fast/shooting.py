@@ -166,7 +166,7 @@ class Evaluator:
     is shared between threads; its work arrays and these buffers are not)."""
 
     def __init__(self, functions: ShootingFunctions, maps: TreeMaps, L: float,
-                 compile: bool = True) -> None:
+                 compile: bool = True) -> None:  # noqa: A002 - public keyword argument
         E, N, S = maps.E, maps.N, maps.paths.shape[0]
         self.maps, self.L = maps, L
         self.f_edge = CompiledFunction(functions.edge, compile=compile)
