@@ -19,6 +19,7 @@ FLOORS: dict[str, int] = {
     'kite_plant': 0,                    # model, parameters, wind, simulator, session, ...
     'kite_plant.ros': 1,                # the plant node and the ROS adapters
     'kite_control.ocp': 2,              # scenario tree, transcription
+    'kite_control.estimation': 2,       # the EKF of state, E0, c_tilde and wind
     'kite_control.bags': 2,             # writer, reader, info, recovery, gaps, replay
     'kite_control.safety': 2,           # the height-safety monitor
     'kite_control.solvers': 3,          # IPOPT NMPC, periodic OCP, the fast path

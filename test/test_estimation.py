@@ -1,0 +1,65 @@
+"""The EKF of state, glide ratio, steering loss and wind (ROS-free), flown in a closed loop
+of standard_1 on a plant away from the prior (E0 = 6.5, c_tilde = 0.012, 12 m/s against
+the prior 5, 0.028, 10)."""
+
+import math
+
+import numpy as np
+import pytest
+
+from kite_control.design.factory import build_controller
+from kite_control.design.settings import load_controller_settings
+from kite_control.estimation.ekf import NIS_95, EKFSettings, KiteEKF
+from kite_plant.params import KiteParameters, SettingsError
+from kite_plant.simulator import PlantSimulator
+from kite_plant.wind import wind_from_settings
+
+TRUE = {'E0': 6.5, 'c_tilde': 0.012}
+
+
+def fly(wind: dict, noise_deg: float, samples: int = 100):
+    std = tuple(math.radians(v) for v in (noise_deg, noise_deg, 2 * noise_deg))
+    plant = PlantSimulator(KiteParameters(**TRUE), wind_from_settings(wind),
+                           x0=np.radians([20.0, 30.0, 0.0]), noise_std=std, seed=3)
+    ctrl = build_controller(load_controller_settings('standard_1'))
+    ekf = KiteEKF(settings=EKFSettings(r_state=tuple(max(s, math.radians(0.01)) for s in std)))
+    u, out = None, []
+    for _ in range(samples):
+        y = plant.current.y
+        est = ekf.step(y, u)
+        out.append((est, plant.current.v0, plant.current.x))
+        u = ctrl.step(y).u
+        plant.step(u)
+    return out
+
+
+def test_without_noise_the_estimate_converges_to_the_true_plant_within_30_s():
+    out = fly({'kind': 'constant', 'mean': 12.0}, 0.0)
+    est, v0, x = out[-1]
+    assert est.p[0] == pytest.approx(6.5, abs=0.1)
+    assert est.p[1] == pytest.approx(0.012, abs=0.002)
+    assert est.p[2] == pytest.approx(12.0, abs=0.2)
+    np.testing.assert_allclose(est.x, x, atol=1e-3)
+    # ... and says so: its standard deviations shrank from the prior's 2, 0.02, 5.
+    first = out[0][0].p_std
+    assert (est.p_std < first / 10).all() and est.p_std[0] < 0.1
+
+
+def test_with_noise_and_a_changing_wind_it_still_tracks():
+    out = fly({'kind': 'sinusoid', 'mean': 12.0, 'amplitude': 3.0, 'frequency': 0.1}, 0.1)
+    est = out[-1][0]
+    assert est.p[0] == pytest.approx(6.5, abs=0.3)
+    assert est.p[1] == pytest.approx(0.012, abs=0.005)
+    late = out[50:]
+    rms = math.sqrt(np.mean([(e.p[2] - v0) ** 2 for e, v0, _ in late]))
+    assert rms < 1.5                      # 12 +- 3 m/s at 0.1 Hz, followed about 1 s late
+    assert np.mean([e.nis for e, _, _ in late]) < NIS_95
+
+
+def test_bad_input_is_refused_by_name():
+    with pytest.raises(ValueError, match='3 finite numbers'):
+        KiteEKF().step([0.3, float('nan'), 0.0], None)
+    with pytest.raises(SettingsError, match='E0'):
+        EKFSettings(E0=100.0)
+    with pytest.raises(SettingsError, match='r_state'):
+        EKFSettings(r_state=(0.0, 0.1, 0.1))
