@@ -1,7 +1,8 @@
 # Robust multi-stage NMPC as published (SPEC section 3): the 8 corner scenarios of the
-# box below, robust horizon 1, equal weights. docs/design.md, "Formulation", has the
-# measurements behind the implementation's choices below; multistage_1_weighted is the
-# tuned variant (weights 9 : 1 by v0, E >= 1) that the campaign compares with this one.
+# box below, robust horizon 1, equal weights, with the glide ratio kept in the model's
+# range. docs/design.md, "Formulation", has the measurements behind the implementation's
+# choices below; multistage_1_weighted is the tuned variant (weights 9 : 1 by v0) that
+# the campaign compares with this one.
 name: multistage_1
 horizon: 40
 Ts: 0.3
@@ -15,6 +16,14 @@ uncertainty:
   c_tilde: [0.005, 0.04]
   v0: [5.0, 15.0]
 robust_horizon: 1
+# E = E0 - c_tilde u^2 >= 1 in every scenario, one bound for every input: |u| <= 7.07,
+# the (3, 0.04) corner's. Not a tuning but the model's range: where E < 0 the model
+# flies the kite backwards, so a kite pointing down climbs, and plans leaned on that.
+# Without it, in table 4 (2026-12-19, docs/results/table4_unbounded), the published
+# multistage_2 flew into the water on (7, 0.005) (-5.96 m at 145.8 s) and went down to
+# 33.26 m on (7, 0.028), multistage_1 to 82.34 m on (3, 0.028) with 44 infeasible steps;
+# with it (and weights 9 : 1) they kept 100.92, 100.98 and 100.07 m.
+min_glide_ratio: 1.0
 # IPOPT's adaptive barrier update (in-process loops on the CVODES plant, steps of both
 # updates interleaved, 2026-12-19): on kite-bench's plant and wind, 100 steps, 29 instead
 # of 56 iterations per step (median), 0.32 instead of 0.60 s, 0 retried steps against 6;

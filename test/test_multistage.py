@@ -49,7 +49,7 @@ def test_multistage_designs_are_the_published_ones_and_the_tuned_variant_is_name
         s = load_controller_settings(name)
         tree = ocp_description(s).tree
         assert (s.horizon, tree.n_scenarios, s.robust_horizon) == (N, 8, 1)
-        assert s.weights is None and np.ptp(tree.weights) == 0 and s.min_glide_ratio is None
+        assert s.weights is None and np.ptp(tree.weights) == 0 and s.min_glide_ratio == 1.0
         assert s.uncertainty == {'E0': [3.0, 7.0], 'c_tilde': [0.005, 0.04], 'v0': [5.0, 15.0]}
     tuned = load_controller_settings('multistage_1_weighted')
     assert tuned.weights == [9, 1] * 4 and tuned.min_glide_ratio == 1.0

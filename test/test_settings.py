@@ -27,9 +27,10 @@ def test_shipped_designs_match_spec_section_3(name):
         assert s.robust_horizon == 1
         assert s.height_constraint == 'soft' and s.soft_height_weight == 1.0
         assert s.weights is None        # published: equal weights
+        assert s.min_glide_ratio == 1.0  # E0 - c_tilde u^2 >= 1 in every scenario
     else:
         assert s.height_constraint == 'hard'
-    assert s.min_glide_ratio is None    # published: |u| <= 10 alone
+        assert s.min_glide_ratio is None
     assert s.model.h_min == 100.0   # the plant's: no design backs off
 
 
