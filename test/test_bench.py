@@ -91,34 +91,40 @@ def test_fast_path_is_timed_or_its_absence_explained():
     assert r['config']['fast_clock'] == 'realtime'
 
 
+class FakeFastController:
+    """A fast-path stand-in: ``step`` and ``prepare`` sleep the given times and report
+    the given waits for the background solve; ``calls`` and ``took`` record them."""
+
+    def __init__(self, step_s, step_wait_s, prep_s, prep_wait_s):
+        self.step_s, self.step_wait_s = step_s, step_wait_s
+        self.prep_s, self.prep_wait_s = prep_s, prep_wait_s
+        self.last_wait_s = 0.0
+        self.calls, self.took = [], []
+
+    def _work(self, name, seconds, wait):
+        t0 = time.perf_counter()
+        self.calls.append(name)
+        time.sleep(seconds)
+        self.last_wait_s = wait
+        self.took.append(time.perf_counter() - t0)
+
+    def step(self, x):
+        from kite_control.solvers.nmpc import StepResult
+        self._work('step', self.step_s, self.step_wait_s)
+        return StepResult(u=0.0, status='fake', success=True, infeasible=False,
+                          fallback=False, iterations=1, solve_time_s=0.02,
+                          predicted_min_height_m=110.0, predicted_avg_thrust_kN=250.0)
+
+    def prepare(self):
+        self._work('prepare', self.prep_s, self.prep_wait_s)
+
+
 def test_fast_contender_prepares_after_its_step_and_waits_are_not_counted():
     """As in the controller node: step (command out), plant sample, then the
     preparation for the next sample; time spent waiting for the background solve in
     either is left out of the controller's work per sample."""
-    from kite_control.solvers.nmpc import StepResult
-    calls, took = [], []
-
-    class Controller:
-        last_wait_s = 0.0
-
-        def step(self, x):
-            t0 = time.perf_counter()
-            calls.append('step')
-            time.sleep(0.02)
-            self.last_wait_s = 0.015
-            took.append(time.perf_counter() - t0)
-            return StepResult(u=0.0, status='fake', success=True, infeasible=False,
-                              fallback=False, iterations=1, solve_time_s=0.02,
-                              predicted_min_height_m=110.0, predicted_avg_thrust_kN=250.0)
-
-        def prepare(self):
-            t0 = time.perf_counter()
-            calls.append('prepare')
-            time.sleep(0.03)
-            self.last_wait_s = 0.02
-            took.append(time.perf_counter() - t0)
-
-    ctrl = Controller()
+    ctrl = FakeFastController(step_s=0.02, step_wait_s=0.015, prep_s=0.03, prep_wait_s=0.02)
+    calls, took = ctrl.calls, ctrl.took
     c = bench.Contender('ours_fast', 'fake', ctrl, bench.make_plant(0.3), 0.0,
                         lambda r: r.solve_time_s, prepare=ctrl.prepare)
     c.take_step()
@@ -307,29 +313,8 @@ def test_the_slow_computer_emulation_stretches_steps_preparations_and_background
     (waits for the background solve excluded), each background solve ends F times its
     compute time after it started."""
     from kite_control.solvers.fast.background import BackgroundSolve
-    from kite_control.solvers.nmpc import StepResult
-
-    took = []
-
-    class Controller:
-        last_wait_s = 0.0
-
-        def step(self, x):
-            t0 = time.perf_counter()
-            time.sleep(0.02)
-            self.last_wait_s = 0.01
-            took.append(time.perf_counter() - t0)
-            return StepResult(u=0.0, status='fake', success=True, infeasible=False,
-                              fallback=False, iterations=1, solve_time_s=0.02,
-                              predicted_min_height_m=110.0, predicted_avg_thrust_kN=250.0)
-
-        def prepare(self):
-            t0 = time.perf_counter()
-            time.sleep(0.02)
-            self.last_wait_s = 0.0
-            took.append(time.perf_counter() - t0)
-
-    ctrl = Controller()
+    ctrl = FakeFastController(step_s=0.02, step_wait_s=0.01, prep_s=0.02, prep_wait_s=0.0)
+    took = ctrl.took
     c = bench.Contender('ours_fast_slowed', 'fake', ctrl, bench.make_plant(0.3), 0.0,
                         lambda r: r.solve_time_s, prepare=ctrl.prepare, slowdown=3.0)
     t0 = time.perf_counter()

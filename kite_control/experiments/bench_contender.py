@@ -71,13 +71,14 @@ class Contender:
         x = self.plant.current.y
         t0 = time.perf_counter()
         r = self.controller.step(x)
-        t_step = self._slowed(time.perf_counter() - t0)
-        profile = getattr(self.controller, 'last_profile', None)
-        if isinstance(profile, dict):
-            self.profiles.append(dict(profile))
+        elapsed = time.perf_counter() - t0
         # In lock-step the step or the preparation may wait for the background IPOPT
         # solve (another core's work, timed on its own): the foreground work excludes it.
         wait_step = float(getattr(self.controller, 'last_wait_s', 0.0)) if self.prepare else 0.0
+        t_step = self._slowed(elapsed, wait_step)
+        profile = getattr(self.controller, 'last_profile', None)
+        if isinstance(profile, dict):
+            self.profiles.append(dict(profile))
         tr = self.plant.step(r.u)
         t_prep = wait_prep = 0.0
         if self.prepare is not None:
@@ -93,13 +94,11 @@ class Contender:
         self.thrust_N.append(tr.thrust)
         self.heights_m.append(tr.next.height)
 
-    def _slowed(self, elapsed: float, wait: float | None = None) -> float:
+    def _slowed(self, elapsed: float, wait: float) -> float:
         """``elapsed`` [s] as the emulated slower computer takes it (the lock-step wait
         for the background solve, ``wait``, is not compute): sleeps the difference."""
         if self.slowdown <= 1.0:
             return elapsed
-        if wait is None:
-            wait = float(getattr(self.controller, 'last_wait_s', 0.0)) if self.prepare else 0.0
         extra = (self.slowdown - 1.0) * max(elapsed - wait, 0.0)
         time.sleep(extra)
         return elapsed + extra

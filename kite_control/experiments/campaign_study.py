@@ -130,17 +130,18 @@ def run_campaign(out: Path, plan: CampaignPlan, jobs: int, reference: str = 'sta
 
 def _report(out: Path, plan: CampaignPlan, lock, real, reference: str, outside: float,
             wall_s: float, rerun_other_code: bool) -> dict:
-    study = Study(out, 1, rerun_other_code, engine=LocalEngine(1))
+    pairs = lock + real
+    summaries = Study(out, 1, rerun_other_code, engine=LocalEngine(1)).collect(
+        [run for _, run in pairs])
     results: dict[tuple[str, str], dict] = {}
     run_wall = 0.0
-    for draw_id, run in lock + real:
-        summary = study._finished(run)
-        if summary is None:
+    for (draw_id, run), summary in zip(pairs, summaries):
+        if summary.get('pending'):
             continue
         label = run.controller + (REALTIME_SUFFIX if run.clock == 'realtime' else '')
         results[(draw_id, label)] = summary
         run_wall += float(summary.get('wall_time_s') or 0.0)
-    planned = len(lock) + len(real)
+    planned = len(pairs)
     meta = {'seed': plan.seed, 'draws': len(plan.draws), 'duration_s': plan.duration,
             'outside_share': outside, 'monitor': plan.monitor, 'limits': plan.limits,
             'runs_planned': planned, 'runs_finished': len(results),
