@@ -1,5 +1,9 @@
 """The topic table of the node suite (names, types, meaning). ROS-free.
 
+The names are those of a loop without a namespace. The nodes create them relative
+(:func:`relative`), so ``kite-run --namespace boat1`` (or ``-r __ns:=/boat1``) puts a
+whole loop under ``/boat1`` (``/boat1/kite/state``, ``/boat1/clock``, ...).
+
 - ``/clock`` (rosgraph_msgs/msg/Clock), plant in lock-step: simulation time t_k.
 - ``/kite/state`` (sensor_msgs/msg/JointState), plant: t_k; name [theta, phi, psi],
   position [rad] (measured).
@@ -26,6 +30,10 @@
 """
 
 from __future__ import annotations
+
+import re
+
+from kite_plant.params import SettingsError
 
 CLOCK = '/clock'
 STATE = '/kite/state'
@@ -72,6 +80,68 @@ SIGNERS_DIRECT: dict[str, str] = {STATE: 'plant', STEERING_CMD: 'controller',
 #: A recorder with the run's key writes a message that fails its topic's check to
 #: ``<topic>`` + this suffix, so nothing is lost and the topic itself stays authentic.
 REFUSED_SUFFIX = '/refused'
+
+#: A ROS namespace as kite-run takes it: name tokens (a letter first, then letters,
+#: digits, '_') joined by '/', e.g. ``boat1`` or ``fleet/boat1``.
+NAMESPACE_PATTERN = re.compile(r'[A-Za-z][A-Za-z0-9_]*(/[A-Za-z][A-Za-z0-9_]*)*')
+
+
+def check_namespace(value: object, field: str = 'namespace') -> str:
+    """``value`` as a namespace without slashes at its ends ('' = none), or
+    SettingsError naming ``field``; a leading '/' is accepted (``/boat1``)."""
+    if not isinstance(value, str):
+        raise SettingsError(field, value, "a ROS namespace such as 'boat1'")
+    ns = value[1:] if value.startswith('/') else value
+    if ns and not NAMESPACE_PATTERN.fullmatch(ns):
+        raise SettingsError(field, value, "a ROS namespace: tokens of letters, digits and "
+                                          "'_' (a letter first) joined by '/', e.g. "
+                                          "'boat1' or 'fleet/boat1'")
+    return ns
+
+
+def relative(topic: str) -> str:
+    """The name a node creates ``topic`` under: relative, so the node's namespace
+    prefixes it (``/kite/state`` -> ``kite/state``, under ``/boat1`` the topic
+    ``/boat1/kite/state``). ``/clock`` stays absolute (rclpy's time source subscribes to
+    it so): a namespaced loop remaps it, see :func:`clock_remapping`."""
+    return topic if topic == CLOCK else topic.lstrip('/')
+
+
+def resolved(topic: str, namespace: str = '') -> str:
+    """The full name of a table topic in a loop under ``namespace`` ('' = none):
+    ``resolved('/kite/state', 'boat1')`` = ``/boat1/kite/state``; ``/clock`` too."""
+    ns = check_namespace(namespace)
+    return f'/{ns}{topic}' if ns else topic
+
+
+def clock_remapping(namespace: str = '') -> tuple[tuple[str, str], ...]:
+    """The remapping that gives a loop under ``namespace`` a clock of its own."""
+    ns = check_namespace(namespace)
+    return ((CLOCK, resolved(CLOCK, ns)),) if ns else ()
+
+
+def table_name(topic: str, known: object = None) -> str | None:
+    """The table name of a full topic name in some loop's namespace
+    (``/boat1/kite/state`` -> ``/kite/state``), None when it is none of ``known``'s
+    (default: the topic table's) under a valid namespace."""
+    known = TOPIC_TYPES if known is None else known
+    if topic in known:
+        return topic
+    for name in known:
+        ns = topic[1:-len(name)] if topic.endswith(name) and topic.startswith('/') else ''
+        if ns and NAMESPACE_PATTERN.fullmatch(ns):
+            return name
+    return None
+
+
+def bag_namespace(names: object) -> str:
+    """The namespace of the loop recorded in a bag of topic ``names``: the prefix of its
+    ``.../kite/state`` ('' when it is ``/kite/state`` or absent)."""
+    for name in names:
+        if isinstance(name, str) and name.endswith(STATE) and name != STATE:
+            return name[1:-len(STATE)]
+    return ''
+
 
 STATE_JOINTS = ('theta', 'phi', 'psi')
 STEERING_JOINT = 'steering'

@@ -6,8 +6,10 @@ parameters kite-run gives them for the same options.
 
 Every kite-run option with a value is a launch argument, named as its Python name
 (``c_tilde``, ``wind_mean``, ``x0`` as "theta,phi,psi"); ``ros2 launch kite_towing
-kite.launch.py --show-args`` lists them. The nodes and their parameters come from
-``kite_control.tools.loop_nodes`` (the description kite-run writes to OUT/params).
+kite.launch.py --show-args`` lists them. ``namespace:=boat1`` puts the whole loop under
+/boat1 (its topics and its clock), so loops of several boats can share a domain. The
+nodes and their parameters come from ``kite_control.tools.loop_nodes`` (the description
+kite-run writes to OUT/params).
 """
 
 from launch import LaunchDescription
@@ -24,6 +26,7 @@ def _nodes(context, *args, **kwargs):
     values = {name: LaunchConfiguration(name).perform(context)
               for name, _, _ in launch_arguments()}
     return [Node(package=PACKAGE, executable=spec.executable, name=spec.name,
+                 namespace=spec.namespace or None,
                  parameters=[spec.parameters], remappings=list(spec.remappings),
                  output='screen')
             for spec in launch_nodes(values)]

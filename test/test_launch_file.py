@@ -64,6 +64,7 @@ def _normalised(params: dict) -> dict:
     {'controller': 'standard_2', 'clock': 'realtime', 'monitor': 'observe', 'x0': '25,-12,30',
      'wind': 'constant', 'wind_mean': '12', 'turbulence': '0.1', 'seed': '7'},
     {'monitor': 'off', 'auth': 'off', 'duration': '30'},
+    {'namespace': 'fleet/boat1', 'monitor': 'gate', 'clock': 'lockstep'},
 ])
 def test_the_launch_file_starts_kite_runs_nodes_with_kite_runs_parameters(
         launch_module, tmp_path, options):
@@ -83,8 +84,11 @@ def test_the_launch_file_starts_kite_runs_nodes_with_kite_runs_parameters(
         assert [n.kwargs['executable'] for n in nodes] == [s.executable for s in
                                                            loop.nodes.values()]
         for node, (role, path) in zip(nodes, loop.params.items()):
-            ours = yaml.safe_load(Path(path).read_text())[node.kwargs['name']]
+            spec = loop.nodes[role]
+            ours = yaml.safe_load(Path(path).read_text())[spec.full_name]
             ours = ours['ros__parameters']
+            assert node.kwargs['name'] == spec.name
+            assert node.kwargs['namespace'] == (options.get('namespace') or None)
             (launched,) = node.kwargs['parameters']
             if role == 'recorder':
                 assert launched['output'] == str((tmp_path / 'launched' / 'bag').resolve())
@@ -94,7 +98,14 @@ def test_the_launch_file_starts_kite_runs_nodes_with_kite_runs_parameters(
             assert node.kwargs['remappings'] == list(loop.nodes[role].remappings)
         gate = options.get('monitor', 'gate') == 'gate'
         ctrl = next(n for n in nodes if n.kwargs['executable'] == 'nmpc_node')
-        assert bool(ctrl.kwargs['remappings']) == gate
+        assert (('kite/steering_cmd', 'kite/nmpc/steering_cmd') in ctrl.kwargs['remappings']
+                ) == gate
+        ns = options.get('namespace')
+        for node in nodes:   # a namespaced loop has a clock of its own
+            assert (('/clock', f'/{ns}/clock') in node.kwargs['remappings']) == bool(ns)
+        recorder = next(n for n in nodes if n.kwargs['executable'] == 'recorder_node')
+        recorded = recorder.kwargs['parameters'][0]['topics']
+        assert (f'/{ns}/kite/state' if ns else '/kite/state') in recorded
         assert ('monitor_node' in [n.kwargs['executable'] for n in nodes]) == (
             options.get('monitor') != 'off')
     finally:

@@ -20,7 +20,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-from kite_control.tools.launch import DomainLock, check_domain_id, domain_in_use
+from kite_control.tools.domains import DomainLock, check_domain_id, domain_in_use
 from kite_control.tools.orphans import (FLYING_LINE, kill_runner_check, kite_run_argv,
                                         processes_with, wait_for_log_line, wait_until_gone)
 from kite_plant.params import SettingsError

@@ -121,7 +121,9 @@ class StatusSeries:
 
 @dataclass(frozen=True)
 class RunRecord:
-    """One recorded run; ``counts``: messages per topic in the bag."""
+    """One recorded run; ``counts``: messages per topic in the bag, under the names of
+    the topic table for a loop recorded under a namespace (``namespace``, e.g. 'boat1':
+    its /boat1/kite/state is counted as /kite/state)."""
 
     path: Path
     state: StateSeries = field(default_factory=StateSeries)
@@ -133,6 +135,7 @@ class RunRecord:
     monitor_status: StatusSeries = field(default_factory=StatusSeries)
     steering: SteeringSeries = field(default_factory=SteeringSeries)
     counts: dict[str, int] = field(default_factory=dict)
+    namespace: str = ''
 
 
 _DTYPES = {bool: bool, int: np.int64, float: np.float64, str: object}
@@ -203,7 +206,8 @@ def flag_is(values: np.ndarray | None, flag: bool, n: int) -> np.ndarray:
 
 
 def read_run(bag_dir: str | os.PathLike[str]) -> RunRecord:
-    """Read the topics of the topic table from a rosbag2 directory.
+    """Read the topics of the topic table from a rosbag2 directory; a loop recorded under
+    a namespace (``/boat1/kite/state``, ...) is read as the loop's own topics.
 
     Raises BagReadError when the bag cannot be opened (e.g. a killed recording: run
     ``kite_control.bags.recover.recover`` first)."""
@@ -215,13 +219,20 @@ def read_run(bag_dir: str | os.PathLike[str]) -> RunRecord:
     counts: dict[str, int] = {}
     try:
         with AnyReader([path], default_typestore=get_typestore(Stores.ROS2_JAZZY)) as reader:
+            namespace = T.bag_namespace(c.topic for c in reader.connections)
+            prefix = f'/{namespace}' if namespace else ''
+
+            def table_name(topic: str) -> str:
+                return topic[len(prefix):] if prefix and topic.startswith(prefix + '/') \
+                    else topic
             for c in reader.connections:
-                counts[c.topic] = counts.get(c.topic, 0) + c.msgcount
-            wanted = [c for c in reader.connections
-                      if c.topic in rows and c.msgtype == T.TOPIC_TYPES[c.topic]]
+                name = table_name(c.topic)
+                counts[name] = counts.get(name, 0) + c.msgcount
+            wanted = [c for c in reader.connections if table_name(c.topic) in rows
+                      and c.msgtype == T.TOPIC_TYPES[table_name(c.topic)]]
             if wanted:
                 for conn, _, raw in reader.messages(connections=wanted):
-                    rows[conn.topic].append(reader.deserialize(raw, conn.msgtype))
+                    rows[table_name(conn.topic)].append(reader.deserialize(raw, conn.msgtype))
     except (AnyReaderError, OSError) as err:
         raise BagReadError(f"cannot read bag {str(path)!r}: {err}") from err
 
@@ -254,7 +265,7 @@ def read_run(bag_dir: str | os.PathLike[str]) -> RunRecord:
         controller_status=_status_series(statuses(T.CONTROLLER_STATUS), CONTROLLER_STATUS_KEYS),
         monitor_status=_status_series(statuses(T.MONITOR_STATUS), MONITOR_STATUS_KEYS),
         steering=SteeringSeries(stamps(T.STEERING_CMD), steer[:, 0]),
-        counts=counts)
+        counts=counts, namespace=namespace)
 
 
 # ----------------------------------------------------------------------------- merging

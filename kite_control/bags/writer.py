@@ -43,7 +43,7 @@ from rosbags.rosbag2.storage_mcap import (Channel, McapWriter, Schema, write_cha
 from rosbags.typesys import Stores, get_typestore
 from rosbags.typesys.store import Typestore
 
-from kite_plant.topics import TOPIC_TYPES
+from kite_plant.topics import TOPIC_TYPES, table_name
 
 #: rosbag2 metadata format version written.
 BAG_VERSION = 9
@@ -105,7 +105,8 @@ def parse_topic_specs(entries: Iterable[str],
                       known: Mapping[str, str] = TOPIC_TYPES) -> dict[str, str]:
     """``['/kite/state', '/other:std_msgs/msg/Float64']`` -> {topic: type name}.
 
-    A plain entry must be a topic of ``known`` (the topic table); ``topic:type`` gives
+    A plain entry must be a topic of ``known`` (the topic table), also under a namespace
+    (``/boat1/kite/state``); ``topic:type`` gives
     the type of any other topic. Raises UnknownTopicError naming the entry.
     """
     topics: dict[str, str] = {}
@@ -115,11 +116,12 @@ def parse_topic_specs(entries: Iterable[str],
             raise UnknownTopicError(
                 f"topic entry {entry!r} is invalid: expected '/topic' or '/topic:pkg/msg/Type'")
         if not sep:
-            if topic not in known:
+            name = table_name(topic, known)
+            if name is None:
                 raise UnknownTopicError(
-                    f"topic {topic!r} is not in the topic table {sorted(known)}; "
-                    f"give its type as '{topic}:pkg/msg/Type'")
-            type_name = known[topic]
+                    f"topic {topic!r} is not in the topic table {sorted(known)} (nor one of "
+                    f"its topics under a namespace); give its type as '{topic}:pkg/msg/Type'")
+            type_name = known[name]
         if type_name.count('/') != 2:
             raise UnknownTopicError(
                 f"topic entry {entry!r}: type {type_name!r} is not of the form pkg/msg/Type")

@@ -7,7 +7,7 @@ as a subprocess, through :func:`run_kite`: the local engine writes straight into
 study folder, a Ray task writes into a temp folder on its worker's host and returns the
 folder as a tarball (workers may be other machines: no shared filesystem is assumed),
 which the study unpacks into the run's folder. Each kite-run takes its ROS domain on the
-host it runs on (:class:`~kite_control.tools.launch.DomainLock`); runs on different hosts
+host it runs on (:class:`~kite_control.tools.domains.DomainLock`); runs on different hosts
 never meet, discovery being LOCALHOST.
 
 ``ray`` is imported only by :class:`RayEngine` (and in its tasks), so ``--engine local``

@@ -25,8 +25,8 @@ class Heartbeat:
     """``working(stamp)`` before a solve, ``idle()`` after it."""
 
     def __init__(self, node: Node, auth: Authenticator | None) -> None:
-        self._pub = node.create_publisher(DiagnosticArray, topics.CONTROLLER_HEARTBEAT,
-                                          CONTROL_QOS)
+        self._pub = node.create_publisher(
+            DiagnosticArray, topics.relative(topics.CONTROLLER_HEARTBEAT), CONTROL_QOS)
         self._auth = auth
         self._stamp: Time | None = None
         self._wake = threading.Event()

@@ -1,9 +1,10 @@
 """Height-safety monitor node ``kite_monitor`` (between controller and plant).
 
 ``mode: gate``: subscribes to the controller's command on ``input_topic`` (default
-/kite/nmpc/steering_cmd; the controller's /kite/steering_cmd is remapped there) and
-publishes the command the plant applies on /kite/steering_cmd: the controller's, or the
-recovery law's when the kite is predicted to cross h_min or the controller is stale.
+kite/nmpc/steering_cmd in the node's namespace; the controller's kite/steering_cmd is
+remapped there) and publishes the command the plant applies on kite/steering_cmd: the
+controller's, or the recovery law's when the kite is predicted to cross h_min or the
+controller is stale.
 ``mode: observe``: listens to /kite/steering_cmd and reports what it would do.
 
 Each state is answered once: when the controller's command for it arrives, or when
@@ -77,7 +78,8 @@ class MonitorNode(Node):
         self.finished = False
         self.mode = declare_choice(self, 'mode', 'gate', ('gate', 'observe'),
                                    'gate: forward or override; observe: report only')
-        default_in = NMPC_COMMAND if self.mode == 'gate' else topics.STEERING_CMD
+        default_in = topics.relative(NMPC_COMMAND if self.mode == 'gate'
+                                     else topics.STEERING_CMD)
         input_topic = declare_string(self, 'input_topic', default_in, "controller's command")
         self.clock_mode = declare_choice(self, 'clock_mode', 'lockstep', ('lockstep', 'realtime'),
                                          'how staleness is judged')
@@ -148,10 +150,12 @@ class MonitorNode(Node):
         self.guard = InputGuard('kite_monitor')
         self.judge = StampJudge(Ts, lockstep=self.clock_mode == 'lockstep')
         self.refused_run = 0   # refused physical, authentic states in a row
-        self.pub_cmd = (self.create_publisher(JointState, topics.STEERING_CMD, SAMPLE_QOS)
-                        if self.mode == 'gate' else None)
-        self.pub_status = self.create_publisher(DiagnosticArray, MONITOR_STATUS, SAMPLE_QOS)
-        self.pub_diag = self.create_publisher(DiagnosticArray, DIAGNOSTICS, SAMPLE_QOS)
+        self.pub_cmd = (self.create_publisher(JointState, topics.relative(topics.STEERING_CMD),
+                                              SAMPLE_QOS) if self.mode == 'gate' else None)
+        self.pub_status = self.create_publisher(
+            DiagnosticArray, topics.relative(MONITOR_STATUS), SAMPLE_QOS)
+        self.pub_diag = self.create_publisher(
+            DiagnosticArray, topics.relative(DIAGNOSTICS), SAMPLE_QOS)
         self.input_topic = input_topic
         self.pending = None   # (stamp msg, stamp [s], wall time of arrival) of the latest state
         # Lock-step observe: states that came before the pending one's command, and
@@ -174,17 +178,19 @@ class MonitorNode(Node):
         self.get_logger().info(f"mode {self.mode}, input {input_topic}, h_min {settings.h_min}")
 
     def _listen(self) -> None:
-        self.sub_state = self.create_subscription(JointState, topics.STATE, self.on_state,
-                                                  CONTROL_QOS)
+        self.sub_state = self.create_subscription(
+            JointState, topics.relative(topics.STATE), self.on_state, CONTROL_QOS)
         self.sub_status = self.create_subscription(
-            DiagnosticArray, topics.CONTROLLER_STATUS, self.on_status, CONTROL_QOS)
+            DiagnosticArray, topics.relative(topics.CONTROLLER_STATUS), self.on_status,
+            CONTROL_QOS)
         self.sub_cmd = self.create_subscription(JointState, self.input_topic, self.on_command,
                                                 CONTROL_QOS)
         self.sub_beat = self.create_subscription(
-            DiagnosticArray, topics.CONTROLLER_HEARTBEAT, self.on_heartbeat, CONTROL_QOS)
+            DiagnosticArray, topics.relative(topics.CONTROLLER_HEARTBEAT), self.on_heartbeat,
+            CONTROL_QOS)
         if self.use_wind:
-            self.sub_wind = self.create_subscription(Vector3Stamped, topics.WIND, self.on_wind,
-                                                     CONTROL_QOS)
+            self.sub_wind = self.create_subscription(
+                Vector3Stamped, topics.relative(topics.WIND), self.on_wind, CONTROL_QOS)
         self.listening = True
         self.get_logger().info('output matched; listening')
 

@@ -76,10 +76,12 @@ class NMPCNode(Node):
         self.box = {'scenarios': tree.n_scenarios,
                     **{f'{n}_low': float(a) for n, a in zip(('E0', 'c_tilde', 'v0'), lo)},
                     **{f'{n}_high': float(b) for n, b in zip(('E0', 'c_tilde', 'v0'), hi)}}
-        self.pub_cmd = self.create_publisher(JointState, topics.STEERING_CMD, SAMPLE_QOS)
-        self.pub_status = self.create_publisher(DiagnosticArray, topics.CONTROLLER_STATUS,
-                                                SAMPLE_QOS)
-        self.pub_diag = self.create_publisher(DiagnosticArray, topics.DIAGNOSTICS, SAMPLE_QOS)
+        self.pub_cmd = self.create_publisher(
+            JointState, topics.relative(topics.STEERING_CMD), SAMPLE_QOS)
+        self.pub_status = self.create_publisher(
+            DiagnosticArray, topics.relative(topics.CONTROLLER_STATUS), SAMPLE_QOS)
+        self.pub_diag = self.create_publisher(
+            DiagnosticArray, topics.relative(topics.DIAGNOSTICS), SAMPLE_QOS)
         self.guard = InputGuard('kite_nmpc')
         self.heartbeat = Heartbeat(self, self.auth)
         self.judge = StampJudge(self.settings.Ts, lockstep=clock_mode == 'lockstep')
@@ -100,8 +102,8 @@ class NMPCNode(Node):
                 and subscriber_nodes(self, self.pub_status.topic_name)
                 >= self.status_subscribers):
             self.wait_timer.cancel()
-            self.sub_state = self.create_subscription(JointState, topics.STATE, self.on_state,
-                                                      STATE_QOS)
+            self.sub_state = self.create_subscription(
+                JointState, topics.relative(topics.STATE), self.on_state, STATE_QOS)
             self.get_logger().info('outputs matched; listening to the state')
 
     def on_state(self, msg: JointState) -> None:

@@ -19,14 +19,15 @@ import yaml
 
 from kite_control.cli import check_out_dir
 from kite_control.design.settings import available_designs, load_controller_settings
-from kite_control.tools.launch import (DomainLock, NodeProcess, check_domain_id, node_command,
-                                       ros_environment)
+from kite_control.tools.domains import DomainLock, check_domain_id
+from kite_control.tools.launch import NodeProcess, node_command, ros_environment
 from kite_control.tools.loop_nodes import loop_nodes, recorder_parameters
 from kite_control.tools.provenance import code_fingerprint
 from kite_plant.auth import write_key
 from kite_plant.params import (SEED_MAX, TS_DEFAULT, TS_RANGE, KiteParameters,
                                SettingsError, check_int, check_real)
 from kite_plant.simulator import DEFAULT_X_INIT_DEG, check_drift, check_noise_std_deg, check_x0_deg
+from kite_plant.topics import check_namespace
 
 
 MONITOR_MODES = ('gate', 'observe', 'off')
@@ -55,6 +56,8 @@ class RunConfig:
     monitor: str = 'gate'
     monitor_params: dict = field(default_factory=dict)
     domain_id: int | None = None
+    #: ROS namespace of the whole loop ('' = none): ``boat1`` -> /boat1/kite/state, ...
+    namespace: str = ''
     auth: str = 'hmac'
     recovery_after: int = 3
     compute_slowdown: float = 1.0
@@ -147,6 +150,7 @@ def validate(cfg: RunConfig) -> None:
         raise SettingsError('monitor', cfg.monitor, f"one of {list(MONITOR_MODES)}")
     if cfg.domain_id is not None:
         check_domain_id(cfg.domain_id)
+    cfg.namespace = check_namespace(cfg.namespace)
     if cfg.auth not in AUTH_MODES:
         raise SettingsError('auth', cfg.auth, f"one of {list(AUTH_MODES)}")
     check_int('recovery_after', cfg.recovery_after, 0, 100000)
@@ -213,13 +217,13 @@ class ClosedLoop:
                          if cfg.auth == 'hmac' else None)
         self.nodes = loop_nodes(cfg, self.bag, str(self.key_file) if self.key_file else '')
         self.recorded = list(self.nodes['recorder'].parameters['topics'])
-        self.params = {role: _write_params(out / 'params' / spec.params_file, spec.name,
+        self.params = {role: _write_params(out / 'params' / spec.params_file, spec.full_name,
                                            spec.parameters)
                        for role, spec in self.nodes.items()}
         with open(out / 'run.json', 'w', encoding='utf-8') as f:
             json.dump({'controller': cfg.controller, 'true': cfg.true, 'wind': cfg.wind,
                        'x0_deg': list(cfg.x0_deg), 'duration_s': cfg.duration, 'Ts_s': cfg.Ts,
-                       'clock': cfg.clock, 'monitor': cfg.monitor,
+                       'clock': cfg.clock, 'monitor': cfg.monitor, 'namespace': cfg.namespace,
                        'noise_std_deg': list(cfg.noise_std_deg), 'noise_seed': cfg.noise_seed,
                        'drift': cfg.drift,
                        'auth': cfg.auth, 'recovery_after': cfg.recovery_after,
@@ -239,7 +243,8 @@ class ClosedLoop:
         """The parameter file of another recorder of this loop, recording to ``bag``."""
         params = recorder_parameters(self.cfg, bag,
                                      str(self.key_file) if self.key_file else '')
-        return _write_params(self.out / 'params' / f'{name}.yaml', 'kite_recorder', params)
+        return _write_params(self.out / 'params' / f'{name}.yaml',
+                             self.nodes['recorder'].full_name, params)
 
     @property
     def domain(self) -> int:
@@ -253,6 +258,8 @@ class ClosedLoop:
     def start_node(self, name: str, params: Path | None = None) -> NodeProcess:
         spec = self.nodes.get(name, self.nodes['recorder'])   # (recorder_2: a recorder)
         extra = [a for src, dst in spec.remappings for a in ('-r', f'{src}:={dst}')]
+        if spec.namespace:
+            extra += ['-r', f'__ns:=/{spec.namespace}']
         argv = node_command(spec.executable) + ['--ros-args', '--params-file',
                                                 str(params or self.params[name]), *extra,
                                                 *self.cfg.ros_args]
@@ -281,7 +288,7 @@ class ClosedLoop:
         if self._watch.gone():
             raise KeyboardInterrupt('the starting process is gone')
         self._watch.start()
-        self._lock = DomainLock(self.cfg.domain_id)
+        self._lock = DomainLock(self.cfg.domain_id, self.cfg.namespace)
         self.env = {**ros_environment(self.domain, self.out / 'logs' / 'ros'),
                     **self._lock.environment()}
         cfg = self.cfg

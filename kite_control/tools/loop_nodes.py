@@ -35,10 +35,18 @@ class NodeSpec:
     name: str
     parameters: dict
     remappings: tuple[tuple[str, str], ...] = field(default_factory=tuple)
+    #: the loop's namespace ('' = none; ``boat1`` puts the node at /boat1/<name>)
+    namespace: str = ''
 
     @property
     def params_file(self) -> str:
         return ROLES[self.role][2]
+
+    @property
+    def full_name(self) -> str:
+        """The node's fully qualified name (the key of its parameter file: rclpy takes
+        a file's parameters for a namespaced node only under this name)."""
+        return f"/{self.namespace}/{self.name}" if self.namespace else self.name
 
 
 def monitor_box(controller: str) -> dict[str, list[float]]:
@@ -48,21 +56,33 @@ def monitor_box(controller: str) -> dict[str, list[float]]:
 
 
 def recorded_topics(cfg: RunConfig) -> list[str]:
-    """What the recorder records: the loop's topics, the monitor's when it runs, and the
-    controller's own command when the monitor gates it."""
+    """What the recorder records (full names, under the loop's namespace): the loop's
+    topics, the monitor's when it runs, and the controller's own command when the
+    monitor gates it."""
     recorded = list(topics.RECORDED_TOPICS)
     if cfg.monitor != 'off':
         recorded += list(topics.MONITOR_TOPICS)
     if cfg.monitor == 'gate':
         recorded.append(topics.NMPC_COMMAND)
-    return recorded
+    return [topics.resolved(t, cfg.namespace) for t in recorded]
 
 
 def recorder_parameters(cfg: RunConfig, bag: Path, key_file: str) -> dict:
     signers = topics.SIGNERS_GATED if cfg.monitor == 'gate' else topics.SIGNERS_DIRECT
     return {'output': str(Path(bag).resolve()), 'topics': recorded_topics(cfg),
             'use_sim_time': cfg.clock == 'lockstep', 'auth_key_file': key_file,
-            'signers': [f'{t}:{r}' for t, r in signers.items()]}
+            'signers': [f'{topics.resolved(t, cfg.namespace)}:{r}'
+                        for t, r in signers.items()]}
+
+
+def remappings(cfg: RunConfig, role: str) -> tuple[tuple[str, str], ...]:
+    """A node's remappings: the loop's own clock under a namespace, and with the monitor
+    gating, the controller's command to the monitor's input (relative names, so the
+    node's namespace applies to both sides)."""
+    remap = topics.clock_remapping(cfg.namespace)
+    if role == 'controller' and cfg.monitor == 'gate':
+        remap += ((topics.relative(topics.STEERING_CMD), topics.relative(topics.NMPC_COMMAND)),)
+    return remap
 
 
 def loop_nodes(cfg: RunConfig, bag: Path, key_file: str = '') -> dict[str, NodeSpec]:
@@ -92,6 +112,6 @@ def loop_nodes(cfg: RunConfig, bag: Path, key_file: str = '') -> dict[str, NodeS
         'plant': {**plant, **auth, 'use_sim_time': False,
                   'command_signer': 'monitor' if gate else 'controller'},
     }
-    remap = {'controller': ((topics.STEERING_CMD, topics.NMPC_COMMAND),) if gate else ()}
-    return {role: NodeSpec(role, exe, name, params[role], remap.get(role, ()))
+    return {role: NodeSpec(role, exe, name, params[role], remappings(cfg, role),
+                           topics.check_namespace(cfg.namespace))
             for role, (exe, name, _) in ROLES.items() if role != 'monitor' or monitor}

@@ -1,6 +1,6 @@
 """Orphan checks: does a killed runner leave node processes or a busy domain behind?
 
-ROS-free apart from the lazy graph probe of ``kite_control.tools.launch.domain_in_use``.
+ROS-free apart from the lazy graph probe of ``kite_control.tools.domains.domain_in_use``.
 :func:`kill_runner_check` is the chaos fault "runner killed with -9": it starts a
 ``kite-run``, kills it with SIGKILL once the plant flies, and reports how many of its
 node processes are left after 5 s and whether its domain can be taken again.
@@ -15,7 +15,7 @@ import sys
 import time
 from pathlib import Path
 
-from kite_control.tools.launch import DomainLock, is_node_process
+from kite_control.tools.domains import DomainLock, is_node_process
 
 #: The plant's log line once every subscriber matched: the run is flying.
 FLYING_LINE = 'subscribers matched; starting'

@@ -25,6 +25,7 @@ from kite_control.tools.loop import (AUTH_MODES, MONITOR_MODES, SOLVER_CHOICES, 
                                      RunConfig, solver_design)
 from kite_plant.params import SEED_MAX, KiteParameters, SettingsError, check_int, check_real
 from kite_plant.simulator import DEFAULT_X_INIT_DEG
+from kite_plant.topics import check_namespace
 
 
 #: The command-line option of each field :func:`validate` checks (named in its errors).
@@ -38,7 +39,8 @@ CLI_OPTIONS = {
     'wind.turbulence.intensity': '--turbulence',
     'wind.turbulence.length_scale': '--turbulence-length', 'wind.turbulence.seed': '--seed',
     'duration': '--duration', 'command_timeout': '--command-timeout',
-    'domain_id': '--domain-id', 'controller': '--controller', 'design': '--controller',
+    'domain_id': '--domain-id', 'namespace': '--namespace',
+    'controller': '--controller', 'design': '--controller',
     'recovery_after': '--recovery-after', 'compute_slowdown': '--compute-slowdown',
 }
 
@@ -175,6 +177,10 @@ def parser() -> argparse.ArgumentParser:
                         'overrides when needed; default), observe (reports only), off')
     r.add_argument('--domain-id', type=int, default=None,
                    help='ROS_DOMAIN_ID (default: a free one in 1..100)')
+    r.add_argument('--namespace', default='',
+                   help="ROS namespace of the whole loop, e.g. boat1: /boat1/kite/state, "
+                        "/boat1/clock, ... (so several loops can share a domain; the same "
+                        "as --ros-args -r __ns:=/boat1)")
     r.add_argument('--auth', choices=AUTH_MODES, default='hmac',
                    help='hmac (default): states, commands and statuses signed with a '
                         'per-run key, anything else refused; off: no tags')
@@ -229,7 +235,8 @@ def config_from_args(args: argparse.Namespace) -> RunConfig:
                      monitor=args.monitor, auth=args.auth,
                      recovery_after=args.recovery_after,
                      compute_slowdown=args.compute_slowdown,
-                     domain_id=args.domain_id, plot=not args.no_plot,
+                     domain_id=args.domain_id, namespace=args.namespace,
+                     plot=not args.no_plot,
                      quiet=args.quiet or args.json)
 
 
@@ -242,13 +249,39 @@ def split_ros_args(argv: list[str]) -> tuple[list[str], list[str]]:
     return argv[:i], argv[i + 1:]
 
 
+def take_namespace(ros_args: list[str], namespace: str) -> tuple[list[str], str]:
+    """``ros_args`` without a namespace remapping (``-r __ns:=/boat1``), and the loop's
+    namespace: ``namespace`` (kite-run's ``--namespace``), else the remapping's; both
+    given and different is a SettingsError."""
+    rest: list[str] = []
+    found = None
+    i = 0
+    while i < len(ros_args):
+        arg = ros_args[i]
+        if arg in ('-r', '--remap') and i + 1 < len(ros_args) \
+                and ros_args[i + 1].startswith('__ns:='):
+            found = ros_args[i + 1][len('__ns:='):]
+            i += 2
+            continue
+        rest.append(arg)
+        i += 1
+    ns = check_namespace(namespace)
+    if found is not None:
+        theirs = check_namespace(found, 'namespace (-r __ns:=)')
+        if ns and theirs != ns:
+            raise SettingsError('namespace', f'{namespace!r} and __ns:={found}',
+                                'one namespace (--namespace or -r __ns:=, not two)')
+        ns = theirs
+    return rest, ns
+
+
 def main(argv: list[str] | None = None) -> None:
     own, ros_args = split_ros_args(list(sys.argv[1:] if argv is None else argv))
     args = parser().parse_args(own)
     stop_signals_as_interrupt()
     try:
         cfg = config_from_args(args)
-        cfg.ros_args = ros_args
+        cfg.ros_args, cfg.namespace = take_namespace(ros_args, cfg.namespace)
         if cfg.controller != args.controller and not cfg.quiet:
             print(f'kite-run: --solver {args.solver} --clock {args.clock}: {args.controller} '
                   f'runs on its fast path, {cfg.controller} (--solver design keeps the '

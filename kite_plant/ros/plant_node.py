@@ -150,17 +150,23 @@ class PlantNode(Node):
         self.Ts = Ts
 
         self.pub_clock = self.create_publisher(ClockMsg, topics.CLOCK, CONTROL_QOS)
-        self.pub_state = self.create_publisher(JointState, topics.STATE, SAMPLE_QOS)
-        self.pub_position = self.create_publisher(PointStamped, topics.POSITION, SAMPLE_QOS)
-        self.pub_wind = self.create_publisher(Vector3Stamped, topics.WIND, SAMPLE_QOS)
-        self.pub_thrust = self.create_publisher(WrenchStamped, topics.THRUST, SAMPLE_QOS)
-        self.pub_status = self.create_publisher(DiagnosticArray, topics.PLANT_STATUS,
-                                                SAMPLE_QOS)
-        self.pub_diag = self.create_publisher(DiagnosticArray, topics.DIAGNOSTICS, SAMPLE_QOS)
-        self.sub_cmd = self.create_subscription(JointState, topics.STEERING_CMD,
+        self.pub_state = self.create_publisher(
+            JointState, topics.relative(topics.STATE), SAMPLE_QOS)
+        self.pub_position = self.create_publisher(
+            PointStamped, topics.relative(topics.POSITION), SAMPLE_QOS)
+        self.pub_wind = self.create_publisher(
+            Vector3Stamped, topics.relative(topics.WIND), SAMPLE_QOS)
+        self.pub_thrust = self.create_publisher(
+            WrenchStamped, topics.relative(topics.THRUST), SAMPLE_QOS)
+        self.pub_status = self.create_publisher(
+            DiagnosticArray, topics.relative(topics.PLANT_STATUS), SAMPLE_QOS)
+        self.pub_diag = self.create_publisher(
+            DiagnosticArray, topics.relative(topics.DIAGNOSTICS), SAMPLE_QOS)
+        self.sub_cmd = self.create_subscription(JointState, topics.relative(topics.STEERING_CMD),
                                                 self.on_command, CONTROL_QOS)
-        self.sub_beat = self.create_subscription(DiagnosticArray, topics.CONTROLLER_HEARTBEAT,
-                                                 self.on_heartbeat, CONTROL_QOS)
+        self.sub_beat = self.create_subscription(
+            DiagnosticArray, topics.relative(topics.CONTROLLER_HEARTBEAT),
+            self.on_heartbeat, CONTROL_QOS)
 
         self.wall = Clock(clock_type=ClockType.STEADY_TIME)
         self.started = False
