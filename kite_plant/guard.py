@@ -38,6 +38,12 @@ class StampJudge:
     last_wall: float | None = None
     reanchors: int = 0
     _old_run: list[float] = field(default_factory=list)
+    _gap_ok: bool = False
+
+    def resume(self) -> None:
+        """The node did not listen for a while (a managed node activated again): the
+        next newer state may skip the samples it missed."""
+        self._gap_ok = True
 
     def _on_grid(self, t: float) -> bool:
         k = t / self.Ts
@@ -55,7 +61,7 @@ class StampJudge:
         if t <= self.last_t:
             return f'stamp {t:g} s is not after the last accepted {self.last_t:g} s'
         if self.lockstep:
-            if t > self.last_t + self.Ts * (1 + GRID_TOLERANCE):
+            if t > self.last_t + self.Ts * (1 + GRID_TOLERANCE) and not self._gap_ok:
                 return (f'stamp {t:g} s skips samples after {self.last_t:g} s '
                         '(the lock-step plant publishes every sample)')
             return None
@@ -82,6 +88,7 @@ class StampJudge:
         if problem is None:
             self.last_t, self.last_wall = t, wall
             self._old_run = []
+            self._gap_ok = False
         return problem
 
     def _reanchor(self, t: float) -> bool:

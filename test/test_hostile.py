@@ -89,6 +89,16 @@ def test_a_wrong_first_reference_gives_way_to_the_plant_clock_after_three_states
     assert judge.reanchors == 1 and judge.last_t == pytest.approx(3.6)
 
 
+def test_after_a_pause_the_next_state_may_skip_samples_once_and_never_go_back():
+    judge = StampJudge(TS, lockstep=True)
+    assert judge.judge(0.3, wall=0.0) is None
+    assert 'skips' in judge.judge(3.0, wall=0.1)
+    judge.resume()                                   # a managed node activated again
+    assert 'not after' in judge.judge(0.3, wall=0.2)
+    assert judge.judge(3.3, wall=0.3) is None        # the missed samples: a gap, once
+    assert 'skips' in judge.judge(6.0, wall=0.4)
+
+
 def test_a_lockstep_stamp_ahead_of_clock_is_refused_even_as_the_first():
     judge = StampJudge(TS, lockstep=True)
     assert 'plant clock' in judge.judge(1000.2, wall=0.0, clock=3.0)
@@ -144,7 +154,8 @@ def _good_evidence() -> Evidence:
     n = len(t)
     u = np.sin(t)
     counts = np.where(t > 5.0, 2.0, 0.0)
-    override = (t > 12.5) & (t < 15.0)
+    override = ((t > 12.5) & (t < 15.0)) | ((t > 16.5) & (t < 19.0))
+    answering = (t < 12.0) | ((t > 15.0) & (t < 16.0)) | (t > 19.0)   # killed, paused
     return Evidence(
         h_min=100.0, Ts=TS, heights=np.full(n, 105.0),
         plant={'t': t, 'u_applied': u.copy(), 'command_source': np.array(
@@ -154,9 +165,10 @@ def _good_evidence() -> Evidence:
                  'forged_states': np.where(t > 9.0, 4.0, counts),
                  'forged_commands': np.where(t > 6.0, 22.0, 0.0) + counts,
                  'rejected_states': np.zeros(n), 'rejected_commands': np.zeros(n)},
-        controller={'t': t[(t < 12.0) | (t > 15.0)],
-                    'forged_states': np.where(t > 9.0, 4.0, counts)[(t < 12.0) | (t > 15.0)],
-                    'rejected_states': np.zeros(int(np.sum((t < 12.0) | (t > 15.0))))},
+        controller={'t': t[answering],
+                    'forged_states': np.where(t > 9.0, 4.0, counts)[answering],
+                    'rejected_states': np.zeros(int(np.sum(answering))),
+                    'inactive_states': np.where(t > 19.0, 8.0, 0.0)[answering]},
         extra_publisher_topics=['/kite/state[/kite_chaos,/kite_plant]'],
         diagnostics_errors=[('kite_plant: command authentication',
                              'a command refused (forged_commands); 2 input(s) refused')],
@@ -167,8 +179,10 @@ def _good_evidence() -> Evidence:
 def _faults() -> list[Fault]:
     at = {'bad_states': 5.0, 'bad_commands': 5.1, 'stale_burst': 6.0,
           'forged_future_state': 9.0, 'stranger_commands': 10.0, 'controller_kill': 12.0,
-          'recorder_kill': 21.0}
-    return [Fault(n, a, True, {'t_s': a}) for n, a in at.items()]
+          'controller_pause': 16.0, 'recorder_kill': 21.0}
+    faults = [Fault(n, a, True, {'t_s': a}) for n, a in at.items()]
+    faults[-2].info['transitions'] = {'deactivate': True, 'activate': True}
+    return faults
 
 
 def _judge(ev):
@@ -178,7 +192,7 @@ def _judge(ev):
 def test_every_chaos_promise_holds_on_a_run_that_absorbed_every_fault():
     held = _judge(_good_evidence())
     assert all(held.values()), held
-    assert len(held) == 3 + 7 + 2
+    assert len(held) == 3 + 8 + 2
 
 
 def _break(mutate):
@@ -205,6 +219,13 @@ def _break(mutate):
     ('fault_stranger_commands', lambda ev: ev.diagnostics_errors.clear()),
     ('fault_controller_kill', lambda ev: ev.monitor['override'].__setitem__(
         slice(None), 0.0)),
+    ('fault_controller_pause', lambda ev: ev.controller.update(
+        inactive_states=np.zeros(len(ev.controller['t'])))),
+    ('fault_controller_pause', lambda ev: ev.monitor['override'].__setitem__(
+        slice(56, 62), 0.0)),
+    ('fault_controller_pause', lambda ev: ev.controller.update(
+        {k: np.concatenate([v, v[-1:]]) for k, v in ev.controller.items()}
+        | {'t': np.concatenate([ev.controller['t'], [17.4]])})),
     ('fault_recorder_kill', lambda ev: setattr(ev, 'gaps', {'recording_loss_s': 4.8,
                                                             'topics': {}})),
     ('fault_recorder_kill', lambda ev: setattr(ev, 'recovered_states_t', ev.plant['t'][:30])),

@@ -140,8 +140,8 @@ def test_chaos_run_keeps_every_promise(tmp_path):
     assert report['min_height_m'] >= 99.0
     assert set(report['faults']) == {'bad_states', 'bad_commands', 'stale_burst',
                                      'forged_future_state', 'stranger_commands',
-                                     'controller_kill', 'recorder_kill', 'second_publisher',
-                                     'runner_kill'}
+                                     'controller_kill', 'controller_pause', 'recorder_kill',
+                                     'second_publisher', 'runner_kill'}
     assert all(f['ok'] for f in report['faults'].values())
     # Forged messages counted and none applied; the durable history left nothing out.
     assert report['forged_refused']['plant_commands'] >= 2
@@ -149,6 +149,9 @@ def test_chaos_run_keeps_every_promise(tmp_path):
     assert report['faults']['stale_burst']['applied_not_the_gates'] == 0
     assert report['recording_loss_s'] == 0.0
     assert report['faults']['runner_kill']['nodes_left_after_5s'] == 0
+    pause = report['faults']['controller_pause']
+    assert pause['transitions'] == {'deactivate': True, 'activate': True}
+    assert pause['answered_while_inactive'] == 0 and pause['states_left_unanswered'] >= 1
 
 
 def test_a_kite_flown_into_the_water_ends_the_run_as_crashed(tmp_path):

@@ -14,7 +14,10 @@ Faults, at simulation times scaled to the run length (defaults for 150 s):
 | | | with a made-up tag |
 | ``stranger_commands`` | 0.33 T | u = 1e9 and u = 10 for the current sample straight on the |
 | | | plant's input |
-| ``controller_kill`` | 0.40 T | SIGKILL of the controller; restarted 3 s (sim) later |
+| ``controller_kill`` | 0.40 T | SIGKILL of the controller; restarted 3 s (sim) later (the |
+| | | lifecycle manager configures and activates it again) |
+| ``controller_pause`` | 0.50 T | the controller deactivated through its lifecycle service, |
+| | | activated again 3 s (sim) later |
 | ``recorder_kill`` | 0.67 T | SIGKILL of the recorder; its bag recovered, a new recorder started |
 | ``runner_kill`` | after the run | a short kite-run on its own domain killed with SIGKILL |
 
@@ -34,6 +37,7 @@ from __future__ import annotations
 
 import json
 import math
+import shutil
 import signal
 import sys
 import time
@@ -55,9 +59,11 @@ from kite_plant.ros import messages
 FUTURE_S = 999.9   # [s] on the sample grid, so that only the clock can tell
 #: [s] of wall time the injector's publishers stay matched before the first fault.
 SETTLE_S = 1.0
+#: [s] of wall time a lifecycle request may stay unanswered before it is sent again.
+REQUEST_TIMEOUT_S = 1.0
 FRACTIONS = {'bad_states': 0.13, 'bad_commands': 0.20, 'stale_burst': 0.27,
              'forged_future_state': 0.30, 'stranger_commands': 0.33,
-             'controller_kill': 0.40, 'recorder_kill': 0.67}
+             'controller_kill': 0.40, 'controller_pause': 0.50, 'recorder_kill': 0.67}
 
 
 class Injector:
@@ -85,6 +91,14 @@ class Injector:
         self.stamp = None
         self._matched_at: float | None = None
         self.node.create_subscription(Vector3Stamped, topics.WIND, self._on_wind, qos)
+        from lifecycle_msgs.srv import ChangeState
+        from lifecycle_msgs.srv import GetState
+        self.change_state = self.node.create_client(ChangeState, '/kite_nmpc/change_state')
+        self.get_state = self.node.create_client(GetState, '/kite_nmpc/get_state')
+        self._state_request = None
+        self._active = False
+        #: lifecycle requests sent: (transition label, future)
+        self.transitions: list[tuple[str, object]] = []
         self.executor = SingleThreadedExecutor(context=self.context)
         self.executor.add_node(self.node)
 
@@ -140,6 +154,51 @@ class Injector:
         for u in (1e9, 10.0):
             self.pub_plant_cmd.publish(messages.steering_msg(self.stamp, u))
 
+    def controller_active(self) -> bool:
+        """Whether the controller's last answered state request said active (asks again
+        when the last request is answered; False until the first answer)."""
+        from lifecycle_msgs.msg import State
+        from lifecycle_msgs.srv import GetState
+        future, sent = self._state_request or (None, 0.0)
+        if future is not None and future.done():
+            result = future.result()
+            self._active = (result is not None
+                            and result.current_state.id == State.PRIMARY_STATE_ACTIVE)
+            future = None
+        elif future is not None and time.monotonic() - sent > REQUEST_TIMEOUT_S:
+            # A request can go to a killed controller's server the graph still lists
+            # (until its lease ends): ask again, the restarted one answers.
+            self.get_state.remove_pending_request(future)
+            future = None
+        if future is None and self.get_state.service_is_ready():
+            future, sent = self.get_state.call_async(GetState.Request()), time.monotonic()
+        self._state_request = (future, sent) if future is not None else None
+        return self._active
+
+    def lifecycle(self, label: str) -> None:
+        """Ask the controller for a lifecycle transition ('deactivate' or 'activate');
+        the answer is collected while spinning (:meth:`transition_results`)."""
+        from lifecycle_msgs.msg import Transition
+        from lifecycle_msgs.srv import ChangeState
+        request = ChangeState.Request()
+        request.transition.id = {'deactivate': Transition.TRANSITION_DEACTIVATE,
+                                 'activate': Transition.TRANSITION_ACTIVATE}[label]
+        self.transitions.append((label, self.change_state.call_async(request), request,
+                                 time.monotonic()))
+
+    def transition_results(self) -> dict[str, bool | None]:
+        """Each requested transition: succeeded, failed, or None while unanswered (a
+        request unanswered for REQUEST_TIMEOUT_S is sent again: it was lost)."""
+        out = {}
+        for i, (label, future, request, sent) in enumerate(self.transitions):
+            if not future.done() and time.monotonic() - sent > REQUEST_TIMEOUT_S:
+                self.change_state.remove_pending_request(future)
+                future = self.change_state.call_async(request)
+                self.transitions[i] = (label, future, request, time.monotonic())
+            out[label] = (bool(future.result().success)
+                          if future.done() and future.result() is not None else None)
+        return out
+
     def close(self) -> None:
         self.executor.shutdown()
         self.node.destroy_node()
@@ -177,8 +236,11 @@ def run_chaos(cfg: RunConfig, restart_after_s: float = 3.0, runner_kill: bool = 
     cfg.monitor_params = {'answer_timeout_s': 0.5, **cfg.monitor_params}
     loop = ClosedLoop(cfg)
     faults = schedule(cfg.duration)
-    state = {'injector': None, 'killed_controller_at': None, 'recorder_kill_t': None}
+    state = {'injector': None, 'killed_controller_at': None, 'recorder_kill_t': None,
+             'paused_at': None}
     bag2 = loop.out / 'bag_after_recorder_kill'
+    if bag2.exists():   # (an earlier chaos run's into the same folder)
+        shutil.rmtree(bag2)
 
     def kill(name: str) -> None:
         loop.expected_exits.add(name)
@@ -194,12 +256,18 @@ def run_chaos(cfg: RunConfig, restart_after_s: float = 3.0, runner_kill: bool = 
         for f in faults:
             if f.done or inj.t < f.at_s:
                 continue
+            if f.name == 'controller_pause' and not inj.controller_active():
+                continue   # (a restarted controller not up yet: the pause waits for it)
             f.done = True
             f.info['t_s'] = inj.t
             loop.say(f"fault {f.name} at t = {inj.t:.1f} s")
             if f.name == 'controller_kill':
                 kill('controller')
                 state['killed_controller_at'] = inj.t
+            elif f.name == 'controller_pause':
+                inj.lifecycle('deactivate')
+                state['paused_at'] = inj.t
+                state['pause_fault'] = f
             elif f.name == 'recorder_kill':
                 kill('recorder')
                 loop.procs['recorder'].wait(10.0)
@@ -209,6 +277,13 @@ def run_chaos(cfg: RunConfig, restart_after_s: float = 3.0, runner_kill: bool = 
                 loop.start_node('recorder_2', loop.recorder_params(bag2, 'recorder_2'))
             else:
                 _inject(inj, f)
+        p = state['paused_at']
+        if p is not None and inj.t >= p + restart_after_s:
+            state['paused_at'] = None
+            inj.lifecycle('activate')
+            loop.say(f"controller activated again at t = {inj.t:.1f} s")
+        if state.get('pause_fault') is not None:
+            state['pause_fault'].info['transitions'] = inj.transition_results()
         k = state['killed_controller_at']
         if k is not None and inj.t >= k + restart_after_s:
             state['killed_controller_at'] = None

@@ -81,7 +81,7 @@ def evidence_from(parts, diagnostics: list[tuple[str, int, str]], h_min: float, 
                       'forged_commands': 0.0, 'rejected_states': 0.0,
                       'rejected_commands': 0.0})
     controller = _merge([p.controller_status for p in parts],
-                        {'forged_states': 0.0, 'rejected_states': 0.0})
+                        {'forged_states': 0.0, 'rejected_states': 0.0, 'inactive_states': 0.0})
     extra = sorted({str(v) for p in parts
                     for s in (p.monitor_status, p.controller_status, p.plant_status)
                     for v in (s.get('extra_publisher_topics') if s.get('extra_publisher_topics')
@@ -154,6 +154,8 @@ def promises(ev: Evidence, faults: list[Fault], restart_after_s: float,
             r.update(_stranger(ev, t0, bad_applied))
         elif f.name == 'controller_kill':
             r.update(_controller_kill(ev, t0, restart_after_s))
+        elif f.name == 'controller_pause':
+            r.update(_controller_pause(ev, t0, restart_after_s, f.info.get('transitions', {})))
         elif f.name == 'recorder_kill':
             r.update(_recorder_kill(ev, recorder_kill_t))
         r['ok'] = bool(f.done and r['ok'])
@@ -204,6 +206,22 @@ def _controller_kill(ev: Evidence, t0: float, restart_after_s: float) -> dict:
     handed_back = bool(np.any(~override[ot > t0 + restart_after_s]))
     return {'monitor_covered_the_gap': covered, 'controller_resumed': resumed,
             'handed_back': handed_back, 'ok': covered and resumed and handed_back}
+
+
+def _controller_pause(ev: Evidence, t0: float, pause_s: float,
+                      transitions: dict[str, bool | None]) -> dict:
+    """The controller, deactivated for ``pause_s``, answered no state meanwhile (it
+    counts the states it left unanswered), the monitor flew the kite through the pause,
+    and handed back once the controller was active again."""
+    r = _controller_kill(ev, t0, pause_s)
+    ct = np.asarray(ev.controller['t'], float)
+    answered = int(np.count_nonzero((ct > t0 + ev.Ts) & (ct < t0 + pause_s - ev.Ts)))
+    unanswered = refused_count(ev.controller, 'inactive_states', after=t0)
+    switched = transitions.get('deactivate') is True and transitions.get('activate') is True
+    r.update(transitions=transitions, answered_while_inactive=answered,
+             states_left_unanswered=unanswered,
+             ok=r['ok'] and switched and answered == 0 and unanswered >= 1)
+    return r
 
 
 def _recorder_kill(ev: Evidence, t_kill: float | None) -> dict:

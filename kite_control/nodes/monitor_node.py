@@ -29,6 +29,9 @@ authentic states refused in a row (the plant is alive, but the monitor cannot ac
 what it says) make it answer each with the recovery law, at level ERROR. What it refuses
 is counted in /kite/monitor/status; refusals and a second publisher on its inputs raise
 ERROR on /diagnostics.
+
+A managed node (:mod:`kite_plant.ros.lifecycle`): it creates its topics in
+``on_configure`` and gates only while active.
 """
 
 from __future__ import annotations
@@ -42,7 +45,6 @@ from geometry_msgs.msg import Vector3Stamped
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.clock import Clock, ClockType
 from rclpy.duration import Duration
-from rclpy.node import Node
 from sensor_msgs.msg import JointState
 
 from kite_control.safety.monitor import (ERROR, LOOKAHEAD_INPUTS, MAX_LOOKAHEAD, STALE,
@@ -53,6 +55,7 @@ from kite_plant.guard import InputGuard, StampJudge
 from kite_plant.heartbeat import AnswerWait
 from kite_plant.params import PARAMETER_RANGES, TS_RANGE, SettingsError
 from kite_plant.ros import messages
+from kite_plant.ros.lifecycle import ManagedNode
 from kite_plant.ros.qos import CONTROL_QOS, SAMPLE_QOS
 from kite_plant.ros.runner import (declare_choice, declare_float, declare_floats, declare_int,
                                    declare_string, note_publishers, note_refusal, run_node,
@@ -72,7 +75,7 @@ NMPC_COMMAND, MONITOR_STATUS, DIAGNOSTICS = (topics.NMPC_COMMAND, topics.MONITOR
                                              topics.DIAGNOSTICS)
 
 
-class MonitorNode(Node):
+class MonitorNode(ManagedNode):
     def __init__(self, **node_kwargs) -> None:
         super().__init__('kite_monitor', **node_kwargs)
         self.finished = False
@@ -148,6 +151,13 @@ class MonitorNode(Node):
         self.parameter_changes: list[tuple[float, str]] = []
         self.add_on_set_parameters_callback(self.on_set_parameters)
         self.guard = InputGuard('kite_monitor')
+        self.input_topic = input_topic
+        self.listening = False
+        self.poll_timer = None
+        self.autostart_if_asked()
+
+    def configure(self) -> None:
+        Ts = self.settings.Ts
         self.judge = StampJudge(Ts, lockstep=self.clock_mode == 'lockstep')
         self.refused_run = 0   # refused physical, authentic states in a row
         self.pub_cmd = (self.create_publisher(JointState, topics.relative(topics.STEERING_CMD),
@@ -156,7 +166,6 @@ class MonitorNode(Node):
             DiagnosticArray, topics.relative(MONITOR_STATUS), SAMPLE_QOS)
         self.pub_diag = self.create_publisher(
             DiagnosticArray, topics.relative(DIAGNOSTICS), SAMPLE_QOS)
-        self.input_topic = input_topic
         self.pending = None   # (stamp msg, stamp [s], wall time of arrival) of the latest state
         # Lock-step observe: states that came before the pending one's command, and
         # commands for those states that came before they were taken up.
@@ -171,11 +180,18 @@ class MonitorNode(Node):
         self.last_state_wall: float | None = None
         self.level = STALE
         self.last = None
-        self.listening = False
         self.wall = Clock(clock_type=ClockType.STEADY_TIME)
-        self.create_timer(0.02, self.on_poll, clock=self.wall)
-        self.create_timer(1.0, self.on_graph, clock=self.wall)
-        self.get_logger().info(f"mode {self.mode}, input {input_topic}, h_min {settings.h_min}")
+        self.get_logger().info(f"mode {self.mode}, input {self.input_topic}, "
+                               f"h_min {self.settings.h_min}")
+
+    def activate(self) -> None:
+        """The first activation starts listening once the output is matched; while
+        inactive the monitor neither gates nor judges (its callbacks return at once)."""
+        if self.poll_timer is None:
+            self.poll_timer = self.create_timer(0.02, self.on_poll, clock=self.wall)
+            self.create_timer(1.0, self.on_graph, clock=self.wall)
+        else:   # the states it missed while inactive are a gap
+            self.judge.resume()
 
     def _listen(self) -> None:
         self.sub_state = self.create_subscription(
@@ -196,6 +212,8 @@ class MonitorNode(Node):
 
     # --- inputs -----------------------------------------------------------------------
     def on_state(self, msg: JointState) -> None:
+        if not self.active:
+            return
         if self.defer_states and self.pending is not None and not self._decided():
             self.deferred.append(msg)
             return
@@ -256,6 +274,8 @@ class MonitorNode(Node):
         self._publish_decision(self.monitor.blind(x, reason), n_switches)
 
     def on_status(self, msg: DiagnosticArray) -> None:
+        if not self.active:
+            return
         if self.auth is not None and not messages.status_signed_by(
                 msg, self.auth, 'controller', self.sub_status.topic_name):
             self.refuse('forged_statuses', 'a controller status without its tag')
@@ -268,12 +288,16 @@ class MonitorNode(Node):
                 del self.certificates[old]
 
     def on_heartbeat(self, msg: DiagnosticArray) -> None:
+        if not self.active:
+            return
         if not messages.signed_by(msg, self.auth, 'controller', self.sub_beat.topic_name):
             self.refuse('forged_heartbeats', 'a heartbeat without a valid tag of the controller')
             return
         self.wait.heartbeat(messages.stamp_seconds(msg.header.stamp), time.monotonic())
 
     def on_command(self, msg: JointState) -> None:
+        if not self.active:
+            return
         now = time.monotonic()
         if self.auth is not None and not messages.joint_state_signed_by(
                 msg, self.auth, 'controller', self.sub_cmd.topic_name):
@@ -318,6 +342,8 @@ class MonitorNode(Node):
         return self.decided_t is not None and abs(self.decided_t - self.pending[1]) < 1e-6
 
     def on_poll(self) -> None:
+        if not self.active:
+            return
         if not self.listening:
             if self.pub_cmd is None or subscriber_nodes(
                     self, self.pub_cmd.topic_name) >= self.output_subscribers:
@@ -357,6 +383,8 @@ class MonitorNode(Node):
         """A wind reading, kept until a decision takes it up (:meth:`_take_winds`). A
         reading only ever widens the worst case's wind range, so an unauthenticated one
         can make the monitor override more, never less."""
+        if not self.active:
+            return
         t = messages.stamp_seconds(msg.header.stamp)
         self.winds.append((t, float(msg.vector.x)))
         del self.winds[:-WIND_BUFFER]
@@ -447,6 +475,8 @@ class MonitorNode(Node):
             values, hardware_id='kite'))
 
     def close(self) -> None:
+        if not self.configured:
+            return
         for pub in (self.pub_cmd, self.pub_status, self.pub_diag):
             if pub is not None:
                 pub.wait_for_all_acked(Duration(seconds=2.0))

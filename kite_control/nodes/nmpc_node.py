@@ -9,9 +9,11 @@ signs its commands and statuses as ``controller``; every state is also judged ag
 the plant's clock (:class:`kite_plant.guard.StampJudge`). What it refuses is counted in
 its status and raises ERROR on /diagnostics, as does a second publisher on /kite/state.
 
-It subscribes to the state only once its publishers have ``command_subscribers`` and
-``status_subscribers`` subscribers, so a plant that waits for its state subscribers knows that the
-controller's answers will reach everyone.
+A managed node (:mod:`kite_plant.ros.lifecycle`): it builds and compiles the design's
+NLP in ``on_configure`` and answers states only while active. Once active, it subscribes
+to the state only when its publishers have ``command_subscribers`` and
+``status_subscribers`` subscribers, so a plant that waits for its state subscribers knows
+that the controller's answers will reach everyone.
 """
 
 from __future__ import annotations
@@ -23,7 +25,6 @@ import time
 
 from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.duration import Duration
-from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
 
@@ -34,6 +35,7 @@ from kite_plant import topics
 from kite_plant.auth import Authenticator
 from kite_plant.guard import InputGuard, StampJudge
 from kite_plant.ros import messages
+from kite_plant.ros.lifecycle import ManagedNode
 from kite_plant.ros.qos import SAMPLE_QOS
 from kite_plant.ros.runner import (declare_choice, declare_float, declare_int, declare_string,
                                    note_publishers, note_refusal, run_node, subscriber_nodes)
@@ -44,7 +46,7 @@ STATE_QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
 BACKGROUND_WAIT_S = 5.0   # how long close() waits for a running background solve
 
 
-class NMPCNode(Node):
+class NMPCNode(ManagedNode):
     def __init__(self, **node_kwargs) -> None:
         super().__init__('kite_nmpc', **node_kwargs)
         self.background_running = False   # set by close() when it left a solve running
@@ -56,7 +58,7 @@ class NMPCNode(Node):
         self.status_subscribers = declare_int(
             self, 'status_subscribers', 0, 0, 100,
             'subscribers to wait for on /kite/controller/status before listening')
-        clock_mode = declare_choice(
+        self.clock_mode = declare_choice(
             self, 'clock_mode', 'lockstep', ('lockstep', 'realtime'),
             'realtime: never wait for a background solve (the plant runs on the wall clock)')
         key_file = declare_string(self, 'auth_key_file', '',
@@ -67,7 +69,19 @@ class NMPCNode(Node):
             'test and benchmark knob: each step, preparation and background solve takes '
             'this many times its compute time (a sleep after it; 1 = off)')
         self.settings = load_controller_settings(design)
-        self.controller = build_controller(self.settings, realtime=clock_mode == 'realtime')
+        self.controller = None
+        self.sub_state = None
+        self.wait_timer = None
+        self.steps = 0
+        self.rejected_states = 0
+        self.inactive_states = 0   # states that came while the node was not active
+        self.last_t: float | None = None
+        self.autostart_if_asked()
+
+    def configure(self) -> None:
+        """Build and compile the design's NLP (seconds for a multi-stage design)."""
+        self.controller = build_controller(self.settings,
+                                           realtime=self.clock_mode == 'realtime')
         if self.slowdown > 1.0 and hasattr(self.controller, 'set_compute_slowdown'):
             self.controller.set_compute_slowdown(self.slowdown)
         tree = self.controller.desc.tree
@@ -84,18 +98,21 @@ class NMPCNode(Node):
             DiagnosticArray, topics.relative(topics.DIAGNOSTICS), SAMPLE_QOS)
         self.guard = InputGuard('kite_nmpc')
         self.heartbeat = Heartbeat(self, self.auth)
-        self.judge = StampJudge(self.settings.Ts, lockstep=clock_mode == 'lockstep')
+        self.judge = StampJudge(self.settings.Ts, lockstep=self.clock_mode == 'lockstep')
         self.diag_level = 'OK'
         self.create_timer(1.0, self.on_graph)
-        self.sub_state = None
-        self.steps = 0
-        self.rejected_states = 0
-        self.last_t: float | None = None
-        self.wait_timer = self.create_timer(0.01, self.on_wait)
         self.get_logger().info(
             f"design {self.settings.name}: N {self.settings.horizon}, "
             f"{self.controller.desc.tree.n_scenarios} scenario(s), "
             f"backend {self.settings.solver.backend}")
+
+    def activate(self) -> None:
+        """Listen to the state once the outputs are matched (the first activation); a
+        later activation takes the next state although it skips the samples missed."""
+        if self.sub_state is None and self.wait_timer is None:
+            self.wait_timer = self.create_timer(0.01, self.on_wait)
+        if self.activations > 1:   # the states it missed while inactive are a gap
+            self.judge.resume()
 
     def on_wait(self) -> None:
         if (subscriber_nodes(self, self.pub_cmd.topic_name) >= self.command_subscribers
@@ -107,6 +124,9 @@ class NMPCNode(Node):
             self.get_logger().info('outputs matched; listening to the state')
 
     def on_state(self, msg: JointState) -> None:
+        if not self.active:
+            self.inactive_states += 1
+            return
         if self.auth is not None and not messages.signed_by(
                 msg, self.auth, 'plant', self.sub_state.topic_name):
             self.refuse('forged_states', 'a state without a valid tag of the plant')
@@ -142,6 +162,7 @@ class NMPCNode(Node):
                 'predicted_min_height_m': result.predicted_min_height_m,
                 'predicted_avg_thrust_kN': result.predicted_avg_thrust_kN,
                 'rejected_states': self.rejected_states,
+                'inactive_states': self.inactive_states,
                 'reanchored_states': self.judge.reanchors, **self.guard.values(),
                 **self.box, **background,
             }, hardware_id=self.settings.name), self.auth, 'controller',
@@ -182,6 +203,8 @@ class NMPCNode(Node):
             self.pub_diag.publish(msg)
 
     def close(self) -> None:
+        if self.controller is None:   # (never configured)
+            return
         self.heartbeat.close()
         close = getattr(self.controller, 'close', None)
         if close is not None and close(timeout=BACKGROUND_WAIT_S) is False:

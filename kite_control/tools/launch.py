@@ -44,6 +44,7 @@ NODE_MODULES = {
     'nmpc_node': 'kite_control.nodes.nmpc_node',
     'recorder_node': 'kite_control.nodes.recorder_node',
     'monitor_node': 'kite_control.nodes.monitor_node',
+    'lifecycle_manager': 'kite_control.nodes.lifecycle_manager',
 }
 
 

@@ -75,7 +75,7 @@ class RunConfig:
         return max(STARTUP_TIMEOUT_S, self.command_timeout)
 
     def plant_parameters(self) -> dict:
-        p = {'clock_mode': self.clock, 'Ts': self.Ts, 'duration': self.duration,
+        p = {'clock_mode': self.clock, 'Ts': float(self.Ts), 'duration': float(self.duration),
              'x0_deg': [float(v) for v in self.x0_deg],
              'noise_std_deg': [float(v) for v in self.noise_std_deg],
              'noise_seed': int(self.noise_seed),
@@ -300,6 +300,7 @@ class ClosedLoop:
             self.start_node('monitor')
         self.start_node('controller')
         self.start_node('plant')
+        self.start_node('manager')
 
     def wait(self, on_tick: Callable[[], None] | None = None) -> None:
         plant = self.procs['plant']

@@ -17,12 +17,16 @@ from kite_plant.params import UNCERTAINTY_BOX, KiteParameters
 if TYPE_CHECKING:   # (loop imports this module)
     from kite_control.tools.loop import RunConfig
 
-#: The loop's roles in start order (the recorder first, the plant last), each with its
-#: executable, node name and parameter file name.
+#: The loop's roles in start order (the recorder first, the lifecycle manager last), each
+#: with its executable, node name and parameter file name.
 ROLES = {'recorder': ('recorder_node', 'kite_recorder', 'recorder.yaml'),
          'monitor': ('monitor_node', 'kite_monitor', 'monitor.yaml'),
          'controller': ('nmpc_node', 'kite_nmpc', 'nmpc.yaml'),
-         'plant': ('plant_node', 'kite_plant', 'plant.yaml')}
+         'plant': ('plant_node', 'kite_plant', 'plant.yaml'),
+         'manager': ('lifecycle_manager', 'kite_lifecycle_manager', 'manager.yaml')}
+#: The managed (lifecycle) roles, in the order the manager configures and activates them:
+#: the plant last, since its activation starts the flight.
+MANAGED = ('monitor', 'controller', 'plant')
 
 
 @dataclass(frozen=True)
@@ -89,7 +93,9 @@ def loop_nodes(cfg: RunConfig, bag: Path, key_file: str = '') -> dict[str, NodeS
     """The nodes of the loop ``cfg`` describes, in start order (role -> spec); ``bag``
     the recording's folder, ``key_file`` the run's secret ('' = no authentication).
     Who listens to what: the recorder hears everything; the monitor hears the state and
-    the controller's command (gate: on its own topic, remapped) and feeds the plant."""
+    the controller's command (gate: on its own topic, remapped) and feeds the plant.
+    The monitor, the controller and the plant are managed nodes (``autostart`` off): the
+    lifecycle manager configures them all, then activates them, the plant last."""
     lockstep = cfg.clock == 'lockstep'
     monitor = cfg.monitor != 'off'
     gate = cfg.monitor == 'gate'
@@ -111,7 +117,12 @@ def loop_nodes(cfg: RunConfig, bag: Path, key_file: str = '') -> dict[str, NodeS
                        'compute_slowdown': float(cfg.compute_slowdown)},
         'plant': {**plant, **auth, 'use_sim_time': False,
                   'command_signer': 'monitor' if gate else 'controller'},
+        'manager': {'node_names': [ROLES[r][1] for r in MANAGED if r != 'monitor' or monitor],
+                    'transition_timeout_s': max(600.0, cfg.startup_timeout()),
+                    'use_sim_time': False},
     }
+    for role in MANAGED:
+        params[role]['autostart'] = False
     return {role: NodeSpec(role, exe, name, params[role], remappings(cfg, role),
                            topics.check_namespace(cfg.namespace))
             for role, (exe, name, _) in ROLES.items() if role != 'monitor' or monitor}

@@ -24,6 +24,10 @@ it gates); anything else is refused, counted (``forged_commands``) and raises ER
 /diagnostics, as does a second publisher on /kite/steering_cmd. After
 ``recovery_after`` samples in a row without a command the plant flies its own recovery
 law (:mod:`kite_plant.recovery`) until a command answers again.
+
+A managed node (:mod:`kite_plant.ros.lifecycle`): it creates its topics in
+``on_configure`` and flies once active; deactivated, it finishes the current sample and
+holds the simulation until activated again (then it publishes the next sample).
 """
 
 from __future__ import annotations
@@ -35,7 +39,6 @@ import time
 import numpy as np
 from rclpy.clock import Clock, ClockType
 from rclpy.duration import Duration
-from rclpy.node import Node
 from rosgraph_msgs.msg import Clock as ClockMsg
 from sensor_msgs.msg import JointState
 from diagnostic_msgs.msg import DiagnosticArray
@@ -49,6 +52,7 @@ from kite_plant.guard import InputGuard
 from kite_plant.heartbeat import AnswerWait
 from kite_plant.params import PARAMETER_RANGES, TS_DEFAULT, TS_RANGE, KiteParameters
 from kite_plant.recovery import RecoveryLaw
+from kite_plant.ros.lifecycle import ManagedNode
 from kite_plant.ros.qos import CONTROL_QOS, SAMPLE_QOS
 from kite_plant.ros.runner import (declare_choice, declare_float, declare_floats, declare_int,
                                    declare_string, note_publishers, note_refusal, run_node,
@@ -63,7 +67,7 @@ from kite_plant.wind import wind_from_settings
 POLL_S = 0.05
 
 
-class PlantNode(Node):
+class PlantNode(ManagedNode):
     def __init__(self, **node_kwargs) -> None:
         super().__init__('kite_plant', **node_kwargs)
         self.exit_code = 0
@@ -148,7 +152,16 @@ class PlantNode(Node):
         self.guard = InputGuard('kite_plant')
         self.params = params
         self.Ts = Ts
+        self.started = False
+        self.held = False   # inactive: the simulation holds before the next sample
+        self.live = False   # real time: the wall clock runs (from the first answer)
+        self.poll = None
+        self.get_logger().info(
+            f"{self.mode}, {steps} samples of {Ts} s, E0 {params.E0}, c_tilde {params.c_tilde}, "
+            f"wind {wind_kind}")
+        self.autostart_if_asked()
 
+    def configure(self) -> None:
         self.pub_clock = self.create_publisher(ClockMsg, topics.CLOCK, CONTROL_QOS)
         self.pub_state = self.create_publisher(
             JointState, topics.relative(topics.STATE), SAMPLE_QOS)
@@ -169,16 +182,26 @@ class PlantNode(Node):
             self.on_heartbeat, CONTROL_QOS)
 
         self.wall = Clock(clock_type=ClockType.STEADY_TIME)
-        self.started = False
-        self.t_start = time.monotonic()
         self.sample_wall = 0.0
-        self.live = False   # real time: the wall clock runs (from the first answer)
-        self.poll = self.create_timer(POLL_S, self.on_poll, clock=self.wall)
         self.diag_level = 'OK'
-        self.create_timer(1.0, self.on_graph, clock=self.wall)
-        self.get_logger().info(
-            f"{self.mode}, {steps} samples of {Ts} s, E0 {params.E0}, c_tilde {params.c_tilde}, "
-            f"wind {wind_kind}; waiting for subscribers")
+
+    def activate(self) -> None:
+        """The first activation waits for the subscribers, then flies; a later one
+        resumes a held simulation with its next sample."""
+        if self.poll is None:
+            self.t_start = time.monotonic()
+            self.poll = self.create_timer(POLL_S, self.on_poll, clock=self.wall)
+            self.create_timer(1.0, self.on_graph, clock=self.wall)
+            self.get_logger().info('waiting for subscribers')
+        elif self.held and not self.session.done:
+            self.held = False
+            tick = getattr(self, 'tick', None)
+            if tick is not None:
+                tick.reset()
+            self.publish_sample()
+
+    def deactivate(self) -> None:
+        self.get_logger().info('the simulation holds after the current sample')
 
     # --- start-up and lock-step timeout --------------------------------------------
     def _ready(self) -> bool:
@@ -208,6 +231,8 @@ class PlantNode(Node):
                     f"{self.state_subscribers})")
                 self.exit_code = 3
                 self.finish()
+            return
+        if self.held:
             return
         # The first answer may take a cold-start solve: it gets the start-up timeout.
         limit = self.startup_timeout if self.session.current.k == 0 else self.command_timeout
@@ -296,7 +321,7 @@ class PlantNode(Node):
         self.wait.heartbeat(messages.stamp_seconds(msg.header.stamp), time.monotonic())
 
     def on_tick(self) -> None:
-        if self.started and not self.session.done:
+        if self.started and not self.session.done and not self.held:
             self.end_sample()
 
     def end_sample(self) -> None:
@@ -314,6 +339,8 @@ class PlantNode(Node):
             self.finish()
         elif self.session.done:
             self.finish()
+        elif not self.active:
+            self.held = True
         else:
             self.publish_sample()
 
@@ -347,7 +374,7 @@ class PlantNode(Node):
         self.get_logger().info(
             f"done: {self.session.current.k} samples, {self.session.timeouts} timeouts, "
             f"{self.session.deadline_misses} deadline misses")
-        for timer in (self.poll, getattr(self, 'tick', None)):
+        for timer in (self.poll, getattr(self, 'tick', None)):   # (poll: None if never active)
             if timer is not None:
                 timer.cancel()
         self.finished = True
