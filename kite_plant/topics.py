@@ -25,6 +25,8 @@ whole loop under ``/boat1`` (``/boat1/kite/state``, ``/boat1/clock``, ...).
   gating: the controller's command, remapped, before the monitor.
 - ``/kite/monitor/status`` (diagnostic_msgs/msg/DiagnosticArray), monitor: stamp = state
   decided; height, worst-case prediction, override.
+- ``/kite/estimate`` (diagnostic_msgs/msg/DiagnosticArray), estimator (``kite-run
+  --estimator on``): stamp = state folded in; state, E0, c_tilde, v0, covariance, NIS.
 - ``/diagnostics`` (diagnostic_msgs/msg/DiagnosticArray), monitor: 1 Hz and on every
   level change (OK, WARN, ERROR, STALE).
 """
@@ -46,6 +48,7 @@ CONTROLLER_STATUS = '/kite/controller/status'
 CONTROLLER_HEARTBEAT = '/kite/controller/heartbeat'
 NMPC_COMMAND = '/kite/nmpc/steering_cmd'
 MONITOR_STATUS = '/kite/monitor/status'
+ESTIMATE = '/kite/estimate'
 DIAGNOSTICS = '/diagnostics'
 
 #: topic -> ROS 2 message type name
@@ -61,6 +64,7 @@ TOPIC_TYPES: dict[str, str] = {
     CONTROLLER_HEARTBEAT: 'diagnostic_msgs/msg/DiagnosticArray',
     NMPC_COMMAND: 'sensor_msgs/msg/JointState',
     MONITOR_STATUS: 'diagnostic_msgs/msg/DiagnosticArray',
+    ESTIMATE: 'diagnostic_msgs/msg/DiagnosticArray',
     DIAGNOSTICS: 'diagnostic_msgs/msg/DiagnosticArray',
 }
 

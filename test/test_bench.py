@@ -60,6 +60,11 @@ def test_json_has_ours_for_both_designs_with_every_figure(report):
         assert d['solves_per_step_mean'] >= 1.0 and d['iterations_per_step_median'] >= 1
         assert d['retried_steps'] <= STEPS and 0.0 < d['evaluation_time_share'] < 1.0
     assert report['ours_paths']['ipopt'] == report['ours']
+    # The estimator's cost per sample, timed beside the IPOPT step in the same loop.
+    for name, e in report['estimator'].items():
+        assert e['samples'] == STEPS and 0.0 < e['median_s'] <= e['max_s']
+        assert e['median_over_ipopt_step'] == pytest.approx(
+            e['median_s'] / report['ours'][name]['median_s'])
     assert report['config']['steps'] == STEPS
     assert report['config']['true'] == {'E0': 5.0, 'c_tilde': 0.028}
 
@@ -78,6 +83,7 @@ def test_text_report_lists_each_design_and_the_missing_peer(report):
     assert 'standard_1    ours (IPOPT)' in text and 'multistage_1  ours (IPOPT)' in text
     assert 'no do-mpc ratio' in text and 'pip install .[bench]' in text
     assert 'warm-up solve at t = 0' in text
+    assert 'multistage_1 estimator (EKF, beside ours (IPOPT))' in text
 
 
 def test_fast_path_is_timed_or_its_absence_explained():

@@ -63,3 +63,61 @@ def test_bad_input_is_refused_by_name():
         EKFSettings(E0=100.0)
     with pytest.raises(SettingsError, match='r_state'):
         EKFSettings(r_state=(0.0, 0.1, 0.1))
+
+
+# ----------------------------------------------------------------- the online estimator
+
+def test_the_chi_square_quantile_matches_the_tables():
+    from kite_control.estimation.online import chi2_quantile_99
+    assert chi2_quantile_99(3) == pytest.approx(11.345, rel=3e-3)
+    assert chi2_quantile_99(60) == pytest.approx(88.379, rel=1e-3)
+
+
+def test_each_state_is_paired_with_the_input_applied_before_it_whatever_comes_first():
+    from kite_control.estimation.online import OnlineEstimator
+    plant = PlantSimulator(KiteParameters(**TRUE), wind_from_settings({'kind': 'constant',
+                                                                       'mean': 12.0}),
+                           x0=np.radians([20.0, 30.0, 0.0]))
+    inputs = [0.5 * math.sin(0.7 * k) for k in range(12)]
+    states = []
+    for u in inputs:
+        states.append((plant.current.t, plant.current.y))
+        plant.step(u)
+    in_order, swapped = OnlineEstimator(), OnlineEstimator()
+    a, b = [], []
+    for k, (t, y) in enumerate(states):
+        a += in_order.measured(t, y)
+        a += in_order.applied(t, inputs[k])
+        if k % 2:   # the input of sample k before its state, the state before the input
+            b += swapped.applied(t, inputs[k])
+            b += swapped.measured(t, y)
+        else:
+            b += swapped.measured(t, y)
+            b += swapped.applied(t, inputs[k])
+    assert [t for t, _ in a] == [t for t, _ in b] == [t for t, _ in states]
+    np.testing.assert_allclose(a[-1][1].p, b[-1][1].p, rtol=0, atol=1e-12)
+    assert in_order.measured(*states[5]) == []      # an old state changes nothing
+    assert in_order.samples == 12 and in_order.dropped == 0
+
+
+def test_a_filter_whose_model_does_not_fit_is_judged_inconsistent_and_never_confident():
+    """The prior says E0 = 5 +- 0.01 and c_tilde = 0.028 +- 1e-4 (no room to learn); the
+    plant has 6.5 and 0.012: the innovations grow and the NIS test fails."""
+    from kite_control.estimation.online import OnlineEstimator
+    plant = PlantSimulator(KiteParameters(**TRUE), wind_from_settings({'kind': 'constant',
+                                                                       'mean': 12.0}),
+                           x0=np.radians([20.0, 30.0, 0.0]))
+    ctrl = build_controller(load_controller_settings('standard_1'))
+    sure = OnlineEstimator(EKFSettings(prior_std=(0.01, 1e-4, 0.1), q_param=(0.0, 0.0, 0.0),
+                                       q_state=(1e-6, 1e-6, 1e-6)))
+    fair = OnlineEstimator()
+    for _ in range(60):
+        y, t = plant.current.y, plant.current.t
+        u = ctrl.step(y).u
+        for est in (sure, fair):
+            est.measured(t, y)
+            est.applied(t, u)
+        plant.step(u)
+    bad, good = sure.judgement(), fair.judgement()
+    assert not bad.consistent and not bad.confident and bad.nis_mean > 10 * bad.nis_limit
+    assert good.consistent and good.nis_mean < good.nis_limit

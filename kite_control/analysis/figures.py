@@ -160,7 +160,44 @@ def bag_figures(record: RunRecord, steps: int | None = None) -> dict[str, Any]:
     beats = np.asarray(record.plant_status.get('heartbeat_waits', np.zeros(0)), dtype=float)
     beats = beats[np.isfinite(beats)]
     figures['heartbeat_waits'] = int(beats.max()) if len(beats) else 0
+    if len(record.estimate):
+        figures['estimator'] = estimator_figures(record)
     return figures
+
+
+#: [s] the estimator's accuracy is reported from this time on (the issue's "after 30 s").
+ESTIMATOR_SETTLE_S = 30.0
+
+
+def estimator_figures(record: RunRecord) -> dict[str, Any]:
+    """How close the estimates came to the true plant (the plant status's E0 and
+    c_tilde, and its wind v0, at each estimate's stamp): the absolute errors at
+    ESTIMATOR_SETTLE_S (or the first estimate after it) and at the end, the median error
+    from then on, the share of estimates from then on that were confident and
+    consistent, and the filter's median cost per sample [s]."""
+    est, plant = record.estimate, record.plant_status
+    t = np.asarray(est.t, dtype=float)
+    out: dict[str, Any] = {'estimates': int(len(t))}
+    later = t >= ESTIMATOR_SETTLE_S
+    for name in ('E0', 'c_tilde', 'v0'):
+        truth_t = np.asarray(plant.t, dtype=float)
+        truth = np.asarray(plant.get(name, np.full(len(truth_t), np.nan)), dtype=float)
+        if not len(truth_t):
+            continue
+        true_at = np.interp(t, truth_t, truth)
+        err = np.abs(np.asarray(est.get(name), dtype=float) - true_at)
+        out[f'{name}_abs_error'] = {
+            'at_30s': float(err[later][0]) if later.any() else None,
+            'end': float(err[-1]),
+            'median_after_30s': float(np.median(err[later])) if later.any() else None}
+    for flag in ('confident', 'consistent'):
+        v = np.asarray(est.get(flag, np.zeros(len(t))), dtype=float)
+        out[f'{flag}_share_after_30s'] = (float(np.mean(v[later] > 0.5)) if later.any()
+                                          else None)
+    cost = np.asarray(est.get('step_s', np.full(len(t), np.nan)), dtype=float)
+    cost = cost[np.isfinite(cost)]
+    out['step_s_median'] = float(np.median(cost)) if len(cost) else None
+    return out
 
 
 # ----------------------------------------------------------------------------- plots

@@ -29,7 +29,7 @@ from kite_plant.status import status_values
 
 #: Plant status keys and their types (kite_plant plant node).
 PLANT_STATUS_KEYS: dict[str, type] = {
-    'step': int, 'Ts_s': float, 'h_min_m': float, 'E0': float, 'c_tilde': float,
+    'step': int, 'Ts_s': float, 'h_min_m': float, 'E0': float, 'c_tilde': float, 'v0': float,
     'u_applied': float, 'command_source': str, 'command_latency_s': float, 'timeouts': int,
     'deadline_misses': int}
 #: Controller status keys and their types (NMPC node).
@@ -37,6 +37,11 @@ CONTROLLER_STATUS_KEYS: dict[str, type] = {
     'step': int, 'u': float, 'success': bool, 'infeasible': bool, 'fallback': bool,
     'iterations': int, 'solve_time_s': float, 'predicted_min_height_m': float,
     'predicted_avg_thrust_kN': float}
+#: Estimate keys and their types (estimator node).
+ESTIMATE_KEYS: dict[str, type] = {
+    'theta': float, 'phi': float, 'psi': float, 'E0': float, 'c_tilde': float, 'v0': float,
+    'E0_std': float, 'c_tilde_std': float, 'v0_std': float, 'nis': float, 'nis_mean': float,
+    'samples': int, 'consistent': bool, 'confident': bool, 'step_s': float}
 #: Monitor status keys and their types (height-safety monitor node).
 MONITOR_STATUS_KEYS: dict[str, type] = {
     'height_m': float, 'predicted_min_height_m': float, 'controller_u': float,
@@ -134,6 +139,7 @@ class RunRecord:
     controller_status: StatusSeries = field(default_factory=StatusSeries)
     monitor_status: StatusSeries = field(default_factory=StatusSeries)
     steering: SteeringSeries = field(default_factory=SteeringSeries)
+    estimate: StatusSeries = field(default_factory=StatusSeries)
     counts: dict[str, int] = field(default_factory=dict)
     namespace: str = ''
 
@@ -265,6 +271,7 @@ def read_run(bag_dir: str | os.PathLike[str]) -> RunRecord:
         controller_status=_status_series(statuses(T.CONTROLLER_STATUS), CONTROLLER_STATUS_KEYS),
         monitor_status=_status_series(statuses(T.MONITOR_STATUS), MONITOR_STATUS_KEYS),
         steering=SteeringSeries(stamps(T.STEERING_CMD), steer[:, 0]),
+        estimate=_status_series(statuses(T.ESTIMATE), ESTIMATE_KEYS),
         counts=counts, namespace=namespace)
 
 
@@ -274,7 +281,7 @@ def read_run(bag_dir: str | os.PathLike[str]) -> RunRecord:
 SERIES_OF_TOPIC: dict[str, str] = {
     T.STATE: 'state', T.POSITION: 'position', T.WIND: 'wind', T.THRUST: 'thrust',
     T.PLANT_STATUS: 'plant_status', T.CONTROLLER_STATUS: 'controller_status',
-    T.MONITOR_STATUS: 'monitor_status', T.STEERING_CMD: 'steering'}
+    T.MONITOR_STATUS: 'monitor_status', T.STEERING_CMD: 'steering', T.ESTIMATE: 'estimate'}
 
 
 def _key(value: Any) -> Any:
@@ -318,7 +325,7 @@ def _merge_status(parts: list[StatusSeries], known: dict[str, type]) -> StatusSe
 
 
 _STATUS_KEYS = {'plant_status': PLANT_STATUS_KEYS, 'controller_status': CONTROLLER_STATUS_KEYS,
-                'monitor_status': MONITOR_STATUS_KEYS}
+                'monitor_status': MONITOR_STATUS_KEYS, 'estimate': ESTIMATE_KEYS}
 
 
 def merge_runs(records: Sequence[RunRecord]) -> RunRecord:

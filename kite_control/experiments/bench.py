@@ -63,6 +63,8 @@ from kite_control.cli import OneLineParser, check_out_file
 from kite_control.design.factory import build_controller
 from kite_control.design.settings import (ControllerSettings, available_designs,
                                           load_controller_settings)
+from kite_control.estimation.ekf import EKFSettings
+from kite_control.estimation.online import LOOP_Q_PARAM, OnlineEstimator
 from kite_control.experiments.bench_contender import (TRUE_C_TILDE, TRUE_E0, WIND, Contender,
                                                       make_plant)
 from kite_control.experiments.bench_report import (PATHS, ratio, format_report, json_ready,
@@ -119,7 +121,9 @@ def build_contenders(settings: ControllerSettings, use_fast: bool, use_dompc: bo
     ctrl = build_controller(ipopt_settings)
     out.append(Contender('ours_ipopt', 'ours (IPOPT)', ctrl, make_plant(settings.Ts),
                          time.perf_counter() - t0, lambda r: r.solve_time_s,
-                         size=_nlp_size(ctrl)))
+                         size=_nlp_size(ctrl),
+                         estimator=OnlineEstimator(EKFSettings(Ts=settings.Ts,
+                                                               q_param=LOOP_Q_PARAM))))
     log(f'[{name}] ours (IPOPT) built in {out[-1].setup_s:.1f} s')
 
     if use_fast:
@@ -270,6 +274,7 @@ def benchmark(designs: list[str], steps: int, use_fast: bool = True, use_dompc: 
         raise SettingsError('fast_clock', fast_clock, f'one of {list(FAST_CLOCKS)}')
     check_real('compute_slowdown', slowdown, 1.0, 100.0)
     slowed: dict[str, Any] = {}
+    estimator: dict[str, Any] = {}
     notes: dict[str, str] = {}
     ours: dict[str, Any] = {}
     paths: dict[str, dict[str, Any]] = {p: {} for p in PATHS}
@@ -314,6 +319,14 @@ def benchmark(designs: list[str], steps: int, use_fast: bool = True, use_dompc: 
             peer[settings.name] = summaries['do_mpc']
         if 'ours_fast_slowed' in summaries:
             slowed[settings.name] = summaries['ours_fast_slowed']
+        ipopt = next((c for c in contenders if c.key == 'ours_ipopt'), None)
+        if ipopt is not None and ipopt.estimator_s:
+            est = np.asarray(ipopt.estimator_s)
+            med = summaries['ours_ipopt'].get('median_s')
+            estimator[settings.name] = {
+                'samples': int(len(est)), 'median_s': float(np.median(est)),
+                'p95_s': float(np.percentile(est, 95)), 'max_s': float(est.max()),
+                'median_over_ipopt_step': (float(np.median(est)) / med) if med else None}
         d = summaries.get('do_mpc')
         ratios[settings.name] = {
             f'{stat}_{base}': ratio(d and d[f'{stat}_s'], s and s[f'{stat}_s'])
@@ -333,6 +346,7 @@ def benchmark(designs: list[str], steps: int, use_fast: bool = True, use_dompc: 
         'ratio_do_mpc_over_ours': {n: ratios[n]['median_best'] for n in ratios},
         'ours_paths': {p: (paths[p] or None) for p in PATHS},
         'fast_slowed': slowed or None,
+        'estimator': estimator or None,
         'ratios': ratios,
         'notes': notes,
         'config': config,

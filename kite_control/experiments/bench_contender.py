@@ -55,6 +55,10 @@ class Contender:
     #: The slow-computer emulation: each step and preparation takes this many times its
     #: compute time (a sleep after it, counted as the controller's time per sample).
     slowdown: float = 1.0
+    #: An online estimator fed this loop's states and inputs, timed per sample (the
+    #: estimator node's work: ``kite_control.estimation.online``), or None.
+    estimator: Any = None
+    estimator_s: list[float] = field(default_factory=list)
     _last_start: float | None = field(default=None, init=False, repr=False)  # of the last step
 
     def take_step(self) -> None:
@@ -79,6 +83,12 @@ class Contender:
         profile = getattr(self.controller, 'last_profile', None)
         if isinstance(profile, dict):
             self.profiles.append(dict(profile))
+        if self.estimator is not None:
+            t0 = time.perf_counter()
+            t = self.plant.current.t
+            self.estimator.measured(t, x)
+            self.estimator.applied(t, r.u)
+            self.estimator_s.append(time.perf_counter() - t0)
         tr = self.plant.step(r.u)
         t_prep = wait_prep = 0.0
         if self.prepare is not None:

@@ -194,6 +194,12 @@ def format_report(report: dict[str, Any]) -> str:
                          f"{_fmt(pace['slept_median_s'], '.3f')} s median, not counted); "
                          f"{pace['steps_past_Ts']} of {max(s['steps'] - 1, 0)} steps found "
                          f"Ts already gone (the other implementations' steps took longer)")
+    for name, e in (report.get('estimator') or {}).items():
+        share = e.get('median_over_ipopt_step')
+        lines.append(f"  {name} estimator (EKF, beside ours (IPOPT)): {e['median_s'] * 1e3:.2f} "
+                     f"ms median per sample, p95 {e['p95_s'] * 1e3:.2f} ms, max "
+                     f"{e['max_s'] * 1e3:.2f} ms"
+                     + (f" ({100 * share:.2f} % of the IPOPT step)" if share else ''))
     for name, slow in (report.get('fast_slowed') or {}).items():
         fast = (report['ours_paths'].get('fast') or {}).get(name)
         if fast:

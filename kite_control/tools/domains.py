@@ -28,7 +28,7 @@ DOMAIN_PIDS_ENV = 'KITE_DOMAIN_PIDS'
 DOMAIN_ID_MAX = 232
 #: The executables whose processes count as "our nodes" in a PID record.
 NODE_EXECUTABLES = ('plant_node', 'nmpc_node', 'recorder_node', 'monitor_node',
-                    'replay_node', 'lifecycle_manager')
+                    'replay_node', 'lifecycle_manager', 'estimator_node')
 
 
 #: [s] the graph probe waits for the names of the nodes on a domain whose DDS ports

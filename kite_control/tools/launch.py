@@ -45,6 +45,7 @@ NODE_MODULES = {
     'recorder_node': 'kite_control.nodes.recorder_node',
     'monitor_node': 'kite_control.nodes.monitor_node',
     'lifecycle_manager': 'kite_control.nodes.lifecycle_manager',
+    'estimator_node': 'kite_control.nodes.estimator_node',
 }
 
 

@@ -59,6 +59,8 @@ class RunConfig:
     #: ROS namespace of the whole loop ('' = none): ``boat1`` -> /boat1/kite/state, ...
     namespace: str = ''
     auth: str = 'hmac'
+    #: 'on': the estimator node runs beside the loop (kite/estimate, recorded)
+    estimator: str = 'off'
     recovery_after: int = 3
     compute_slowdown: float = 1.0
     #: [s] the longest lock-step wait for one command while the controller beats (a
@@ -99,6 +101,7 @@ class RunConfig:
 
 
 SOLVER_CHOICES = ('auto', 'design', 'fast')
+ESTIMATOR_MODES = ('off', 'on')
 
 
 STARTUP_TIMEOUT_S = 120.0  # least wall time the plant gives the first answer
@@ -151,6 +154,8 @@ def validate(cfg: RunConfig) -> None:
     if cfg.domain_id is not None:
         check_domain_id(cfg.domain_id)
     cfg.namespace = check_namespace(cfg.namespace)
+    if cfg.estimator not in ESTIMATOR_MODES:
+        raise SettingsError('estimator', cfg.estimator, f'one of {list(ESTIMATOR_MODES)}')
     if cfg.auth not in AUTH_MODES:
         raise SettingsError('auth', cfg.auth, f"one of {list(AUTH_MODES)}")
     check_int('recovery_after', cfg.recovery_after, 0, 100000)
@@ -224,6 +229,7 @@ class ClosedLoop:
             json.dump({'controller': cfg.controller, 'true': cfg.true, 'wind': cfg.wind,
                        'x0_deg': list(cfg.x0_deg), 'duration_s': cfg.duration, 'Ts_s': cfg.Ts,
                        'clock': cfg.clock, 'monitor': cfg.monitor, 'namespace': cfg.namespace,
+                       'estimator': cfg.estimator,
                        'noise_std_deg': list(cfg.noise_std_deg), 'noise_seed': cfg.noise_seed,
                        'drift': cfg.drift,
                        'auth': cfg.auth, 'recovery_after': cfg.recovery_after,
@@ -298,6 +304,8 @@ class ClosedLoop:
         self.start_node('recorder')
         if self.monitor:
             self.start_node('monitor')
+        if 'estimator' in self.nodes:
+            self.start_node('estimator')
         self.start_node('controller')
         self.start_node('plant')
         self.start_node('manager')

@@ -21,12 +21,13 @@ if TYPE_CHECKING:   # (loop imports this module)
 #: with its executable, node name and parameter file name.
 ROLES = {'recorder': ('recorder_node', 'kite_recorder', 'recorder.yaml'),
          'monitor': ('monitor_node', 'kite_monitor', 'monitor.yaml'),
+         'estimator': ('estimator_node', 'kite_estimator', 'estimator.yaml'),
          'controller': ('nmpc_node', 'kite_nmpc', 'nmpc.yaml'),
          'plant': ('plant_node', 'kite_plant', 'plant.yaml'),
          'manager': ('lifecycle_manager', 'kite_lifecycle_manager', 'manager.yaml')}
 #: The managed (lifecycle) roles, in the order the manager configures and activates them:
 #: the plant last, since its activation starts the flight.
-MANAGED = ('monitor', 'controller', 'plant')
+MANAGED = ('monitor', 'estimator', 'controller', 'plant')
 
 
 @dataclass(frozen=True)
@@ -68,7 +69,21 @@ def recorded_topics(cfg: RunConfig) -> list[str]:
         recorded += list(topics.MONITOR_TOPICS)
     if cfg.monitor == 'gate':
         recorded.append(topics.NMPC_COMMAND)
+    if cfg.estimator == 'on':
+        recorded.append(topics.ESTIMATE)
     return [topics.resolved(t, cfg.namespace) for t in recorded]
+
+
+def estimator_parameters(cfg: RunConfig) -> dict:
+    """The estimator's: the sample time, the prior at the middle of the design's box
+    (the published box without one), and the measurement noise the run has (the
+    filter's defaults for a noise-free one)."""
+    box = {k[:-len('_range')]: v for k, v in monitor_box(cfg.controller).items()}
+    p = {'Ts': float(cfg.Ts), 'prior': [0.5 * sum(box[n]) for n in ('E0', 'c_tilde', 'v0')],
+         'use_sim_time': False}
+    if any(v > 0 for v in cfg.noise_std_deg):
+        p['r_state_deg'] = [max(float(v), 1e-3) for v in cfg.noise_std_deg]
+    return p
 
 
 def recorder_parameters(cfg: RunConfig, bag: Path, key_file: str) -> dict:
@@ -98,6 +113,9 @@ def loop_nodes(cfg: RunConfig, bag: Path, key_file: str = '') -> dict[str, NodeS
     lifecycle manager configures them all, then activates them, the plant last."""
     lockstep = cfg.clock == 'lockstep'
     monitor = cfg.monitor != 'off'
+
+    def present(role: str) -> bool:
+        return {'monitor': monitor, 'estimator': cfg.estimator == 'on'}.get(role, True)
     gate = cfg.monitor == 'gate'
     auth = {'auth_key_file': key_file}
     plant = cfg.plant_parameters()
@@ -117,7 +135,8 @@ def loop_nodes(cfg: RunConfig, bag: Path, key_file: str = '') -> dict[str, NodeS
                        'compute_slowdown': float(cfg.compute_slowdown)},
         'plant': {**plant, **auth, 'use_sim_time': False,
                   'command_signer': 'monitor' if gate else 'controller'},
-        'manager': {'node_names': [ROLES[r][1] for r in MANAGED if r != 'monitor' or monitor],
+        'estimator': {**estimator_parameters(cfg), **auth},
+        'manager': {'node_names': [ROLES[r][1] for r in MANAGED if present(r)],
                     'transition_timeout_s': max(600.0, cfg.startup_timeout()),
                     'use_sim_time': False},
     }
@@ -125,4 +144,4 @@ def loop_nodes(cfg: RunConfig, bag: Path, key_file: str = '') -> dict[str, NodeS
         params[role]['autostart'] = False
     return {role: NodeSpec(role, exe, name, params[role], remappings(cfg, role),
                            topics.check_namespace(cfg.namespace))
-            for role, (exe, name, _) in ROLES.items() if role != 'monitor' or monitor}
+            for role, (exe, name, _) in ROLES.items() if present(role)}

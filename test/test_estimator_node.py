@@ -1,0 +1,62 @@
+"""The estimator node in the closed loop over ROS: ``kite-run --estimator on`` records
+kite/estimate for every sample; on the nominal plant without noise the estimate comes
+to the true E0 and c_tilde within 30 s and says it is confident; with the measurement
+noise of the issue it still tracks; and it is passive (the flight is the same without
+it)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from kite_control.bags.reader import read_run
+
+
+def _run(out, *extra):
+    proc = subprocess.run([sys.executable, '-m', 'kite_control.tools.run', '--controller',
+                           'standard_1', '--duration', '36', '--no-plot', '--quiet', '--out',
+                           str(out), *extra], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    summary = json.loads((out / 'summary.json').read_text())
+    assert summary['complete'], summary.get('errors')
+    return summary
+
+
+@pytest.fixture(scope='module')
+def runs(tmp_path_factory):
+    root = tmp_path_factory.mktemp('estimator')
+    return {'plain': (_run(root / 'plain'), root / 'plain'),
+            'on': (_run(root / 'on', '--estimator', 'on'), root / 'on'),
+            'noisy': (_run(root / 'noisy', '--estimator', 'on', '--noise-std', '0.1,0.1,0.2'),
+                      root / 'noisy')}
+
+
+def test_the_estimate_of_the_nominal_plant_converges_within_30_s_and_is_confident(runs):
+    summary, out = runs['on']
+    est = summary['estimator']
+    assert est['estimates'] == 120 == len(read_run(out / 'bag').estimate)
+    assert est['E0_abs_error']['at_30s'] < 0.1          # E0 = 5, prior middle of [3, 7]
+    assert est['c_tilde_abs_error']['at_30s'] < 0.002   # 0.028, prior 0.0225
+    assert est['consistent_share_after_30s'] == 1.0
+    assert est['confident_share_after_30s'] == 1.0
+    assert est['step_s_median'] < 0.02                  # well inside a 0.3 s sample
+    params = (out / 'params' / 'estimator.yaml').read_text()
+    assert 'autostart: false' in params
+    assert 'kite_estimator' in (out / 'logs' / 'manager.log').read_text()
+
+
+def test_with_measurement_noise_the_estimate_still_tracks(runs):
+    est = runs['noisy'][0]['estimator']
+    assert est['E0_abs_error']['median_after_30s'] < 0.3
+    assert est['c_tilde_abs_error']['median_after_30s'] < 0.004
+    assert est['consistent_share_after_30s'] >= 0.9
+
+
+def test_the_estimator_is_passive(runs):
+    plain, on = runs['plain'][0], runs['on'][0]
+    assert 'estimator' not in plain
+    for key in ('avg_thrust_kN', 'min_height_m', 'monitor_overrides'):
+        assert on[key] == plain[key], key
