@@ -162,6 +162,15 @@ def bag_figures(record: RunRecord, steps: int | None = None) -> dict[str, Any]:
     figures['heartbeat_waits'] = int(beats.max()) if len(beats) else 0
     if len(record.estimate):
         figures['estimator'] = estimator_figures(record)
+    adapted = np.asarray(cs.get('adapted_steps', np.zeros(0)), dtype=float)
+    if len(adapted) and np.isfinite(adapted).any():
+        width = {n: np.asarray(cs.get(f'{n}_high'), float) - np.asarray(cs.get(f'{n}_low'), float)
+                 for n in ('E0', 'c_tilde')}
+        steps = np.diff(np.r_[0.0, np.nan_to_num(adapted)]) > 0
+        figures['adaptation'] = {
+            'adapted_steps': int(np.nanmax(adapted)), 'steps': int(len(adapted)),
+            **{f'{n}_width_median_adapted': (float(np.median(w[steps])) if steps.any()
+                                             else None) for n, w in width.items()}}
     return figures
 
 

@@ -36,7 +36,8 @@ PLANT_STATUS_KEYS: dict[str, type] = {
 CONTROLLER_STATUS_KEYS: dict[str, type] = {
     'step': int, 'u': float, 'success': bool, 'infeasible': bool, 'fallback': bool,
     'iterations': int, 'solve_time_s': float, 'predicted_min_height_m': float,
-    'predicted_avg_thrust_kN': float}
+    'predicted_avg_thrust_kN': float, 'E0_low': float, 'E0_high': float, 'c_tilde_low': float,
+    'c_tilde_high': float, 'adapted_steps': int}
 #: Estimate keys and their types (estimator node).
 ESTIMATE_KEYS: dict[str, type] = {
     'theta': float, 'phi': float, 'psi': float, 'E0': float, 'c_tilde': float, 'v0': float,

@@ -27,7 +27,8 @@ def ocp_description(settings: ControllerSettings) -> OCPDescription:
                           scheme=settings.scheme, h_min=settings.model.h_min,
                           u_max=settings.model.u_max, cost_sample=settings.cost_sample,
                           nominal_p=tuple(KiteModel.uncertain_vector(settings.model)),
-                          min_glide_ratio=settings.min_glide_ratio)
+                          min_glide_ratio=settings.min_glide_ratio,
+                          parametric_tree=settings.adaptation is not None)
 
 
 def ipopt_options(settings: ControllerSettings) -> IpoptOptions:

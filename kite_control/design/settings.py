@@ -19,6 +19,9 @@ A controller design file (``config/<design>.yaml``)::
     fallback: shifted_plan      # shifted_plan | last_iterate
     height_constraint: hard     # hard | soften_on_failure | soft (see below)
     min_glide_ratio: null       # keep E = E0 - c_tilde u^2 >= this in every scenario
+    adaptation: null            # {kind: box, k_sigma: 3, min_half_width: {E0: 0.25,
+                                #  c_tilde: 0.002}, max_age_samples: 2}: the tree's box
+                                # shrunk toward the estimator's (kite_control.estimation)
     soft_height_weight: 1.0     # L1 penalty per metre and sample when softened
                                 # (1 = 100 kN of average thrust)
     soft_retries: 8             # 'soft': other guesses tried when a step ends softened
@@ -40,6 +43,7 @@ from typing import Any, Mapping
 import yaml
 
 from kite_control.design.ipopt_options import check_ipopt_options
+from kite_control.estimation.adaptive import AdaptationSettings
 from kite_control.solvers.nmpc import HEIGHT_MODES, MAX_SOFT_RETRIES
 from kite_plant.model import KiteModel, UNCERTAIN_NAMES
 from kite_plant.params import (TS_DEFAULT, TS_RANGE, KiteParameters, SettingsError, check_int,
@@ -130,6 +134,7 @@ class ControllerSettings:
     soft_retry_cooldown: int = 0
     shared_inputs: int = 1
     min_glide_ratio: float | None = None
+    adaptation: AdaptationSettings | None = None
 
     @property
     def multistage(self) -> bool:
@@ -158,6 +163,7 @@ class ControllerSettings:
             'cost_sample': self.cost_sample, 'model': self.model.as_dict(),
             'uncertainty': self.uncertainty, 'robust_horizon': self.robust_horizon,
             'shared_inputs': self.shared_inputs, 'min_glide_ratio': self.min_glide_ratio,
+            'adaptation': self.adaptation.as_dict() if self.adaptation else None,
             'weights': self.weights,
             'solver': {'backend': self.solver.backend, 'tol': self.solver.tol,
                        'max_iter': self.solver.max_iter,
@@ -174,7 +180,8 @@ class ControllerSettings:
         known = {'name', 'horizon', 'Ts', 'collocation', 'cost_sample', 'model', 'uncertainty',
                  'robust_horizon', 'weights', 'solver', 'fallback', 'height_constraint',
                  'soft_height_weight', 'soft_retries', 'soft_retry_above_m',
-                 'soft_retry_cooldown', 'shared_inputs', 'min_glide_ratio', 'description'}
+                 'soft_retry_cooldown', 'shared_inputs', 'min_glide_ratio', 'adaptation',
+                 'description'}
         for key in data:
             if key not in known:
                 raise SettingsError(key, data[key], f"one of the keys {sorted(known)}")
@@ -246,6 +253,16 @@ class ControllerSettings:
                            data.get('soft_retry_above_m', cls.soft_retry_above_m), 0.0, 1e3)
         cooldown = check_int('soft_retry_cooldown',
                              data.get('soft_retry_cooldown', cls.soft_retry_cooldown), 0, 1000)
+        adaptation = None
+        if data.get('adaptation') is not None:
+            adaptation = AdaptationSettings.from_mapping(data['adaptation'])
+            if not uncertainty:
+                raise SettingsError('adaptation', data['adaptation'],
+                                    'null for a design without uncertainty (nothing to adapt)')
+            if solver.backend != 'ipopt':
+                raise SettingsError('adaptation', data['adaptation'],
+                                    "null unless solver.backend is 'ipopt' (the fast path "
+                                    "plans over a fixed tree)")
         settings = cls(name=name, horizon=horizon, Ts=Ts, scheme=scheme, degree=degree,
                        elements=elements, cost_sample=cost_sample, model=model,
                        uncertainty=uncertainty, robust_horizon=robust_horizon,
@@ -253,7 +270,7 @@ class ControllerSettings:
                        height_constraint=height, soft_height_weight=soft,
                        soft_retries=retries, soft_retry_above_m=above,
                        soft_retry_cooldown=cooldown, shared_inputs=shared_inputs,
-                       min_glide_ratio=glide)
+                       min_glide_ratio=glide, adaptation=adaptation)
         return settings
 
 

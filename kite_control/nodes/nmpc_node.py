@@ -29,6 +29,7 @@ from rclpy.qos import QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
 
 from kite_control.design.factory import build_controller
+from kite_control.estimation.adaptive import adapted_branch_values
 from kite_control.nodes.heartbeat import Heartbeat
 from kite_control.design.settings import load_controller_settings
 from kite_plant import topics
@@ -36,7 +37,8 @@ from kite_plant.auth import Authenticator
 from kite_plant.guard import InputGuard, StampJudge
 from kite_plant.ros import messages
 from kite_plant.ros.lifecycle import ManagedNode
-from kite_plant.ros.qos import SAMPLE_QOS
+from kite_plant.ros.qos import CONTROL_QOS, SAMPLE_QOS
+from kite_plant.status import status_values
 from kite_plant.ros.runner import (declare_choice, declare_float, declare_int, declare_string,
                                    note_publishers, note_refusal, run_node, subscriber_nodes)
 
@@ -69,6 +71,9 @@ class NMPCNode(ManagedNode):
             'test and benchmark knob: each step, preparation and background solve takes '
             'this many times its compute time (a sleep after it; 1 = off)')
         self.settings = load_controller_settings(design)
+        self.adaptation = self.settings.adaptation
+        self.estimates: dict[float, dict] = {}   # stamp -> the estimator's values
+        self.adapted_steps = 0
         self.controller = None
         self.sub_state = None
         self.wait_timer = None
@@ -85,11 +90,9 @@ class NMPCNode(ManagedNode):
         if self.slowdown > 1.0 and hasattr(self.controller, 'set_compute_slowdown'):
             self.controller.set_compute_slowdown(self.slowdown)
         tree = self.controller.desc.tree
-        lo, hi = tree.branch_values.min(axis=0), tree.branch_values.max(axis=0)
-        #: The parameter box the plan is robust over (every corner is a scenario).
-        self.box = {'scenarios': tree.n_scenarios,
-                    **{f'{n}_low': float(a) for n, a in zip(('E0', 'c_tilde', 'v0'), lo)},
-                    **{f'{n}_high': float(b) for n, b in zip(('E0', 'c_tilde', 'v0'), hi)}}
+        self.prior_values = tree.branch_values.copy()
+        self._set_box(self.prior_values)
+        self.adapt_reason = 'off' if self.adaptation is None else 'no estimate'
         self.pub_cmd = self.create_publisher(
             JointState, topics.relative(topics.STEERING_CMD), SAMPLE_QOS)
         self.pub_status = self.create_publisher(
@@ -101,10 +104,43 @@ class NMPCNode(ManagedNode):
         self.judge = StampJudge(self.settings.Ts, lockstep=self.clock_mode == 'lockstep')
         self.diag_level = 'OK'
         self.create_timer(1.0, self.on_graph)
+        if self.adaptation is not None:
+            self.sub_estimate = self.create_subscription(
+                DiagnosticArray, topics.relative(topics.ESTIMATE), self.on_estimate,
+                CONTROL_QOS)
         self.get_logger().info(
             f"design {self.settings.name}: N {self.settings.horizon}, "
             f"{self.controller.desc.tree.n_scenarios} scenario(s), "
             f"backend {self.settings.solver.backend}")
+
+    def _set_box(self, values) -> None:
+        """The parameter box the plan is robust over (every corner is a scenario), as
+        the status reports it (the monitor certifies a plan only over a box that covers
+        its own)."""
+        lo, hi = values.min(axis=0), values.max(axis=0)
+        self.box = {'scenarios': len(values),
+                    **{f'{n}_low': float(a) for n, a in zip(('E0', 'c_tilde', 'v0'), lo)},
+                    **{f'{n}_high': float(b) for n, b in zip(('E0', 'c_tilde', 'v0'), hi)}}
+
+    def on_estimate(self, msg: DiagnosticArray) -> None:
+        if msg.status:
+            t = messages.stamp_seconds(msg.header.stamp)
+            self.estimates[round(t, 6)] = status_values(msg.status[0])
+            for old in sorted(self.estimates)[:-20]:
+                del self.estimates[old]
+
+    def _adapt(self, t: float) -> None:
+        """Plan this step over the tree adapted to the newest estimate not after ``t``
+        (:func:`kite_control.estimation.adaptive.adapted_branch_values`)."""
+        stamps = [s for s in self.estimates if s <= t + 1e-6]
+        newest = max(stamps) if stamps else None
+        age = (t - newest) / self.settings.Ts if newest is not None else math.inf
+        tree = adapted_branch_values(self.prior_values, self.estimates.get(newest), age,
+                                     self.adaptation)
+        self.controller.set_branch_values(tree.values)
+        self._set_box(tree.values)
+        self.adapt_reason = tree.reason
+        self.adapted_steps += int(tree.adapted)
 
     def activate(self) -> None:
         """Listen to the state once the outputs are matched (the first activation); a
@@ -141,6 +177,8 @@ class NMPCNode(ManagedNode):
             return
         self.last_t = t
         self.heartbeat.working(msg.header.stamp)
+        if self.adaptation is not None:
+            self._adapt(t)
         t0 = time.monotonic()
         result = self.controller.step(x)
         self._slow_down(t0)
@@ -164,7 +202,8 @@ class NMPCNode(ManagedNode):
                 'rejected_states': self.rejected_states,
                 'inactive_states': self.inactive_states,
                 'reanchored_states': self.judge.reanchors, **self.guard.values(),
-                **self.box, **background,
+                **self.box, **background, 'adaptation': self.adapt_reason,
+                'adapted_steps': self.adapted_steps,
             }, hardware_id=self.settings.name), self.auth, 'controller',
             self.pub_status.topic_name))
         self.pub_cmd.publish(messages.sign_joint_state(

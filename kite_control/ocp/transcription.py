@@ -38,7 +38,9 @@ class OCPDescription:
     ``nominal_p``: the design's nominal ``[E0, c_tilde, v0]`` (seeds a tree's cold start);
     ``soft_height_weight`` > 0 makes the height constraint soft (L1 penalty per metre of
     violation and predicted sample, in units of the scaled objective: 1 = 100 kN of
-    average thrust).
+    average thrust). ``parametric_tree``: the branches' ``[E0, c_tilde, v0]`` are NLP
+    parameters after the initial state (``p = [x0, branch_values.ravel()]``), so an
+    adaptive tree changes them between solves; else they are constants.
     """
 
     model: KiteModel
@@ -54,6 +56,7 @@ class OCPDescription:
     nominal_p: tuple[float, float, float] | None = None
     soft_height_weight: float = 0.0
     min_glide_ratio: float | None = None
+    parametric_tree: bool = False
 
     @property
     def N(self) -> int:
@@ -121,8 +124,10 @@ class CollocationNLP:
     ubg: np.ndarray
     layout: NLPLayout
     description: OCPDescription
-    avg_thrust: ca.Function  # w -> weighted average thrust [N]
+    avg_thrust: ca.Function  # w -> weighted average thrust [N] (the tree's own values)
     heights: ca.Function     # w -> heights at samples 0..N of every scenario (S, N+1)
+    #: (w, branch values raveled) -> weighted average thrust [N]; parametric trees only
+    avg_thrust_p: ca.Function | None = None
 
 
 def collocation_coefficients(degree: int,
@@ -172,6 +177,8 @@ def build_collocation_nlp(desc: OCPDescription) -> CollocationNLP:
     x_lb = np.array([0.0, -np.pi / 2, -np.inf])
     x_ub = np.array([np.pi / 2, np.pi / 2, np.inf])
     p_x0 = ca.SX.sym('x0', 3)
+    p_branch = (ca.SX.sym('branches', tree.branch_values.size) if desc.parametric_tree
+                else None)
 
     layout = NLPLayout(n_w=0)
     # Inputs first: one variable per node of the tree.
@@ -222,7 +229,11 @@ def build_collocation_nlp(desc: OCPDescription) -> CollocationNLP:
             key = tree.input_node(s, k)
             u_k = u_vars[key]
             ui[k] = u_idx[key]
-            p_k = ca.DM(tree.parameters(s, k))
+            if p_branch is None:
+                p_k = ca.DM(tree.parameters(s, k))
+            else:
+                b = tree.branch_index(s, k)
+                p_k = p_branch[3 * b:3 * b + 3]
             x_start = X[k]
             for e in range(n_el):
                 xc_vars = []
@@ -281,12 +292,20 @@ def build_collocation_nlp(desc: OCPDescription) -> CollocationNLP:
         f = f + desc.soft_height_weight * ca.sum1(slack)
         g = [g_all]
     w = ca.vertcat(*w_syms)
-    nlp = {'x': w, 'p': p_x0, 'f': f, 'g': ca.vertcat(*g)}
+    p = p_x0 if p_branch is None else ca.vertcat(p_x0, p_branch)
+    nlp = {'x': w, 'p': p, 'f': f, 'g': ca.vertcat(*g)}
+    avg_p = None
+    if p_branch is None:
+        avg_thrust = ca.Function('avg_thrust', [w], [avg])
+    else:
+        avg_p = ca.Function('avg_thrust_p', [w, p_branch], [avg])
+        avg_thrust = ca.Function('avg_thrust', [w],
+                                 [avg_p(w, ca.DM(tree.branch_values.ravel()))])
     return CollocationNLP(
         nlp=nlp, lbw=np.array(lbw), ubw=np.array(ubw), lbg=np.array(lbg), ubg=np.array(ubg),
-        layout=layout, description=desc,
-        avg_thrust=ca.Function('avg_thrust', [w], [avg]),
+        layout=layout, description=desc, avg_thrust=avg_thrust,
         heights=ca.Function('heights', [w], [ca.vertcat(*height_terms)]),
+        avg_thrust_p=avg_p,
     )
 
 

@@ -100,10 +100,13 @@ class ScenarioTree:
 
     def parameters(self, scenario: int, stage: int) -> np.ndarray:
         """``[E0, c_tilde, v0]`` that scenario uses over stage ``stage``."""
+        return self.branch_values[self.branch_index(scenario, stage)]
+
+    def branch_index(self, scenario: int, stage: int) -> int:
+        """The row of ``branch_values`` that scenario uses over stage ``stage``."""
         if self.robust_horizon == 0:
-            return self.branch_values[0]
-        branch = self.histories[scenario, min(stage, self.robust_horizon - 1)]
-        return self.branch_values[branch]
+            return 0
+        return int(self.histories[scenario, min(stage, self.robust_horizon - 1)])
 
     def input_node(self, scenario: int, stage: int) -> tuple:
         """Key of the input shared at ``stage``: the branch history that precedes it.

@@ -18,10 +18,10 @@ from typing import Literal
 import casadi as ca
 import numpy as np
 
-from kite_control.ocp.transcription import (CollocationNLP, OCPDescription, build_collocation_nlp,
-                                            collocation_coefficients, shift_solution,
-                                            trajectories)
+from kite_control.ocp.transcription import (OCPDescription, build_collocation_nlp,
+                                            shift_solution, trajectories)
 from kite_control.ocp.tree import ScenarioTree
+from kite_control.solvers.guesses import constant_guess, simulated_guess, tree_guess_from
 
 #: IPOPT return statuses that mean the NLP has no feasible point.
 INFEASIBLE_STATUSES = {'Infeasible_Problem_Detected', 'Restoration_Failed',
@@ -99,84 +99,6 @@ def softened_status(status: str, violation_m: float) -> str:
     return f'{status}; height softened by up to {violation_m:.3g} m'
 
 
-def constant_guess(nlp: CollocationNLP, x0: np.ndarray, u: float = 0.0) -> np.ndarray:
-    """Every state of every scenario at ``x0``, every input at ``u``."""
-    lay = nlp.layout
-    w = np.zeros(nlp.lbw.size)
-    for s in range(len(lay.x)):
-        for idx in (lay.x[s], lay.xc[s].reshape(-1, 3), lay.xe[s].reshape(-1, 3)):
-            w[idx] = x0
-    w[lay.u_index] = u
-    return np.clip(w, nlp.lbw, nlp.ubw)
-
-
-def tree_guess_from(nlp: CollocationNLP, nominal: CollocationNLP, w_nom: np.ndarray) -> np.ndarray:
-    """Every scenario of ``nlp`` starts from the one-scenario solution ``w_nom``."""
-    lay, src = nlp.layout, nominal.layout
-    w = np.zeros(nlp.lbw.size)
-    for s in range(len(lay.x)):
-        w[lay.x[s]] = w_nom[src.x[0]]
-        w[lay.xc[s]] = w_nom[src.xc[0]]
-        if lay.xe[s].size:
-            w[lay.xe[s]] = w_nom[src.xe[0]]
-        w[lay.u[s]] = w_nom[src.u[0]]
-    return np.clip(w, nlp.lbw, nlp.ubw)
-
-
-def simulated_guess(nlp: CollocationNLP, x0: np.ndarray, u: float = 0.0) -> np.ndarray:
-    """A guess from simulating each scenario with constant input ``u`` (RK4 per point)."""
-    desc = nlp.description
-    lay = nlp.layout
-    w = np.zeros(nlp.lbw.size)
-    d, n_el = desc.degree, desc.elements
-    _, _, tau = collocation_coefficients(desc.degree, desc.scheme)
-    h_el = desc.Ts / n_el
-    ode = desc.model.ode
-    for s in range(desc.tree.n_scenarios):
-        x = np.array(x0, dtype=float)
-        w[lay.x[s][0]] = x
-        for k in range(desc.N):
-            p = desc.tree.parameters(s, k)
-            for e in range(n_el):
-                xs = x.copy()
-                for j in range(d):
-                    w[lay.xc[s][k, e, j]] = _inside(_rk4(ode, xs, u, p, h_el * tau[j + 1]))
-                x = _inside(_rk4(ode, xs, u, p, h_el))
-                if e < n_el - 1:
-                    w[lay.xe[s][k, e]] = x
-            x = _inside(x)
-            if not desc.periodic or k < desc.N - 1:
-                w[lay.x[s][k + 1]] = x
-    w[lay.u_index] = u
-    return np.clip(w, nlp.lbw, nlp.ubw)
-
-
-_EDGE = 0.02  # rad kept from the model's edges (theta = 0 or 90 deg, phi = +-90 deg)
-_LOW = np.array([_EDGE, -np.pi / 2 + _EDGE, -1e3])
-_HIGH = np.array([np.pi / 2 - _EDGE, np.pi / 2 - _EDGE, 1e3])
-
-
-def _inside(x: np.ndarray) -> np.ndarray:
-    """``x`` kept inside the model's domain, where tan and 1/sin stay finite (a guess
-    simulated with a bad constant input can leave it)."""
-    x = np.where(np.isfinite(x), x, 0.5 * (_LOW + _HIGH))
-    return np.clip(x, _LOW, _HIGH)
-
-
-def _rk4(ode: ca.Function, x: np.ndarray, u: float, p: np.ndarray, h: float, steps: int = 4):
-    if h == 0:
-        return x.copy()
-    dt = h / steps
-    x = x.copy()
-    for _ in range(steps):
-        k1 = np.asarray(ode(x, u, p)).ravel()
-        k2 = np.asarray(ode(x + dt / 2 * k1, u, p)).ravel()
-        k3 = np.asarray(ode(x + dt / 2 * k2, u, p)).ravel()
-        k4 = np.asarray(ode(x + dt * k3, u, p)).ravel()
-        x = x + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
-    return x
-
-
 class EconomicNMPC:
     """Receding-horizon economic NMPC (nominal or multi-stage) with IPOPT.
 
@@ -238,6 +160,9 @@ class EconomicNMPC:
             dataclasses.replace(desc, soft_height_weight=soft_weight) if height == 'soft'
             else desc)
         self._n_hard = self.nlp.layout.n_w  # the slacks (if soft) come after
+        #: The branches' [E0, c_tilde, v0] the next solve plans for (a parametric tree's
+        #: can be changed between solves: :meth:`set_branch_values`).
+        self.branch_values = np.array(desc.tree.branch_values, dtype=float)
         self._solver = ca.nlpsol('kite_nmpc', 'ipopt', self.nlp.nlp,
                                  self.ipopt.casadi_options(self.ipopt.max_iter))
         self._first_solver = None
@@ -255,6 +180,29 @@ class EconomicNMPC:
     def u_max(self) -> float:
         return self.desc.u_max
 
+    def set_branch_values(self, values: np.ndarray) -> None:
+        """Plan the next solves for these branches' ``[E0, c_tilde, v0]`` (a
+        parametric tree only; same shape as the tree's ``branch_values``)."""
+        values = np.asarray(values, dtype=float)
+        if not self.desc.parametric_tree:
+            raise ValueError('the tree is not parametric (OCPDescription.parametric_tree)')
+        if values.shape != self.branch_values.shape or not np.isfinite(values).all():
+            raise ValueError(f'branch values must be {self.branch_values.shape} finite '
+                             f'numbers, got {values.shape}')
+        self.branch_values = values
+
+    def _p(self, x0: np.ndarray) -> np.ndarray:
+        """The NLP's parameters for a solve from ``x0``."""
+        if not self.desc.parametric_tree:
+            return x0
+        return np.concatenate([np.asarray(x0, dtype=float).ravel(), self.branch_values.ravel()])
+
+    def _thrust(self, w: np.ndarray) -> float:
+        """The plan's weighted average thrust [N] over the branches planned for."""
+        if self.nlp.avg_thrust_p is not None:
+            return float(self.nlp.avg_thrust_p(w, self.branch_values.ravel()))
+        return float(self.nlp.avg_thrust(w))
+
     def reset(self) -> None:
         self._w = None
         self._plan = None
@@ -271,7 +219,7 @@ class EconomicNMPC:
         if self.height == 'soft':
             w0 = self._seed_slacks(w0)
         t0 = time.perf_counter()
-        sol = solver(x0=w0, p=x0, lbx=self.nlp.lbw, ubx=self.nlp.ubw,
+        sol = solver(x0=w0, p=self._p(x0), lbx=self.nlp.lbw, ubx=self.nlp.ubw,
                      lbg=self.nlp.lbg, ubg=self.nlp.ubg)
         elapsed = time.perf_counter() - t0
         stats = solver.stats()
@@ -359,8 +307,8 @@ class EconomicNMPC:
         nlp, solver = self._soft
         w0_full = np.concatenate([w0, np.zeros(nlp.lbw.size - w0.size)])
         t0 = time.perf_counter()
-        sol = solver(x0=np.clip(w0_full, nlp.lbw, nlp.ubw), p=x0, lbx=nlp.lbw, ubx=nlp.ubw,
-                     lbg=nlp.lbg, ubg=nlp.ubg)
+        sol = solver(x0=np.clip(w0_full, nlp.lbw, nlp.ubw), p=self._p(x0), lbx=nlp.lbw,
+                     ubx=nlp.ubw, lbg=nlp.lbg, ubg=nlp.ubg)
         elapsed = time.perf_counter() - t0
         self._note_solve(solver.stats(), elapsed)
         w = np.asarray(sol['x']).ravel()
@@ -436,7 +384,7 @@ class EconomicNMPC:
             status = softened_status(status, violation)
         heights = np.asarray(self.nlp.heights(w)) if finite else np.full((1, 2), np.nan)
         pred_min_h = float(np.min(heights[:, 1:])) if finite else math.nan
-        pred_thrust = float(self.nlp.avg_thrust(w)) / 1e3 if finite else math.nan
+        pred_thrust = self._thrust(w) / 1e3 if finite else math.nan
         _, us = trajectories(self.nlp, w) if finite else (None, None)
         fallback = False
         soft = None
@@ -458,7 +406,7 @@ class EconomicNMPC:
             status = f'{status}; soft re-solve succeeded'
             heights = np.asarray(self.nlp.heights(w_soft))
             pred_min_h = float(np.min(heights[:, 1:]))
-            pred_thrust = float(self.nlp.avg_thrust(w_soft)) / 1e3
+            pred_thrust = self._thrust(w_soft) / 1e3
         elif softened:
             # The softened problem was solved; its plan is the least-violating one.
             fallback = True

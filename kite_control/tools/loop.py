@@ -156,6 +156,8 @@ def validate(cfg: RunConfig) -> None:
     cfg.namespace = check_namespace(cfg.namespace)
     if cfg.estimator not in ESTIMATOR_MODES:
         raise SettingsError('estimator', cfg.estimator, f'one of {list(ESTIMATOR_MODES)}')
+    if load_controller_settings(cfg.controller).adaptation is not None:
+        cfg.estimator = 'on'   # an adaptive tree adapts to the estimator's estimate
     if cfg.auth not in AUTH_MODES:
         raise SettingsError('auth', cfg.auth, f"one of {list(AUTH_MODES)}")
     check_int('recovery_after', cfg.recovery_after, 0, 100000)

@@ -1,0 +1,120 @@
+"""An adaptive scenario tree (ROS-free): the multi-stage NMPC's box shrunk toward the
+online estimate of E0 and c_tilde once that estimate can be trusted.
+
+With ``adaptation: {kind: box}`` in a design, each step plans over the branches of
+:func:`adapted_branch_values`: per parameter (E0, c_tilde) the interval
+``estimate +- max(k_sigma * std, min_half_width)`` cut to the prior box, the tree's
+values mapped into it (its lowest value to the interval's low end, its highest to the
+high end). So the adapted box never leaves the prior box and is never narrower than the
+estimate's own uncertainty allows. The wind ``v0`` keeps the prior's values (it changes
+within a flight; the monitor covers the measured wind itself).
+
+It falls back to the prior box when the estimate is missing or stale (older than
+``max_age_samples`` samples), not consistent with the measurements (the estimator's NIS
+test), not yet confident, or outside the prior box.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Mapping
+
+import numpy as np
+
+from kite_plant.params import SettingsError, check_int, check_real
+
+ADAPTATION_KINDS = ('box',)
+#: The adapted parameters and their columns in a tree's branch values.
+ADAPTED = {'E0': 0, 'c_tilde': 1}
+
+
+@dataclass(frozen=True)
+class AdaptationSettings:
+    """``k_sigma``: the adapted interval's half width in estimate standard deviations;
+    ``min_half_width``: its least half width per parameter; ``max_age_samples``: an
+    older estimate is stale."""
+
+    kind: str = 'box'
+    k_sigma: float = 3.0
+    min_half_width: tuple[float, float] = (0.25, 0.002)
+    max_age_samples: int = 2
+
+    @classmethod
+    def from_mapping(cls, data: Any) -> 'AdaptationSettings':
+        """From a design's ``adaptation`` mapping; a bad key or value raises a
+        SettingsError naming it (``adaptation.<key>``)."""
+        if not isinstance(data, Mapping):
+            raise SettingsError('adaptation', data, "a mapping such as {kind: box}")
+        known = {'kind', 'k_sigma', 'min_half_width', 'max_age_samples'}
+        for key in data:
+            if key not in known:
+                raise SettingsError(f'adaptation.{key}', data[key], f'one of {sorted(known)}')
+        d = cls()
+        kind = data.get('kind', d.kind)
+        if kind not in ADAPTATION_KINDS:
+            raise SettingsError('adaptation.kind', kind, f'one of {list(ADAPTATION_KINDS)}')
+        half = data.get('min_half_width', {})
+        if not isinstance(half, Mapping) or set(half) - set(ADAPTED):
+            raise SettingsError('adaptation.min_half_width', half,
+                                f'a mapping of {list(ADAPTED)} to half widths')
+        widths = tuple(check_real(f'adaptation.min_half_width.{n}',
+                                  half.get(n, d.min_half_width[i]), 0.0, 100.0, low_open=True)
+                       for i, n in enumerate(ADAPTED))
+        return cls(kind=kind,
+                   k_sigma=check_real('adaptation.k_sigma', data.get('k_sigma', d.k_sigma),
+                                      0.0, 100.0, low_open=True),
+                   min_half_width=widths,
+                   max_age_samples=check_int('adaptation.max_age_samples',
+                                             data.get('max_age_samples', d.max_age_samples),
+                                             0, 1000))
+
+    def as_dict(self) -> dict:
+        return {'kind': self.kind, 'k_sigma': self.k_sigma,
+                'min_half_width': dict(zip(ADAPTED, self.min_half_width)),
+                'max_age_samples': self.max_age_samples}
+
+
+@dataclass(frozen=True)
+class AdaptedTree:
+    """The branch values to plan over, whether they are adapted, and why (or why not)."""
+
+    values: np.ndarray
+    adapted: bool
+    reason: str
+
+    def box(self) -> dict[str, tuple[float, float]]:
+        v = self.values
+        return {n: (float(v[:, i].min()), float(v[:, i].max()))
+                for i, n in enumerate(('E0', 'c_tilde', 'v0'))}
+
+
+def adapted_branch_values(prior: np.ndarray, estimate: Mapping[str, Any] | None,
+                          age_samples: float, settings: AdaptationSettings) -> AdaptedTree:
+    """The branches to plan over: ``prior`` (the tree's own, rows ``[E0, c_tilde, v0]``)
+    adapted to ``estimate`` (the estimator's values: ``E0``, ``E0_std``, ``c_tilde``,
+    ``c_tilde_std``, ``consistent``, ``confident``), ``age_samples`` old; see the module
+    docstring for when it falls back to ``prior``."""
+    prior = np.asarray(prior, dtype=float)
+    if estimate is None:
+        return AdaptedTree(prior, False, 'no estimate')
+    if not age_samples <= settings.max_age_samples:
+        return AdaptedTree(prior, False, f'estimate {age_samples:g} samples old')
+    if estimate.get('consistent') is not True:
+        return AdaptedTree(prior, False, 'estimate inconsistent with the measurements')
+    if estimate.get('confident') is not True:
+        return AdaptedTree(prior, False, 'estimate not confident yet')
+    out = prior.copy()
+    for i, (name, col) in enumerate(ADAPTED.items()):
+        value, std = estimate.get(name), estimate.get(f'{name}_std')
+        if not (isinstance(value, (int, float)) and isinstance(std, (int, float))
+                and np.isfinite(value) and np.isfinite(std) and std >= 0):
+            return AdaptedTree(prior, False, f'estimate of {name} missing')
+        lo0, hi0 = float(prior[:, col].min()), float(prior[:, col].max())
+        if hi0 <= lo0:
+            continue   # (not uncertain in this tree)
+        half = max(settings.k_sigma * float(std), settings.min_half_width[i])
+        lo, hi = max(lo0, float(value) - half), min(hi0, float(value) + half)
+        if hi <= lo:
+            return AdaptedTree(prior, False, f'estimate of {name} outside the prior box')
+        out[:, col] = lo + (prior[:, col] - lo0) / (hi0 - lo0) * (hi - lo)
+    return AdaptedTree(out, True, 'adapted')

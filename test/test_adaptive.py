@@ -1,0 +1,128 @@
+"""The adaptive tree: the box shrunk toward a trusted estimate, never outside the prior
+box, never narrower than the estimate's uncertainty, and the prior box back whenever
+the estimate cannot be trusted; the parametric NLP plans over the values it is given."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from kite_control.design.factory import build_controller
+from kite_control.design.settings import ControllerSettings, load_controller_settings
+from kite_control.estimation.adaptive import AdaptationSettings, adapted_branch_values
+from kite_plant.params import SettingsError
+
+PRIOR = load_controller_settings('multistage_1')
+SETTINGS = AdaptationSettings()
+GOOD = {'E0': 5.2, 'E0_std': 0.05, 'c_tilde': 0.03, 'c_tilde_std': 0.001,
+        'consistent': True, 'confident': True}
+
+
+def prior_values():
+    return build_controller(PRIOR).desc.tree.branch_values
+
+
+def test_a_confident_estimate_shrinks_the_box_around_it_within_the_prior():
+    tree = adapted_branch_values(prior_values(), GOOD, 1.0, SETTINGS)
+    assert tree.adapted and tree.reason == 'adapted'
+    box = tree.box()
+    assert box['E0'] == pytest.approx((5.2 - 0.25, 5.2 + 0.25))       # min half width
+    assert box['c_tilde'] == pytest.approx((0.03 - 0.003, 0.03 + 0.003))   # 3 std
+    assert box['v0'] == (5.0, 15.0)                                   # the wind: prior
+    assert len(np.unique(tree.values, axis=0)) == 8                   # still 8 corners
+
+
+def test_the_box_is_cut_to_the_prior_and_never_narrower_than_the_uncertainty():
+    near_edge = {**GOOD, 'E0': 6.9, 'E0_std': 0.3}
+    box = adapted_branch_values(prior_values(), near_edge, 0.0, SETTINGS).box()
+    assert box['E0'] == pytest.approx((6.9 - 0.9, 7.0))
+    outside = {**GOOD, 'c_tilde': 0.06, 'c_tilde_std': 0.001}
+    tree = adapted_branch_values(prior_values(), outside, 0.0, SETTINGS)
+    assert not tree.adapted and 'outside the prior box' in tree.reason
+    np.testing.assert_array_equal(tree.values, prior_values())
+
+
+@pytest.mark.parametrize('estimate,age,reason', [
+    (None, 0.0, 'no estimate'),
+    (GOOD, 3.0, 'samples old'),
+    ({**GOOD, 'consistent': False}, 0.0, 'inconsistent'),
+    ({**GOOD, 'confident': False}, 0.0, 'not confident'),
+    ({**GOOD, 'E0': float('nan')}, 0.0, 'E0 missing'),
+])
+def test_an_untrusted_estimate_gives_the_prior_box_back(estimate, age, reason):
+    tree = adapted_branch_values(prior_values(), estimate, age, SETTINGS)
+    assert not tree.adapted and reason in tree.reason
+    np.testing.assert_array_equal(tree.values, prior_values())
+
+
+def test_bad_adaptation_settings_are_refused_by_name():
+    base = dict(PRIOR.as_dict(), name='bad')
+    for adaptation, field in [({'kind': 'weights'}, 'adaptation.kind'),
+                              ({'k_sigma': -1}, 'adaptation.k_sigma'),
+                              ({'min_half_width': {'v0': 1.0}}, 'adaptation.min_half_width'),
+                              ({'speed': 1}, 'adaptation.speed')]:
+        with pytest.raises(SettingsError) as err:
+            ControllerSettings.from_mapping({**base, 'adaptation': adaptation})
+        assert err.value.field == field
+    with pytest.raises(SettingsError, match="solver.backend is 'ipopt'"):
+        ControllerSettings.from_mapping({**load_controller_settings('multistage_1_fast')
+                                        .as_dict(), 'adaptation': {'kind': 'box'}})
+
+
+def test_the_parametric_tree_plans_over_the_values_it_is_given():
+    """With its own values the parametric NLP gives the fixed tree's plan; with every
+    branch moved to another box it gives the plan of a fixed tree over that box (both
+    without the glide bound, which the parametric NLP keeps from its prior box)."""
+    x0 = np.radians([20.0, 30.0, 0.0])
+    fixed = build_controller(PRIOR).step(x0)
+    adaptive_settings = load_controller_settings('multistage_1_adaptive')
+    same = build_controller(adaptive_settings).step(x0)
+    assert same.u == pytest.approx(fixed.u, abs=1e-6)
+    assert same.predicted_avg_thrust_kN == pytest.approx(fixed.predicted_avg_thrust_kN,
+                                                         rel=1e-6)
+    narrow = {'E0': [4.8, 5.3], 'c_tilde': [0.025, 0.031], 'v0': [5.0, 15.0]}
+    unbounded = dataclasses.replace(adaptive_settings, min_glide_ratio=None)
+    adaptive = build_controller(unbounded)
+    values = adaptive.desc.tree.branch_values.copy()
+    for col, (lo, hi) in enumerate(narrow.values()):
+        values[:, col] = np.where(values[:, col] == values[:, col].min(), lo, hi)
+    adaptive.set_branch_values(values)
+    moved = adaptive.step(x0)
+    there = build_controller(dataclasses.replace(PRIOR, min_glide_ratio=None,
+                                                 uncertainty=narrow)).step(x0)
+    assert moved.u == pytest.approx(there.u, abs=1e-5)
+    assert moved.predicted_avg_thrust_kN == pytest.approx(there.predicted_avg_thrust_kN,
+                                                          rel=1e-5)
+    nominal = np.tile([5.0, 0.028, 10.0], (8, 1))
+    with pytest.raises(ValueError, match='branch values'):
+        adaptive.set_branch_values(nominal[:4])
+
+
+def test_over_ros_the_tree_adapts_once_confident_and_the_monitor_does_not_certify_it(
+        tmp_path):
+    """multistage_1_adaptive for 12 s over ROS (the estimator switched on for it): the
+    first steps plan over the prior box, later ones over a box the estimate shrank; the
+    monitor, whose box is the prior one, never takes an adapted plan as a certificate."""
+    import json
+    import subprocess
+    import sys
+
+    from kite_control.bags.reader import read_run
+    out = tmp_path / 'adaptive'
+    proc = subprocess.run([sys.executable, '-m', 'kite_control.tools.run', '--controller',
+                           'multistage_1_adaptive', '--duration', '12', '--no-plot', '--quiet',
+                           '--out', str(out)], capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr
+    summary = json.loads((out / 'summary.json').read_text())
+    assert summary['complete'] and json.loads((out / 'run.json').read_text())['estimator'] == 'on'
+    assert summary['adaptation']['adapted_steps'] >= 5
+    assert summary['adaptation']['E0_width_median_adapted'] < 4.0
+    record = read_run(out / 'bag')
+    cs, ms = record.controller_status, record.monitor_status
+    width = np.asarray(cs.get('E0_high')) - np.asarray(cs.get('E0_low'))
+    assert width[0] == pytest.approx(4.0) and width[-1] < 4.0
+    narrow = {round(t, 6) for t, w in zip(cs.t, width) if w < 4.0 - 1e-9}
+    certified = {round(t, 6) for t, c in zip(ms.t, ms.get('certified')) if c}
+    assert narrow and not (narrow & certified)
