@@ -136,6 +136,11 @@ def test_a_campaign_plan_flies_every_draw_paired_with_limits_and_realtime_twins(
     plain_lock, _ = CampaignPlan(draws=plain, controllers=['standard_1']).runs()
     assert '--noise-std' not in plain_lock[0][1].argv(tmp)
     assert plan.labels == ['standard_1', 'multistage_1_fast', 'multistage_1_fast@realtime']
+    # the estimator beside every run, on request; left out of a run's config when off
+    est_lock, _ = CampaignPlan(draws=plain, controllers=['standard_1'], estimator='on').runs()
+    b = est_lock[0][1].argv(tmp)
+    assert b[b.index('--estimator') + 1] == 'on' and est_lock[0][1].config()['estimator'] == 'on'
+    assert '--estimator' not in a and 'estimator' not in plain_lock[0][1].config()
 
 
 def test_a_small_campaign_over_ros_writes_its_files_and_resumes(tmp_path):

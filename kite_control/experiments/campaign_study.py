@@ -43,6 +43,7 @@ class CampaignPlan:
     duration: float = 150.0
     monitor: str = 'observe'
     seed: int = 0
+    estimator: str = 'off'
 
     @property
     def labels(self) -> list[str]:
@@ -57,11 +58,13 @@ class CampaignPlan:
             case = draw.case()
             for c in self.controllers:
                 if i < self.limits.get(c, len(self.draws)):
-                    (r,) = grid_runs([c], [case], self.duration, {}, self.monitor)
+                    (r,) = grid_runs([c], [case], self.duration, {}, self.monitor,
+                                     self.estimator)
                     lock.append((draw.id, r))
             for c in self.realtime:
                 if i < self.limits.get(c, len(self.draws)):
-                    (r,) = grid_runs([c], [case], self.duration, {}, self.monitor)
+                    (r,) = grid_runs([c], [case], self.duration, {}, self.monitor,
+                                     self.estimator)
                     real.append((draw.id, dataclasses.replace(
                         r, clock='realtime', run_id=r.run_id.replace(
                             '__', REALTIME_SUFFIX.replace('@', '-') + '__', 1))))
@@ -143,7 +146,8 @@ def _report(out: Path, plan: CampaignPlan, lock, real, reference: str, outside: 
         run_wall += float(summary.get('wall_time_s') or 0.0)
     planned = len(pairs)
     meta = {'seed': plan.seed, 'draws': len(plan.draws), 'duration_s': plan.duration,
-            'outside_share': outside, 'monitor': plan.monitor, 'limits': plan.limits,
+            'outside_share': outside, 'monitor': plan.monitor, 'estimator': plan.estimator,
+            'limits': plan.limits,
             'runs_planned': planned, 'runs_finished': len(results),
             'wall_time_this_invocation_s': round(wall_s, 1),
             'run_wall_time_sum_s': round(run_wall, 1)}
@@ -165,7 +169,8 @@ def plan_from_args(args) -> tuple[CampaignPlan, float]:
                           noise_std_deg=args.noise_std)
     plan = CampaignPlan(draws=draws, controllers=controllers, realtime=realtime,
                         limits=parse_limits(args.limit or [], controllers),
-                        duration=args.duration, monitor=args.monitor, seed=args.seed)
+                        duration=args.duration, monitor=args.monitor, seed=args.seed,
+                        estimator=args.estimator)
     return plan, args.outside
 
 

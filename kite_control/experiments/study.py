@@ -68,6 +68,8 @@ class StudyRun:
     noise_seed: int = 0
     #: ``lockstep`` (deterministic) or ``realtime`` (the wall clock at Ts).
     clock: str = 'lockstep'
+    #: ``on``: the estimator node flies beside the loop (kite-run --estimator).
+    estimator: str = 'off'
 
     def argv(self, out: Path) -> list[str]:
         a = ['--controller', self.controller, '--out', str(out), '--duration', str(self.duration),
@@ -94,6 +96,8 @@ class StudyRun:
                   '--noise-seed', str(self.noise_seed)]
         if self.clock != 'lockstep':
             a += ['--clock', self.clock]
+        if self.estimator != 'off':
+            a += ['--estimator', self.estimator]
         if monitor_supported():
             a += ['--monitor', self.monitor]
         return a
@@ -110,7 +114,8 @@ class StudyRun:
 
 
 #: The StudyRun fields added after the first studies, with their defaults.
-_LATER_DEFAULTS = {'noise_std_deg': (0.0, 0.0, 0.0), 'noise_seed': 0, 'clock': 'lockstep'}
+_LATER_DEFAULTS = {'noise_std_deg': (0.0, 0.0, 0.0), 'noise_seed': 0, 'clock': 'lockstep',
+                   'estimator': 'off'}
 
 
 def recorded_code(run_dir: Path) -> dict | None:
@@ -344,7 +349,8 @@ def case_folder(case: dict) -> str:
     return case.get('id') or case_tag(true_parameters(case))
 
 
-def grid_runs(controllers, cases, duration, wind, monitor) -> list[StudyRun]:
+def grid_runs(controllers, cases, duration, wind, monitor,
+              estimator: str = 'off') -> list[StudyRun]:
     runs = []
     for case in cases:
         true = true_parameters(case)
@@ -355,7 +361,8 @@ def grid_runs(controllers, cases, duration, wind, monitor) -> list[StudyRun]:
                                  duration=case.get('duration', duration),
                                  x0_deg=tuple(case.get('x0_deg', DEFAULT_X_INIT_DEG)),
                                  noise_std_deg=tuple(case.get('noise_std_deg', (0.0,) * 3)),
-                                 noise_seed=int(case.get('noise_seed', 0)), monitor=monitor))
+                                 noise_seed=int(case.get('noise_seed', 0)), monitor=monitor,
+                                 estimator=estimator))
     return runs
 
 

@@ -90,6 +90,10 @@ def main(argv: list[str] | None = None) -> None:
     for p in (t4, g, c):
         p.add_argument('--monitor', choices=('observe', 'gate', 'off'), default='observe',
                        help='height-safety monitor mode in each run (default observe)')
+    for p in (g, c):
+        p.add_argument('--estimator', choices=('off', 'on'), default='off',
+                       help='the estimator node beside every run (default off; on anyway '
+                            'for a design with an adaptive tree)')
     args = ap.parse_args(argv)
     stop_signals_as_interrupt()
     try:
@@ -144,7 +148,7 @@ def _run(args: argparse.Namespace) -> None:
             print(report_json(report))
     else:
         controllers, cases, duration, wind = load_grid(args.file)
-        runs = grid_runs(controllers, cases, duration, wind, args.monitor)
+        runs = grid_runs(controllers, cases, duration, wind, args.monitor, args.estimator)
         args.out.mkdir(parents=True, exist_ok=True)
         summaries = Study(args.out, args.jobs, args.rerun_other_code).run_all(runs)
         tabulate(args.out, 'grid', runs, summaries)
