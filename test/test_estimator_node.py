@@ -1,8 +1,8 @@
 """The estimator node in the closed loop over ROS: ``kite-run --estimator on`` records
 kite/estimate for every sample; on the nominal plant without noise the estimate comes
 to the true E0 and c_tilde within 30 s and says it is confident; with the measurement
-noise of the issue it still tracks; and it is passive (the flight is the same without
-it)."""
+noise of the issue it still tracks, and the controller can fly on its state estimate;
+and it is passive (the flight is the same without it)."""
 
 from __future__ import annotations
 
@@ -30,8 +30,8 @@ def runs(tmp_path_factory):
     root = tmp_path_factory.mktemp('estimator')
     return {'plain': (_run(root / 'plain'), root / 'plain'),
             'on': (_run(root / 'on', '--estimator', 'on'), root / 'on'),
-            'noisy': (_run(root / 'noisy', '--estimator', 'on', '--noise-std', '0.1,0.1,0.2'),
-                      root / 'noisy')}
+            'noisy': (_run(root / 'noisy', '--controller-state', 'estimate', '--noise-std',
+                           '0.1,0.1,0.2'), root / 'noisy')}
 
 
 def test_the_estimate_of_the_nominal_plant_converges_within_30_s_and_is_confident(runs):
@@ -48,11 +48,15 @@ def test_the_estimate_of_the_nominal_plant_converges_within_30_s_and_is_confiden
     assert 'kite_estimator' in (out / 'logs' / 'manager.log').read_text()
 
 
-def test_with_measurement_noise_the_estimate_still_tracks(runs):
-    est = runs['noisy'][0]['estimator']
+def test_with_measurement_noise_the_estimate_still_tracks_and_the_controller_flies_on_it(runs):
+    summary, out = runs['noisy']
+    est = summary['estimator']     # (--controller-state estimate switched the estimator on)
     assert est['E0_abs_error']['median_after_30s'] < 0.3
     assert est['c_tilde_abs_error']['median_after_30s'] < 0.004
     assert est['consistent_share_after_30s'] >= 0.9
+    cs = read_run(out / 'bag').controller_status
+    assert cs.get('estimated_states')[-1] == 120 and cs.get('estimate_timeouts')[-1] == 0
+    assert summary['min_height_m'] >= 100.0 - 0.5
 
 
 def test_the_estimator_is_passive(runs):

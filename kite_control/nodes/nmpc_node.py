@@ -23,6 +23,7 @@ import os
 import sys
 import time
 
+import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.duration import Duration
 from rclpy.qos import QoSProfile, ReliabilityPolicy
@@ -46,6 +47,8 @@ from kite_plant.ros.runner import (declare_choice, declare_float, declare_int, d
 # controller slower than Ts still answers the newest state soon.
 STATE_QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
 BACKGROUND_WAIT_S = 5.0   # how long close() waits for a running background solve
+#: [s] of wall time a state waits for its estimate (``state_source: estimate``).
+ESTIMATE_WAIT_S = 1.0
 
 
 class NMPCNode(ManagedNode):
@@ -70,6 +73,13 @@ class NMPCNode(ManagedNode):
             self, 'compute_slowdown', 1.0, 1.0, 100.0,
             'test and benchmark knob: each step, preparation and background solve takes '
             'this many times its compute time (a sleep after it; 1 = off)')
+        self.state_source = declare_choice(
+            self, 'state_source', 'measured', ('measured', 'estimate'),
+            "estimate: solve from the estimator's state estimate of each sample (waits "
+            f"up to {ESTIMATE_WAIT_S:g} s for it, then takes the measured state)")
+        self.pending = None       # (msg, measured x, t, wall time) waiting for its estimate
+        self.estimated_states = 0
+        self.estimate_timeouts = 0
         self.settings = load_controller_settings(design)
         self.adaptation = self.settings.adaptation
         self.estimates: dict[float, dict] = {}   # stamp -> the estimator's values
@@ -104,7 +114,8 @@ class NMPCNode(ManagedNode):
         self.judge = StampJudge(self.settings.Ts, lockstep=self.clock_mode == 'lockstep')
         self.diag_level = 'OK'
         self.create_timer(1.0, self.on_graph)
-        if self.adaptation is not None:
+        if self.adaptation is not None or self.state_source == 'estimate':
+            self.create_timer(0.01, self.on_estimate_wait)
             self.sub_estimate = self.create_subscription(
                 DiagnosticArray, topics.relative(topics.ESTIMATE), self.on_estimate,
                 CONTROL_QOS)
@@ -128,6 +139,8 @@ class NMPCNode(ManagedNode):
             self.estimates[round(t, 6)] = status_values(msg.status[0])
             for old in sorted(self.estimates)[:-20]:
                 del self.estimates[old]
+            if self.active:
+                self._solve_pending()
 
     def _adapt(self, t: float) -> None:
         """Plan this step over the tree adapted to the newest estimate not after ``t``
@@ -177,6 +190,39 @@ class NMPCNode(ManagedNode):
             return
         self.last_t = t
         self.heartbeat.working(msg.header.stamp)
+        if self.state_source == 'estimate':
+            # The estimate of this state comes from the estimator (it hears the same
+            # state); the solve waits for it, or for ESTIMATE_WAIT_S, then takes the
+            # measured state.
+            self.pending = (msg, x, t, time.monotonic())
+            self._solve_pending()
+            return
+        self._solve(msg, x, t)
+
+    def _solve_pending(self, timed_out: bool = False) -> None:
+        """Solve the pending state from its estimate, or from the measurement once the
+        estimate did not come in time."""
+        if self.pending is None:
+            return
+        msg, x, t, _ = self.pending
+        est = self.estimates.get(round(t, 6))
+        if est is None and not timed_out:
+            return
+        self.pending = None
+        if est is not None and all(isinstance(est.get(n), float)
+                                   for n in ('theta', 'phi', 'psi')):
+            x = np.array([est['theta'], est['phi'], est['psi']])
+            self.estimated_states += 1
+        else:
+            self.estimate_timeouts += 1
+        self._solve(msg, x, t)
+
+    def on_estimate_wait(self) -> None:
+        if self.pending is not None and \
+                time.monotonic() - self.pending[3] > ESTIMATE_WAIT_S:
+            self._solve_pending(timed_out=True)
+
+    def _solve(self, msg: JointState, x, t: float) -> None:
         if self.adaptation is not None:
             self._adapt(t)
         t0 = time.monotonic()
@@ -203,7 +249,9 @@ class NMPCNode(ManagedNode):
                 'inactive_states': self.inactive_states,
                 'reanchored_states': self.judge.reanchors, **self.guard.values(),
                 **self.box, **background, 'adaptation': self.adapt_reason,
-                'adapted_steps': self.adapted_steps,
+                'adapted_steps': self.adapted_steps, 'state_source': self.state_source,
+                'estimated_states': self.estimated_states,
+                'estimate_timeouts': self.estimate_timeouts,
             }, hardware_id=self.settings.name), self.auth, 'controller',
             self.pub_status.topic_name))
         self.pub_cmd.publish(messages.sign_joint_state(

@@ -61,6 +61,8 @@ class RunConfig:
     auth: str = 'hmac'
     #: 'on': the estimator node runs beside the loop (kite/estimate, recorded)
     estimator: str = 'off'
+    #: 'estimate': the controller solves from the estimator's state (estimator on)
+    controller_state: str = 'measured'
     recovery_after: int = 3
     compute_slowdown: float = 1.0
     #: [s] the longest lock-step wait for one command while the controller beats (a
@@ -102,6 +104,7 @@ class RunConfig:
 
 SOLVER_CHOICES = ('auto', 'design', 'fast')
 ESTIMATOR_MODES = ('off', 'on')
+CONTROLLER_STATES = ('measured', 'estimate')
 
 
 STARTUP_TIMEOUT_S = 120.0  # least wall time the plant gives the first answer
@@ -156,8 +159,12 @@ def validate(cfg: RunConfig) -> None:
     cfg.namespace = check_namespace(cfg.namespace)
     if cfg.estimator not in ESTIMATOR_MODES:
         raise SettingsError('estimator', cfg.estimator, f'one of {list(ESTIMATOR_MODES)}')
-    if load_controller_settings(cfg.controller).adaptation is not None:
-        cfg.estimator = 'on'   # an adaptive tree adapts to the estimator's estimate
+    if cfg.controller_state not in CONTROLLER_STATES:
+        raise SettingsError('controller_state', cfg.controller_state,
+                            f'one of {list(CONTROLLER_STATES)}')
+    if load_controller_settings(cfg.controller).adaptation is not None \
+            or cfg.controller_state == 'estimate':
+        cfg.estimator = 'on'   # an adaptive tree, or a controller on estimated states
     if cfg.auth not in AUTH_MODES:
         raise SettingsError('auth', cfg.auth, f"one of {list(AUTH_MODES)}")
     check_int('recovery_after', cfg.recovery_after, 0, 100000)
@@ -231,7 +238,7 @@ class ClosedLoop:
             json.dump({'controller': cfg.controller, 'true': cfg.true, 'wind': cfg.wind,
                        'x0_deg': list(cfg.x0_deg), 'duration_s': cfg.duration, 'Ts_s': cfg.Ts,
                        'clock': cfg.clock, 'monitor': cfg.monitor, 'namespace': cfg.namespace,
-                       'estimator': cfg.estimator,
+                       'estimator': cfg.estimator, 'controller_state': cfg.controller_state,
                        'noise_std_deg': list(cfg.noise_std_deg), 'noise_seed': cfg.noise_seed,
                        'drift': cfg.drift,
                        'auth': cfg.auth, 'recovery_after': cfg.recovery_after,

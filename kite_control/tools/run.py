@@ -21,8 +21,9 @@ from pathlib import Path
 
 from kite_control.cli import OneLineParser
 from kite_control.tools.launch import stop_signals_as_interrupt
-from kite_control.tools.loop import (AUTH_MODES, ESTIMATOR_MODES, MONITOR_MODES, SOLVER_CHOICES,
-                                     ClosedLoop, RunConfig, solver_design)
+from kite_control.tools.loop import (AUTH_MODES, CONTROLLER_STATES, ESTIMATOR_MODES,
+                                     MONITOR_MODES, SOLVER_CHOICES, ClosedLoop, RunConfig,
+                                     solver_design)
 from kite_plant.params import SEED_MAX, KiteParameters, SettingsError, check_int, check_real
 from kite_plant.simulator import DEFAULT_X_INIT_DEG
 from kite_plant.topics import check_namespace
@@ -184,6 +185,9 @@ def parser() -> argparse.ArgumentParser:
     r.add_argument('--estimator', choices=ESTIMATOR_MODES, default='off',
                    help='on: the estimator node (EKF of state, E0, c_tilde, wind) runs '
                         'beside the loop; kite/estimate is recorded and summarised')
+    r.add_argument('--controller-state', choices=CONTROLLER_STATES, default='measured',
+                   help="estimate: the controller solves from the estimator's state "
+                        '(switches the estimator on); default measured')
     r.add_argument('--auth', choices=AUTH_MODES, default='hmac',
                    help='hmac (default): states, commands and statuses signed with a '
                         'per-run key, anything else refused; off: no tags')
@@ -239,7 +243,7 @@ def config_from_args(args: argparse.Namespace) -> RunConfig:
                      recovery_after=args.recovery_after,
                      compute_slowdown=args.compute_slowdown,
                      domain_id=args.domain_id, namespace=args.namespace,
-                     estimator=args.estimator,
+                     estimator=args.estimator, controller_state=args.controller_state,
                      plot=not args.no_plot,
                      quiet=args.quiet or args.json)
 
