@@ -177,3 +177,30 @@ def test_kite_run_drives_the_transitions_monitor_controller_plant(tmp_path):
                     'kite_monitor activate', 'kite_nmpc activate', 'kite_plant activate']
     for role in ('controller', 'monitor', 'plant'):
         assert 'waiting for the lifecycle manager' in (out / 'logs' / f'{role}.log').read_text()
+
+
+@pytest.mark.parametrize('make', ['plant', 'monitor', 'estimator'])
+def test_each_managed_node_goes_through_its_states_and_back(ctx, make):
+    """unconfigured -> inactive -> active -> inactive -> active -> finalized; cleanup
+    is refused with the node left inactive."""
+    from kite_control.nodes.estimator_node import EstimatorNode
+    from kite_control.nodes.monitor_node import MonitorNode
+    from kite_plant.ros.plant_node import PlantNode
+    cls = {'plant': PlantNode, 'monitor': MonitorNode, 'estimator': EstimatorNode}[make]
+    node = cls(context=ctx, parameter_overrides=[Parameter('autostart', value=False)])
+    try:
+        seen = [_state_id(node)]
+        assert node.trigger_configure() == SUCCESS
+        seen.append(_state_id(node))
+        assert node.trigger_cleanup() != SUCCESS and _state_id(node) == State.PRIMARY_STATE_INACTIVE
+        for step in (node.trigger_activate, node.trigger_deactivate, node.trigger_activate):
+            step()
+            seen.append(_state_id(node))
+        assert node.active and node.activations == 2
+        node.trigger_shutdown()
+        seen.append(_state_id(node))
+        assert seen == [State.PRIMARY_STATE_UNCONFIGURED, State.PRIMARY_STATE_INACTIVE,
+                        State.PRIMARY_STATE_ACTIVE, State.PRIMARY_STATE_INACTIVE,
+                        State.PRIMARY_STATE_ACTIVE, State.PRIMARY_STATE_FINALIZED]
+    finally:
+        node.destroy_node()

@@ -5,7 +5,7 @@ ends the process with one line naming it, as before), builds what is expensive i
 ``on_configure`` (the controller's NLP and its compiled functions), and works only
 while active: ``on_activate`` starts it, ``on_deactivate`` stops it answering (the plant
 holds its simulation, the controller stops answering states, the monitor stops
-gating), ``on_activate`` again resumes.
+gating), ``on_activate`` again resumes; ``shutdown`` ends it from any state.
 
 ``autostart`` (default true) takes a node started alone through configure and activate
 itself, so ``ros2 run kite_towing plant_node`` still flies; ``kite-run`` and
@@ -28,9 +28,9 @@ FAILURE = TransitionCallbackReturn.FAILURE
 
 class ManagedNode(LifecycleNode):
     """A lifecycle node of the suite. Subclasses implement :meth:`configure`,
-    :meth:`activate` and :meth:`deactivate` (and may :meth:`cleanup`), call
-    :meth:`autostart_if_asked` at the end of their ``__init__``, and check
-    :attr:`active` in their callbacks."""
+    :meth:`activate` and :meth:`deactivate`, call :meth:`autostart_if_asked` at the end
+    of their ``__init__``, and check :attr:`active` in their callbacks. ``cleanup`` is
+    refused (a node is configured anew by starting it again)."""
 
     def __init__(self, name: str, **node_kwargs) -> None:
         super().__init__(name, **node_kwargs)
@@ -54,9 +54,6 @@ class ManagedNode(LifecycleNode):
 
     def deactivate(self) -> None:
         """Stop working until activated again."""
-
-    def cleanup(self) -> None:
-        """Drop what configure built."""
 
     # --- the lifecycle callbacks ----------------------------------------------------
     def autostart_if_asked(self) -> None:
@@ -96,9 +93,11 @@ class ManagedNode(LifecycleNode):
         return super().on_deactivate(state)
 
     def on_cleanup(self, state: LifecycleState) -> TransitionCallbackReturn:
-        self.cleanup()
-        self.configured = False
-        return SUCCESS
+        # What configure built (publishers, subscriptions, the controller's compiled
+        # NLP) is not torn down piecemeal: a node is reconfigured by starting it again.
+        self.get_logger().warning('cleanup is not supported: shut the node down and start '
+                                  'it again to configure it anew')
+        return FAILURE
 
     def on_shutdown(self, state: LifecycleState) -> TransitionCallbackReturn:
         self.active = False
