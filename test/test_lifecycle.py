@@ -192,7 +192,8 @@ def test_each_managed_node_goes_through_its_states_and_back(ctx, make):
         seen = [_state_id(node)]
         assert node.trigger_configure() == SUCCESS
         seen.append(_state_id(node))
-        assert node.trigger_cleanup() != SUCCESS and _state_id(node) == State.PRIMARY_STATE_INACTIVE
+        assert node.trigger_cleanup() != SUCCESS
+        assert _state_id(node) == State.PRIMARY_STATE_INACTIVE
         for step in (node.trigger_activate, node.trigger_deactivate, node.trigger_activate):
             step()
             seen.append(_state_id(node))
