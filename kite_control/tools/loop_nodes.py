@@ -109,17 +109,20 @@ def loop_nodes(cfg: RunConfig, bag: Path, key_file: str = '') -> dict[str, NodeS
     the recording's folder, ``key_file`` the run's secret ('' = no authentication).
     Who listens to what: the recorder hears everything; the monitor hears the state and
     the controller's command (gate: on its own topic, remapped) and feeds the plant.
-    The monitor, the controller and the plant are managed nodes (``autostart`` off): the
-    lifecycle manager configures them all, then activates them, the plant last."""
+    The monitor, the estimator, the controller and the plant are managed nodes
+    (``autostart`` off): the lifecycle manager configures them all, then activates them,
+    the plant last."""
     lockstep = cfg.clock == 'lockstep'
     monitor = cfg.monitor != 'off'
+    estimator = cfg.estimator == 'on'
+    gate = cfg.monitor == 'gate'
 
     def present(role: str) -> bool:
-        return {'monitor': monitor, 'estimator': cfg.estimator == 'on'}.get(role, True)
-    gate = cfg.monitor == 'gate'
+        return {'monitor': monitor, 'estimator': estimator}.get(role, True)
+
     auth = {'auth_key_file': key_file}
     plant = cfg.plant_parameters()
-    plant['state_subscribers'] = 2 + int(monitor)
+    plant['state_subscribers'] = 2 + int(monitor) + int(estimator)
     true = KiteParameters(**cfg.true)
     params = {
         'recorder': recorder_parameters(cfg, bag, key_file),

@@ -219,6 +219,8 @@ class PlantNode(ManagedNode):
 
     def on_poll(self) -> None:
         now = time.monotonic()
+        if not self.started and not self.active:
+            return   # (deactivated before the flight started: it starts once active)
         if not self.started:
             if self._ready():
                 self.started = True
