@@ -71,7 +71,8 @@ def test_every_node_of_a_namespaced_loop_is_under_it_with_its_own_clock(tmp_path
     cfg = RunConfig(out=tmp_path, namespace='boat1', monitor='gate')
     nodes = loop_nodes(cfg, tmp_path / 'bag', '')
     assert {spec.full_name for spec in nodes.values()} == {
-        '/boat1/kite_recorder', '/boat1/kite_monitor', '/boat1/kite_nmpc', '/boat1/kite_plant'}
+        '/boat1/kite_recorder', '/boat1/kite_monitor', '/boat1/kite_nmpc', '/boat1/kite_plant',
+        '/boat1/kite_lifecycle_manager'}
     for spec in nodes.values():
         assert ('/clock', '/boat1/clock') in spec.remappings
     recorder = nodes['recorder'].parameters
