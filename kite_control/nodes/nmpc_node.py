@@ -217,8 +217,11 @@ class NMPCNode(ManagedNode):
             self.estimate_timeouts += 1
         self._solve(msg, x, t)
 
+    def deactivate(self) -> None:
+        self.pending = None   # (a state waiting for its estimate is left unanswered)
+
     def on_estimate_wait(self) -> None:
-        if self.pending is not None and \
+        if self.active and self.pending is not None and \
                 time.monotonic() - self.pending[3] > ESTIMATE_WAIT_S:
             self._solve_pending(timed_out=True)
 
