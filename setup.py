@@ -34,6 +34,8 @@ setup(
             'recorder_node = kite_control.nodes.recorder_node:main',
             'monitor_node = kite_control.nodes.monitor_node:main',
             'replay_node = kite_control.nodes.replay_node:main',
+            'estimator_node = kite_control.nodes.estimator_node:main',
+            'lifecycle_manager = kite_control.nodes.lifecycle_manager:main',
             # Commands
             'kite-run = kite_control.tools.run:main',
             'kite-periodic = kite_control.tools.periodic_cli:main',
