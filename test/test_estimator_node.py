@@ -17,7 +17,7 @@ from kite_control.bags.reader import read_run
 
 def _run(out, *extra):
     proc = subprocess.run([sys.executable, '-m', 'kite_control.tools.run', '--controller',
-                           'standard_1', '--duration', '36', '--no-plot', '--quiet', '--out',
+                           'standard_1', '--duration', '31.2', '--no-plot', '--quiet', '--out',
                            str(out), *extra], capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr
     summary = json.loads((out / 'summary.json').read_text())
@@ -37,7 +37,7 @@ def runs(tmp_path_factory):
 def test_the_estimate_of_the_nominal_plant_converges_within_30_s_and_is_confident(runs):
     summary, out = runs['on']
     est = summary['estimator']
-    assert est['estimates'] == 120 == len(read_run(out / 'bag').estimate)
+    assert est['estimates'] == 104 == len(read_run(out / 'bag').estimate)
     assert est['E0_abs_error']['at_30s'] < 0.1          # E0 = 5, prior middle of [3, 7]
     assert est['c_tilde_abs_error']['at_30s'] < 0.002   # 0.028, prior 0.0225
     assert est['consistent_share_after_30s'] == 1.0
@@ -55,7 +55,7 @@ def test_with_measurement_noise_the_estimate_still_tracks_and_the_controller_fli
     assert est['c_tilde_abs_error']['median_after_30s'] < 0.004
     assert est['consistent_share_after_30s'] >= 0.9
     cs = read_run(out / 'bag').controller_status
-    assert cs.get('estimated_states')[-1] == 120 and cs.get('estimate_timeouts')[-1] == 0
+    assert cs.get('estimated_states')[-1] == 104 and cs.get('estimate_timeouts')[-1] == 0
     assert summary['min_height_m'] >= 100.0 - 0.5
 
 

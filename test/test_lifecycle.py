@@ -1,11 +1,10 @@
 """Managed nodes: the controller builds its NLP in on_configure and answers only while
 active; the lifecycle manager takes the loop's nodes through configure and activate in
 order, names a node that fails, and brings a restarted node up again. In-process rclpy
-on a domain of its own, plus kite-run's own bring-up read from its logs."""
+on a domain of its own (kite-run's own bring-up is checked in test_namespace.py)."""
 
 from __future__ import annotations
 
-import json
 import math
 import os
 import subprocess
@@ -161,22 +160,6 @@ def test_a_node_alone_still_autostarts_and_a_bad_design_still_ends_it_with_one_l
                            '-p', 'design:=no_such_design'], capture_output=True, text=True,
                           timeout=60, env={**os.environ, 'ROS_DOMAIN_ID': '230'})
     assert proc.returncode == 2 and 'design' in proc.stderr and 'Traceback' not in proc.stderr
-
-
-def test_kite_run_drives_the_transitions_monitor_controller_plant(tmp_path):
-    out = tmp_path / 'run'
-    proc = subprocess.run([sys.executable, '-m', 'kite_control.tools.run', '--duration', '3',
-                           '--no-plot', '--quiet', '--out', str(out)], capture_output=True,
-                          text=True, timeout=120)
-    assert proc.returncode == 0, proc.stderr
-    assert json.loads((out / 'summary.json').read_text())['complete']
-    done = [line.split(': ')[-2].split('] ')[-1] + ' ' + line.split(': ')[-1].split()[0]
-            for line in (out / 'logs' / 'manager.log').read_text().splitlines()
-            if ' done in ' in line]
-    assert done == ['kite_monitor configure', 'kite_nmpc configure', 'kite_plant configure',
-                    'kite_monitor activate', 'kite_nmpc activate', 'kite_plant activate']
-    for role in ('controller', 'monitor', 'plant'):
-        assert 'waiting for the lifecycle manager' in (out / 'logs' / f'{role}.log').read_text()
 
 
 @pytest.mark.parametrize('make', ['plant', 'monitor', 'estimator'])

@@ -173,3 +173,11 @@ def test_two_namespaced_lock_step_loops_on_one_domain_fly_as_each_alone(tmp_path
         assert record.namespace == ns and len(record.state.t) == samples
         run = json.loads((tmp_path / folder / 'run.json').read_text())
         assert run['namespace'] == ns and '__ns:=/boat2' not in run['ros_args']
+    # kite-run drove the managed nodes' transitions: all configured, then all activated
+    log = (tmp_path / 'a1' / 'logs' / 'manager.log').read_text().splitlines()
+    done = [line.split(' done in ')[0].split(']: ')[-1] for line in log if ' done in ' in line]
+    assert done == ['kite_monitor: configure', 'kite_nmpc: configure', 'kite_plant: configure',
+                    'kite_monitor: activate', 'kite_nmpc: activate', 'kite_plant: activate']
+    for role in ('controller', 'monitor', 'plant'):
+        text = (tmp_path / 'a1' / 'logs' / f'{role}.log').read_text()
+        assert 'waiting for the lifecycle manager' in text
