@@ -94,7 +94,10 @@ def test_the_report_counts_violations_and_pairs_thrust(tmp_path):
         results[(d.id, 'multistage_1')] = {'avg_thrust_kN': 290.0 + i, 'min_height_m': 100.2,
                                            'time_below_hmin_s': 0.0, 'infeasible_steps': 0,
                                            'steps': 50, 'solve_time_s': {'median': 0.7}}
-    report = campaign_report(draws, results, ['standard_1', 'multistage_1'])
+    # multistage_1_fast@realtime is listed but none of its runs has finished (a campaign
+    # stopped before its real-time twins): the report says so instead of failing
+    report = campaign_report(draws, results, ['standard_1', 'multistage_1',
+                                              'multistage_1_fast@realtime'])
     s1, ms = (report['controllers'][c]['inside'] for c in ('standard_1', 'multistage_1'))
     assert report['draws'] == {'inside': 3, 'outside': 1}
     assert s1['violations'] == 3 and ms['violations'] == 0
@@ -103,6 +106,8 @@ def test_the_report_counts_violations_and_pairs_thrust(tmp_path):
     assert ms['paired_diff_kN']['pairs'] == 3
     write_report(report, draws, results, tmp_path)
     assert json.loads((tmp_path / 'campaign.json').read_text())['draws']['outside'] == 1
+    assert '| multistage_1_fast@realtime | 0 | no run finished yet |' in (
+        tmp_path / 'campaign.md').read_text()
     for name in ('campaign.md', 'campaign.csv', 'campaign_min_height_cdf.png',
                  'campaign_scatter.png', 'campaign_paired.png'):
         assert (tmp_path / name).stat().st_size > 100

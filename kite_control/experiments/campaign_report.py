@@ -104,6 +104,9 @@ def markdown(report: dict) -> str:
                   'p5 / p95 [kN] | paired diff [kN] [95 % CI] | infeasible / fallback '
                   'steps | solve median [ms] |', '|---|---|---|---|---|---|---|---|']
         for c, f in rows:
+            if not f['runs']:   # (listed, none of its runs finished yet)
+                lines.append(f"| {c} | 0 | no run finished yet | | | | | |")
+                continue
             v, t, d = f['violation'], f['thrust_kN'], f['paired_diff_kN']
             solve = f['solve_time_median_s']
             lines.append(
