@@ -34,7 +34,7 @@ from kite_plant.ros import messages
 from kite_plant.ros.lifecycle import ManagedNode
 from kite_plant.ros.qos import CONTROL_QOS, SAMPLE_QOS
 from kite_plant.ros.runner import (declare_float, declare_floats, declare_int, declare_string,
-                                   run_node)
+                                   run_node, table_publisher, table_subscription)
 from kite_plant.status import status_values
 
 NAMES = ('theta', 'phi', 'psi', 'E0', 'c_tilde', 'v0')
@@ -73,12 +73,10 @@ class EstimatorNode(ManagedNode):
 
     def configure(self) -> None:
         self.estimator = OnlineEstimator(self.ekf_settings, self.online_settings)
-        self.pub = self.create_publisher(DiagnosticArray, topics.relative(topics.ESTIMATE),
-                                         SAMPLE_QOS)
-        self.sub_state = self.create_subscription(
-            JointState, topics.relative(topics.STATE), self.on_state, CONTROL_QOS)
-        self.sub_status = self.create_subscription(
-            DiagnosticArray, topics.relative(topics.PLANT_STATUS), self.on_status, CONTROL_QOS)
+        self.pub = table_publisher(self, topics.ESTIMATE, SAMPLE_QOS)
+        self.sub_state = table_subscription(self, topics.STATE, self.on_state, CONTROL_QOS)
+        self.sub_status = table_subscription(self, topics.PLANT_STATUS, self.on_status,
+                                             CONTROL_QOS)
 
     def on_status(self, msg: DiagnosticArray) -> None:
         if not self.active or not msg.status:

@@ -11,7 +11,6 @@ from __future__ import annotations
 import threading
 
 from builtin_interfaces.msg import Time
-from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.node import Node
 
 from kite_plant import topics
@@ -19,14 +18,14 @@ from kite_plant.auth import Authenticator
 from kite_plant.heartbeat import HEARTBEAT_PERIOD_S
 from kite_plant.ros import messages
 from kite_plant.ros.qos import CONTROL_QOS
+from kite_plant.ros.runner import table_publisher
 
 
 class Heartbeat:
     """``working(stamp)`` before a solve, ``idle()`` after it."""
 
     def __init__(self, node: Node, auth: Authenticator | None) -> None:
-        self._pub = node.create_publisher(
-            DiagnosticArray, topics.relative(topics.CONTROLLER_HEARTBEAT), CONTROL_QOS)
+        self._pub = table_publisher(node, topics.CONTROLLER_HEARTBEAT, CONTROL_QOS)
         self._auth = auth
         self._stamp: Time | None = None
         self._wake = threading.Event()

@@ -59,7 +59,7 @@ from kite_plant.ros.lifecycle import ManagedNode
 from kite_plant.ros.qos import CONTROL_QOS, SAMPLE_QOS
 from kite_plant.ros.runner import (declare_choice, declare_float, declare_floats, declare_int,
                                    declare_string, note_publishers, note_refusal, run_node,
-                                   subscriber_nodes)
+                                   subscriber_nodes, table_publisher, table_subscription)
 from kite_plant.status import status_values
 
 #: A command may come this many samples ahead of the state the monitor holds (its state
@@ -160,12 +160,10 @@ class MonitorNode(ManagedNode):
         Ts = self.settings.Ts
         self.judge = StampJudge(Ts, lockstep=self.clock_mode == 'lockstep')
         self.refused_run = 0   # refused physical, authentic states in a row
-        self.pub_cmd = (self.create_publisher(JointState, topics.relative(topics.STEERING_CMD),
-                                              SAMPLE_QOS) if self.mode == 'gate' else None)
-        self.pub_status = self.create_publisher(
-            DiagnosticArray, topics.relative(MONITOR_STATUS), SAMPLE_QOS)
-        self.pub_diag = self.create_publisher(
-            DiagnosticArray, topics.relative(DIAGNOSTICS), SAMPLE_QOS)
+        self.pub_cmd = (table_publisher(self, topics.STEERING_CMD, SAMPLE_QOS)
+                        if self.mode == 'gate' else None)
+        self.pub_status = table_publisher(self, MONITOR_STATUS, SAMPLE_QOS)
+        self.pub_diag = table_publisher(self, DIAGNOSTICS, SAMPLE_QOS)
         self.pending = None   # (stamp msg, stamp [s], wall time of arrival) of the latest state
         # Lock-step observe: states that came before the pending one's command, and
         # commands for those states that came before they were taken up.
@@ -194,19 +192,15 @@ class MonitorNode(ManagedNode):
             self.judge.resume()
 
     def _listen(self) -> None:
-        self.sub_state = self.create_subscription(
-            JointState, topics.relative(topics.STATE), self.on_state, CONTROL_QOS)
-        self.sub_status = self.create_subscription(
-            DiagnosticArray, topics.relative(topics.CONTROLLER_STATUS), self.on_status,
-            CONTROL_QOS)
+        self.sub_state = table_subscription(self, topics.STATE, self.on_state, CONTROL_QOS)
+        self.sub_status = table_subscription(self, topics.CONTROLLER_STATUS, self.on_status,
+                                             CONTROL_QOS)
         self.sub_cmd = self.create_subscription(JointState, self.input_topic, self.on_command,
                                                 CONTROL_QOS)
-        self.sub_beat = self.create_subscription(
-            DiagnosticArray, topics.relative(topics.CONTROLLER_HEARTBEAT), self.on_heartbeat,
-            CONTROL_QOS)
+        self.sub_beat = table_subscription(self, topics.CONTROLLER_HEARTBEAT, self.on_heartbeat,
+                                           CONTROL_QOS)
         if self.use_wind:
-            self.sub_wind = self.create_subscription(
-                Vector3Stamped, topics.relative(topics.WIND), self.on_wind, CONTROL_QOS)
+            self.sub_wind = table_subscription(self, topics.WIND, self.on_wind, CONTROL_QOS)
         self.listening = True
         self.get_logger().info('output matched; listening')
 

@@ -41,7 +41,8 @@ from kite_plant.ros.lifecycle import ManagedNode
 from kite_plant.ros.qos import CONTROL_QOS, SAMPLE_QOS
 from kite_plant.status import status_values
 from kite_plant.ros.runner import (declare_choice, declare_float, declare_int, declare_string,
-                                   note_publishers, note_refusal, run_node, subscriber_nodes)
+                                   note_publishers, note_refusal, run_node, subscriber_nodes,
+                                   table_publisher, table_subscription)
 
 # A short queue: a stray message must not evict the state the plant waits for, and a
 # controller slower than Ts still answers the newest state soon.
@@ -103,12 +104,9 @@ class NMPCNode(ManagedNode):
         self.prior_values = tree.branch_values.copy()
         self._set_box(self.prior_values)
         self.adapt_reason = 'off' if self.adaptation is None else 'no estimate'
-        self.pub_cmd = self.create_publisher(
-            JointState, topics.relative(topics.STEERING_CMD), SAMPLE_QOS)
-        self.pub_status = self.create_publisher(
-            DiagnosticArray, topics.relative(topics.CONTROLLER_STATUS), SAMPLE_QOS)
-        self.pub_diag = self.create_publisher(
-            DiagnosticArray, topics.relative(topics.DIAGNOSTICS), SAMPLE_QOS)
+        self.pub_cmd = table_publisher(self, topics.STEERING_CMD, SAMPLE_QOS)
+        self.pub_status = table_publisher(self, topics.CONTROLLER_STATUS, SAMPLE_QOS)
+        self.pub_diag = table_publisher(self, topics.DIAGNOSTICS, SAMPLE_QOS)
         self.guard = InputGuard('kite_nmpc')
         self.heartbeat = Heartbeat(self, self.auth)
         self.judge = StampJudge(self.settings.Ts, lockstep=self.clock_mode == 'lockstep')
@@ -116,9 +114,8 @@ class NMPCNode(ManagedNode):
         self.create_timer(1.0, self.on_graph)
         if self.adaptation is not None or self.state_source == 'estimate':
             self.create_timer(0.01, self.on_estimate_wait)
-            self.sub_estimate = self.create_subscription(
-                DiagnosticArray, topics.relative(topics.ESTIMATE), self.on_estimate,
-                CONTROL_QOS)
+            self.sub_estimate = table_subscription(self, topics.ESTIMATE, self.on_estimate,
+                                                   CONTROL_QOS)
         self.get_logger().info(
             f"design {self.settings.name}: N {self.settings.horizon}, "
             f"{self.controller.desc.tree.n_scenarios} scenario(s), "
@@ -168,8 +165,7 @@ class NMPCNode(ManagedNode):
                 and subscriber_nodes(self, self.pub_status.topic_name)
                 >= self.status_subscribers):
             self.wait_timer.cancel()
-            self.sub_state = self.create_subscription(
-                JointState, topics.relative(topics.STATE), self.on_state, STATE_QOS)
+            self.sub_state = table_subscription(self, topics.STATE, self.on_state, STATE_QOS)
             self.get_logger().info('outputs matched; listening to the state')
 
     def on_state(self, msg: JointState) -> None:

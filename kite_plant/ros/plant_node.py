@@ -42,7 +42,6 @@ from rclpy.duration import Duration
 from rosgraph_msgs.msg import Clock as ClockMsg
 from sensor_msgs.msg import JointState
 from diagnostic_msgs.msg import DiagnosticArray
-from geometry_msgs.msg import PointStamped, Vector3Stamped, WrenchStamped
 
 from kite_plant.ros import messages
 
@@ -56,7 +55,7 @@ from kite_plant.ros.lifecycle import ManagedNode
 from kite_plant.ros.qos import CONTROL_QOS, SAMPLE_QOS
 from kite_plant.ros.runner import (declare_choice, declare_float, declare_floats, declare_int,
                                    declare_string, note_publishers, note_refusal, run_node,
-                                   subscriber_nodes)
+                                   subscriber_nodes, table_publisher, table_subscription)
 from kite_plant.session import AppliedSample, PlantSession
 from kite_plant.simulator import DEFAULT_X_INIT_DEG, Drift, PlantSimulator
 from kite_plant.wind import wind_from_settings
@@ -163,23 +162,16 @@ class PlantNode(ManagedNode):
 
     def configure(self) -> None:
         self.pub_clock = self.create_publisher(ClockMsg, topics.CLOCK, CONTROL_QOS)
-        self.pub_state = self.create_publisher(
-            JointState, topics.relative(topics.STATE), SAMPLE_QOS)
-        self.pub_position = self.create_publisher(
-            PointStamped, topics.relative(topics.POSITION), SAMPLE_QOS)
-        self.pub_wind = self.create_publisher(
-            Vector3Stamped, topics.relative(topics.WIND), SAMPLE_QOS)
-        self.pub_thrust = self.create_publisher(
-            WrenchStamped, topics.relative(topics.THRUST), SAMPLE_QOS)
-        self.pub_status = self.create_publisher(
-            DiagnosticArray, topics.relative(topics.PLANT_STATUS), SAMPLE_QOS)
-        self.pub_diag = self.create_publisher(
-            DiagnosticArray, topics.relative(topics.DIAGNOSTICS), SAMPLE_QOS)
-        self.sub_cmd = self.create_subscription(JointState, topics.relative(topics.STEERING_CMD),
-                                                self.on_command, CONTROL_QOS)
-        self.sub_beat = self.create_subscription(
-            DiagnosticArray, topics.relative(topics.CONTROLLER_HEARTBEAT),
-            self.on_heartbeat, CONTROL_QOS)
+        self.pub_state = table_publisher(self, topics.STATE, SAMPLE_QOS)
+        self.pub_position = table_publisher(self, topics.POSITION, SAMPLE_QOS)
+        self.pub_wind = table_publisher(self, topics.WIND, SAMPLE_QOS)
+        self.pub_thrust = table_publisher(self, topics.THRUST, SAMPLE_QOS)
+        self.pub_status = table_publisher(self, topics.PLANT_STATUS, SAMPLE_QOS)
+        self.pub_diag = table_publisher(self, topics.DIAGNOSTICS, SAMPLE_QOS)
+        self.sub_cmd = table_subscription(self, topics.STEERING_CMD, self.on_command,
+                                          CONTROL_QOS)
+        self.sub_beat = table_subscription(self, topics.CONTROLLER_HEARTBEAT, self.on_heartbeat,
+                                           CONTROL_QOS)
 
         self.wall = Clock(clock_type=ClockType.STEADY_TIME)
         self.sample_wall = 0.0

@@ -19,8 +19,10 @@ from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.signals import SignalHandlerOptions
 
+from kite_plant import topics
 from kite_plant.params import SettingsError
 from kite_plant.parent_watch import NODE_LOG_ENV, ParentWatch
+from kite_plant.ros.messages import message_class
 
 #: Exceptions that mean "bad configuration": the node stops with one line.
 SETTINGS_ERRORS = (SettingsError, InvalidParameterValueException, InvalidParameterTypeException,
@@ -159,6 +161,19 @@ def _parent_watch(stop: _StopRequest):
     def gone() -> None:
         stop.requested = True
     return ParentWatch(gone, log_path=os.environ.pop(NODE_LOG_ENV, None) or None)
+
+
+def table_publisher(node: Node, topic: str, qos):
+    """A publisher on ``topic`` of the topic table (:mod:`kite_plant.topics`): its
+    message type from the table, its name relative, so the node's namespace applies."""
+    return node.create_publisher(message_class(topics.TOPIC_TYPES[topic]),
+                                 topics.relative(topic), qos)
+
+
+def table_subscription(node: Node, topic: str, callback, qos):
+    """A subscription to ``topic`` of the topic table, as :func:`table_publisher`."""
+    return node.create_subscription(message_class(topics.TOPIC_TYPES[topic]),
+                                    topics.relative(topic), callback, qos)
 
 
 def subscriber_nodes(node: Node, topic: str) -> int:
