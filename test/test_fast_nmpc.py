@@ -409,7 +409,7 @@ def test_background_ipopt_in_realtime_never_waits_drops_late_solves_and_adapts_i
     """realtime=True, samples every Ts on the wall clock: a background solve slower than
     its lead (held 1 s here, lead 1 sample) delays no step or preparation; it is dropped
     when it ends late, and the next solve is for a state far enough ahead
-    (1.25 x its 1 s, in samples: 5) to be merged in time."""
+    (1.25 x its measured time, in samples: at least 5) to be merged in time."""
     desc = nominal_desc()
     fast = FastEconomicNMPC(desc, FastNMPCOptions(**BACKGROUND, background_lead=1,
                                                   merge_at=merge_at), realtime=True)
@@ -432,8 +432,13 @@ def test_background_ipopt_in_realtime_never_waits_drops_late_solves_and_adapts_i
     assert worst < 0.5
     stats = fast.background_stats
     assert stats['leads'][0] == 1 and stats['discarded'] >= 1 and stats['late'] >= 1
-    assert stats['merged'] >= 1 and max(stats['leads']) == 5
     assert all(t >= 1.0 for t in stats['solve_s'])
+    # Each later lead is 1.25 x a median of measured solve times, in samples: at least
+    # 1.25 x the 1 s hold, at most 1.25 x the slowest solve (a slow machine adds to both).
+    least = math.ceil(1.25 * 1.0 / desc.Ts)
+    most = math.ceil(1.25 * max(stats['solve_s']) / desc.Ts)
+    assert stats['merged'] >= 1 and len(stats['leads']) >= 2
+    assert all(least <= lead <= most for lead in stats['leads'][1:]), (stats, least, most)
 
 
 def test_close_waits_for_a_running_background_solve_at_most_its_timeout():
