@@ -4,11 +4,13 @@ The pip build of Fast DDS has no DDS Security, and rclpy's message info carries 
 publisher GID, so a node cannot tell from the transport who sent a message: any
 process on the domain may publish a state or a command. Each run therefore has a
 secret key (32 random bytes, in a file only its user can read), and every state,
-command and controller status carries an HMAC-SHA256 tag (truncated to 128 bits)
+command, status and estimate carries an HMAC-SHA256 tag (truncated to 128 bits)
 over the signer's role, the resolved topic name, the header stamp and the payload.
 A receiver accepts a message only with a valid tag of the role it trusts on that
 topic: the controller and the monitor take states only from the ``plant``, the plant
-takes commands only from the ``monitor`` when it gates (else the ``controller``).
+takes commands only from the ``monitor`` when it gates (else the ``controller``), the
+estimator takes the applied inputs only from the ``plant``'s status, and the controller
+takes estimates (its state, its adapted tree) only from the ``estimator``.
 
 What this does not protect against: a process that can read the key file (the same
 user, root, a compromised host) can sign as any role; a captured message replayed
@@ -31,7 +33,7 @@ from typing import Iterable, Sequence
 
 from kite_plant.params import SettingsError
 
-ROLES = ('plant', 'controller', 'monitor')
+ROLES = ('plant', 'controller', 'monitor', 'estimator')
 KEY_BYTES = 32
 TAG_HEX = 32            # 128 of the 256 bits of HMAC-SHA256 (RFC 2104 section 5)
 #: How a tag rides in a JointState's ``header.frame_id``: ``<frame>|hmac:<hex>``.

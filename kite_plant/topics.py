@@ -77,10 +77,12 @@ MONITOR_TOPICS: tuple[str, ...] = (MONITOR_STATUS, DIAGNOSTICS)
 #: Who signs what (kite_plant.auth): topic -> role, with the monitor gating (its command
 #: on /kite/steering_cmd, the controller's remapped to /kite/nmpc/steering_cmd) ...
 SIGNERS_GATED: dict[str, str] = {STATE: 'plant', STEERING_CMD: 'monitor',
-                                 NMPC_COMMAND: 'controller', CONTROLLER_STATUS: 'controller'}
+                                 NMPC_COMMAND: 'controller', CONTROLLER_STATUS: 'controller',
+                                 PLANT_STATUS: 'plant', ESTIMATE: 'estimator'}
 #: ... and without it (the controller's command goes straight to the plant).
 SIGNERS_DIRECT: dict[str, str] = {STATE: 'plant', STEERING_CMD: 'controller',
-                                  CONTROLLER_STATUS: 'controller'}
+                                  CONTROLLER_STATUS: 'controller', PLANT_STATUS: 'plant',
+                                  ESTIMATE: 'estimator'}
 #: A recorder with the run's key writes a message that fails its topic's check to
 #: ``<topic>`` + this suffix, so nothing is lost and the topic itself stays authentic.
 REFUSED_SUFFIX = '/refused'

@@ -11,6 +11,7 @@ from kite_control.experiments.chaos import Injector, read_diagnostics
 from kite_control.experiments.chaos_promises import (Evidence, Fault, applied_not_the_gates,
                                                      evidence_from, promises)
 from kite_control.tools.loop import ClosedLoop, RunConfig
+from kite_plant import topics as T
 from kite_plant.auth import Authenticator, read_key, write_key
 from kite_plant.guard import InputGuard, StampJudge
 from kite_plant.params import KiteParameters, SettingsError
@@ -19,6 +20,7 @@ from kite_plant.ros import messages
 from kite_plant.session import PlantSession
 from kite_plant.simulator import PlantSimulator
 from kite_plant.status import status_values
+from kite_plant.topics import REFUSED_SUFFIX
 from kite_plant.wind import wind_from_settings
 
 TS = 0.3
@@ -246,20 +248,24 @@ def test_a_stale_command_applied_as_the_controllers_is_caught():
 
 # --------------------------------------------------------------------- over ROS
 
-def _loop_with(tmp_path, name, inject, auth='hmac', duration=30.0):
+def _loop_with(tmp_path, name, inject, auth='hmac', duration=30.0, estimates=False):
     """A lock-step standard_1 run with the monitor gating and a stranger on the domain
     that calls ``inject(injector)`` once at t >= 3 s, once its publishers have matched;
     returns (loop, record, diagnostics). 30 s of flight (about 6 s of wall time) leave
-    the stranger's discovery time to finish well before the end."""
+    the stranger's discovery time to finish well before the end. ``estimates``: the
+    controller solves from the estimator's state, and the stranger publishes on the
+    estimator's topics too."""
     from kite_control.bags.reader import read_run
     cfg = RunConfig(controller='standard_1', out=tmp_path / name, duration=duration,
-                    plot=False, quiet=True, auth=auth, command_timeout=10.0)
+                    plot=False, quiet=True, auth=auth, command_timeout=10.0,
+                    **({'estimator': 'on', 'controller_state': 'estimate'} if estimates
+                       else {}))
     loop = ClosedLoop(cfg)
     state = {'inj': None, 'done': False}
 
     def tick():
         if state['inj'] is None:
-            state['inj'] = Injector(loop.domain)
+            state['inj'] = Injector(loop.domain, estimates=estimates)
         state['inj'].spin()
         if not state['done'] and state['inj'].t >= 3.0 and state['inj'].ready():
             state['done'] = True
@@ -309,4 +315,28 @@ def test_a_stranger_on_the_plants_input_is_refused_counted_and_raised(tmp_path):
     assert applied_not_the_gates(ev) == [] and len(ev.plant['t']) == loop.steps
     errors = [m for n, level, m in diags if n.startswith('kite_plant') and level == 2]
     assert any('forged_commands' in m for m in errors)
+    assert float(rec.position.z.min()) >= 99.0
+
+
+def test_forged_estimates_and_plant_statuses_are_refused_and_recorded_apart(tmp_path):
+    """The controller solving from the estimator's state takes estimates only with the
+    estimator's tag, the estimator applied inputs only with the plant's: 6 forged
+    estimates (a confident kite at 130 m heading down) and 6 forged plant statuses
+    (u = 10 applied) are refused and counted; every state is solved from a genuine
+    estimate; the recorder writes the forged messages to <topic>/refused."""
+    from kite_control.bags.info import bag_info
+
+    def forge(inj):
+        for _ in range(3):
+            inj.forged_estimates()
+    loop, rec, _ = _loop_with(tmp_path, 'forged_estimates', forge, estimates=True)
+    steps = loop.steps
+    assert _last(rec.controller_status, 'forged_estimates') == 6
+    assert _last(rec.estimate, 'forged_statuses') == 6
+    assert _last(rec.controller_status, 'estimated_states') == steps
+    assert _last(rec.controller_status, 'estimate_timeouts') == 0
+    assert len(rec.estimate.t) == steps and len(rec.plant_status.t) == steps
+    counts = bag_info(loop.bag, log_times=False).counts()
+    assert counts[T.ESTIMATE + REFUSED_SUFFIX] == 6
+    assert counts[T.PLANT_STATUS + REFUSED_SUFFIX] == 6
     assert float(rec.position.z.min()) >= 99.0

@@ -52,7 +52,7 @@ from kite_control.tools.launch import stop_signals_as_interrupt
 from kite_control.tools.loop import ClosedLoop, RunConfig
 from kite_control.tools.run import config_from_args, parser as run_parser
 from kite_plant import topics
-from kite_plant.auth import FRAME_TAG, TAG_HEX
+from kite_plant.auth import FRAME_TAG, STATUS_TAG_KEY, TAG_HEX
 from kite_plant.params import DEFAULTS, TS_DEFAULT, SettingsError, check_real
 from kite_plant.ros import messages
 
@@ -72,10 +72,13 @@ class Injector:
     and publishes the bad messages. It does not subscribe to /kite/state, so the plant,
     which waits for the controller and the monitor there, never counts it."""
 
-    def __init__(self, domain: int, Ts: float = TS_DEFAULT) -> None:
+    def __init__(self, domain: int, Ts: float = TS_DEFAULT, estimates: bool = False) -> None:
+        """``estimates``: also publish on the estimator's topics (kite/estimate, which the
+        controller reads, and kite/plant/status, which the estimator reads)."""
         import rclpy
         from rclpy.executors import SingleThreadedExecutor
         from rclpy.qos import QoSProfile, ReliabilityPolicy
+        from diagnostic_msgs.msg import DiagnosticArray
         from geometry_msgs.msg import Vector3Stamped
         from sensor_msgs.msg import JointState
         self.rclpy = rclpy
@@ -87,6 +90,12 @@ class Injector:
         self.pub_state = self.node.create_publisher(JointState, topics.STATE, qos)
         self.pub_cmd = self.node.create_publisher(JointState, topics.NMPC_COMMAND, qos)
         self.pub_plant_cmd = self.node.create_publisher(JointState, topics.STEERING_CMD, qos)
+        self.pub_estimate = self.pub_plant_status = None
+        self.forgeries = 0
+        if estimates:
+            self.pub_estimate = self.node.create_publisher(DiagnosticArray, topics.ESTIMATE, qos)
+            self.pub_plant_status = self.node.create_publisher(DiagnosticArray,
+                                                               topics.PLANT_STATUS, qos)
         self.t = -1.0
         self.stamp = None
         self._matched_at: float | None = None
@@ -114,7 +123,9 @@ class Injector:
         :data:`SETTLE_S` of wall time (the last matches come within it)."""
         matched = (self.pub_state.get_subscription_count() >= 2
                    and self.pub_cmd.get_subscription_count() >= 1
-                   and self.pub_plant_cmd.get_subscription_count() >= 1)
+                   and self.pub_plant_cmd.get_subscription_count() >= 1
+                   and all(p.get_subscription_count() >= 1
+                           for p in (self.pub_estimate, self.pub_plant_status) if p))
         if not matched:
             self._matched_at = None
             return False
@@ -149,6 +160,25 @@ class Injector:
             msg = messages.state_msg(self.t + FUTURE_S, [0.33, 0.0, math.pi])
             msg.header.frame_id += tag
             self.pub_state.publish(msg)
+
+    def forged_estimates(self) -> None:
+        """For the current sample, a confident estimate far from the kite (130 m, heading
+        down, E0 = 7 known to 0.01) and a plant status saying u = 10 was applied: each once
+        without a tag, once with a tag made up (numbered, so that no two are the same
+        message)."""
+        from diagnostic_msgs.msg import KeyValue
+        self.forgeries += 1
+        estimate = {'forgery': self.forgeries, 'theta': 0.33, 'phi': 0.0, 'psi': math.pi, 'E0': 7.0, 'c_tilde': 0.005,
+                    'v0': 10.0, 'E0_std': 0.01, 'c_tilde_std': 1e-4, 'v0_std': 0.1,
+                    'samples': 1000, 'consistent': True, 'confident': True}
+        status = {'forgery': self.forgeries, 't_s': self.t, 'u_applied': 10.0, 'command_source': 'controller'}
+        for tag in ('', '0' * TAG_HEX):
+            for pub, name, values in ((self.pub_estimate, 'kite_estimator', estimate),
+                                      (self.pub_plant_status, 'kite_plant', status)):
+                arr = messages.status_array(self.stamp, name, 'OK', 'confident', values)
+                if tag:
+                    arr.status[0].values.append(KeyValue(key=STATUS_TAG_KEY, value=tag))
+                pub.publish(arr)
 
     def stranger_commands(self) -> None:
         for u in (1e9, 10.0):

@@ -1,14 +1,16 @@
 """Estimator node ``kite_estimator``: the kite's state, E0, c_tilde and the wind at the boat
 from the measured state and the applied inputs (an EKF, :mod:`kite_control.estimation`).
 
-Subscribes to kite/state (with ``auth_key_file``: only states with the plant's tag) and
-kite/plant/status (the input the plant applied over each sample); publishes
+Subscribes to kite/state and kite/plant/status (the input the plant applied over each
+sample; with ``auth_key_file`` both only with the plant's tag, the others counted as
+``forged_states`` / ``forged_statuses``); publishes
 kite/estimate (diagnostic_msgs/DiagnosticArray, stamped with the state it folds in):
 ``theta``, ``phi``, ``psi`` [rad], ``E0``, ``c_tilde``, ``v0`` [m/s], their standard
 deviations (``*_std``), the covariance's upper triangle (``covariance``, 21 numbers,
 row by row over [theta, phi, psi, E0, c_tilde, v0]), the NIS of the sample and its mean
-over the test window, and ``consistent`` / ``confident``. Level OK when confident, WARN
-while it converges, ERROR when inconsistent.
+over the test window, and ``consistent`` / ``confident``, signed as the ``estimator``
+(the controller takes its state and its adapted tree from it). Level OK when confident,
+WARN while it converges, ERROR when inconsistent.
 
 It is passive: the lock-step plant does not wait for it. A managed node
 (:mod:`kite_plant.ros.lifecycle`): it builds the filter in ``on_configure`` and
@@ -68,6 +70,7 @@ class EstimatorNode(ManagedNode):
         self.estimator: OnlineEstimator | None = None
         self.published = 0
         self.forged_states = 0
+        self.forged_statuses = 0
         self.step_s: list[float] = []
         self.autostart_if_asked()
 
@@ -80,6 +83,10 @@ class EstimatorNode(ManagedNode):
 
     def on_status(self, msg: DiagnosticArray) -> None:
         if not self.active or not msg.status:
+            return
+        if self.auth is not None and not messages.signed_by(
+                msg, self.auth, 'plant', self.sub_status.topic_name):
+            self.forged_statuses += 1
             return
         values = status_values(msg.status[0])
         u = values.get('u_applied')
@@ -118,12 +125,14 @@ class EstimatorNode(ManagedNode):
                       'nis_limit': judged.nis_limit, 'samples': judged.samples,
                       'consistent': judged.consistent, 'confident': judged.confident,
                       'forged_states': self.forged_states,
+                      'forged_statuses': self.forged_statuses,
                       'step_s': self.step_s[-1],
                       'covariance': ' '.join(f'{v:.9g}' for v in upper)}
-            self.pub.publish(messages.status_array(
+            self.pub.publish(messages.sign_status(messages.status_array(
                 messages.time_msg(t), 'kite_estimator', level,
                 'confident' if judged.confident else ('converging' if judged.consistent
-                                                      else 'inconsistent'), values))
+                                                      else 'inconsistent'), values),
+                self.auth, 'estimator', self.pub.topic_name))
             self.published += 1
 
     def close(self) -> None:
@@ -131,7 +140,8 @@ class EstimatorNode(ManagedNode):
             med = float(np.median(self.step_s)) * 1e3 if self.step_s else math.nan
             self.get_logger().info(f'{self.published} estimates ({med:.2f} ms median per '
                                    f'sample), {self.estimator.dropped} restarts, '
-                                   f'{self.forged_states} forged states refused')
+                                   f'{self.forged_states} forged states and '
+                                   f'{self.forged_statuses} forged plant statuses refused')
 
 
 def main(args: list[str] | None = None) -> None:

@@ -87,6 +87,7 @@ class NMPCNode(ManagedNode):
         self.adapted_steps = 0
         self.controller = None
         self.sub_state = None
+        self.sub_estimate = None
         self.wait_timer = None
         self.steps = 0
         self.rejected_states = 0
@@ -131,6 +132,10 @@ class NMPCNode(ManagedNode):
                     **{f'{n}_high': float(b) for n, b in zip(('E0', 'c_tilde', 'v0'), hi)}}
 
     def on_estimate(self, msg: DiagnosticArray) -> None:
+        if self.auth is not None and not messages.signed_by(
+                msg, self.auth, 'estimator', self.sub_estimate.topic_name):
+            self.refuse('forged_estimates', 'an estimate without a valid tag of the estimator')
+            return
         if msg.status:
             t = messages.stamp_seconds(msg.header.stamp)
             self.estimates[round(t, 6)] = status_values(msg.status[0])
@@ -277,7 +282,8 @@ class NMPCNode(ManagedNode):
     def on_graph(self) -> None:
         """Note who publishes the state; report a second publisher on /diagnostics."""
         if self.sub_state is not None:
-            note_publishers(self, self.guard, [self.sub_state.topic_name])
+            note_publishers(self, self.guard, [self.sub_state.topic_name] + (
+                [self.sub_estimate.topic_name] if self.sub_estimate is not None else []))
         self.publish_diagnostics(force=True)
 
     def publish_diagnostics(self, force: bool = False) -> None:

@@ -49,8 +49,7 @@ from kite_plant.ros import messages
 from kite_plant.ros.messages import message_class
 from kite_plant.ros.qos import RECORDER_QOS
 from kite_plant.ros.runner import run_node
-from kite_plant.topics import (CONTROLLER_STATUS, RECORDED_TOPICS, REFUSED_SUFFIX,
-                               SIGNERS_GATED, table_name)
+from kite_plant.topics import RECORDED_TOPICS, REFUSED_SUFFIX, SIGNERS_GATED
 
 READY_LINE = 'kite_recorder ready'
 
@@ -320,9 +319,7 @@ class RecorderNode(Node):
         if role is None or self._auth is None:
             return topic
         msg = deserialize_message(bytes(raw), self._classes[topic])
-        check = (messages.status_signed_by if table_name(topic) == CONTROLLER_STATUS
-                 else messages.joint_state_signed_by)
-        if check(msg, self._auth, role, topic):
+        if messages.signed_by(msg, self._auth, role, topic):
             return topic
         self._refused[topic] = self._refused.get(topic, 0) + 1
         if self._refused[topic] == 1:

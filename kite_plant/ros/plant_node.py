@@ -340,8 +340,9 @@ class PlantNode(ManagedNode):
 
     def publish_status(self, s, level: str, source: str, u: float,
                        latency_s: float = math.nan) -> None:
-        """The plant status of sample ``s``: what was applied and where it came from."""
-        self.pub_status.publish(messages.status_array(
+        """The plant status of sample ``s``: what was applied and where it came from
+        (signed: the estimator folds its applied input into the estimate)."""
+        self.pub_status.publish(messages.sign_status(messages.status_array(
             messages.time_msg(s.t), 'kite_plant', level, source, {
                 'step': s.k, 't_s': s.t, 'Ts_s': self.Ts, 'h_min_m': self.params.h_min,
                 'E0': s.E0, 'c_tilde': s.c_tilde, 'v0': s.v0, 'u_applied': u,
@@ -352,7 +353,8 @@ class PlantNode(ManagedNode):
                 'rejected_commands': self.session.rejected_commands,
                 'recovery_samples': self.session.recovery_samples,
                 'heartbeat_waits': self.wait.extended,
-                **self.guard.values(), 'clock_mode': self.mode}))
+                **self.guard.values(), 'clock_mode': self.mode}), self.auth, 'plant',
+            self.pub_status.topic_name))
 
     def publish_applied(self, a: AppliedSample) -> None:
         s = a.sample
