@@ -148,6 +148,32 @@ def test_a_campaign_plan_flies_every_draw_paired_with_limits_and_realtime_twins(
     assert '--estimator' not in a and 'estimator' not in plain_lock[0][1].config()
 
 
+def test_a_drifting_campaign_flies_the_same_draws_with_the_drift_in_every_run(tmp_path):
+    from kite_control.experiments.campaign_study import CampaignPlan
+    from kite_plant.params import SettingsError
+    drifting = draw_campaign(3, seed=5, drift={'E0_rate': -0.01, 'c_tilde_rate': 0.0})
+    plain = draw_campaign(3, seed=5)
+    assert [(d.E0, d.c_tilde, d.wind, d.x0_deg) for d in plain] == [
+        (d.E0, d.c_tilde, d.wind, d.x0_deg) for d in drifting]
+    assert drifting[1].case()['drift'] == {'E0_rate': -0.01} and 'drift' not in plain[1].case()
+    (_, run), = CampaignPlan(draws=drifting[:1], controllers=['standard_1']).runs()[0]
+    argv = run.argv(Path('/nonexistent'))
+    assert argv[argv.index('--drift-E0') + 1] == '-0.01' and '--drift-c-tilde' not in argv
+    assert run.config()['drift'] == {'E0_rate': -0.01}
+    (_, still), = CampaignPlan(draws=plain[:1], controllers=['standard_1']).runs()[0]
+    assert 'drift' not in still.config()        # the runs of earlier campaigns stay finished
+    path = tmp_path / 'draws.yaml'
+    path.write_text(yaml.safe_dump(grid_file(drifting, ['standard_1'], 15.0, 5)))
+    assert load_grid(path)[1][0]['drift'] == {'E0_rate': -0.01}
+    with pytest.raises(SettingsError, match='drift.E0_rate'):
+        draw_campaign(3, seed=5, drift={'E0_rate': 2.0})
+    bad = yaml.safe_load(path.read_text())
+    bad['cases'][0]['drift'] = {'E0': 0.1}
+    path.write_text(yaml.safe_dump(bad))
+    with pytest.raises(SettingsError, match=r'cases\[0\]\.drift\.E0'):
+        load_grid(path)
+
+
 def test_a_small_campaign_over_ros_writes_its_files_and_resumes(tmp_path):
     import subprocess
     import sys

@@ -29,6 +29,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from kite_plant.params import DEFAULTS, UNCERTAINTY_BOX
+from kite_plant.simulator import check_drift
 
 #: Where the plants of the "inside" draws lie, and the wider box of the "outside" ones.
 INSIDE: dict[str, tuple[float, float]] = {k: UNCERTAINTY_BOX[k] for k in ('E0', 'c_tilde')}
@@ -59,6 +60,8 @@ class Draw:
     redrawn: int = 0
     noise_std_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)
     noise_seed: int = 0
+    #: Linear drift of the true plant from its drawn values [1/s] (``E0_rate``...).
+    drift: dict = field(default_factory=dict)
 
     def case(self) -> dict[str, Any]:
         """The draw as a case of a ``kite-study grid`` file."""
@@ -66,6 +69,8 @@ class Draw:
                 'x0_deg': list(self.x0_deg), 'wind': self.wind}
         if any(self.noise_std_deg):
             case.update(noise_std_deg=list(self.noise_std_deg), noise_seed=self.noise_seed)
+        if any(self.drift.values()):
+            case['drift'] = dict(self.drift)
         return case
 
 
@@ -127,11 +132,14 @@ def _start(rng: np.random.Generator, check: StartCheck) -> tuple[tuple[float, ..
 
 
 def draw_campaign(n: int, seed: int, outside: float = 0.0, h_min: float = DEFAULTS.h_min,
-                  noise_std_deg: Sequence[float] = (0.0, 0.0, 0.0)) -> list[Draw]:
+                  noise_std_deg: Sequence[float] = (0.0, 0.0, 0.0),
+                  drift: dict | None = None) -> list[Draw]:
     """``n`` draws from ``seed``; ``round(outside * n)`` of them (chosen by the seed) fall
     just outside the tree's box. With ``noise_std_deg`` each draw measures its state with
     that noise, from a seed of its own (drawn apart, so the rest of a draw does not
-    depend on the noise)."""
+    depend on the noise). With ``drift`` (rates [1/s], :func:`check_drift`) every draw's
+    plant drifts from its drawn values; the draws are the same as without."""
+    drift = {k: float(v) for k, v in check_drift('drift', drift or {}).items() if v}
     noise = tuple(float(v) for v in noise_std_deg)
     picks = np.random.default_rng([seed, 1]).permutation(n)[:int(round(outside * n))]
     out_set = {int(i) for i in picks}
@@ -144,7 +152,7 @@ def draw_campaign(n: int, seed: int, outside: float = 0.0, h_min: float = DEFAUL
         x0, redrawn = _start(rng, check)
         draws.append(Draw(id=f'draw{i:04d}', E0=E0, c_tilde=c, wind=wind,
                           x0_deg=tuple(round(v, 6) for v in x0), outside=i in out_set,
-                          redrawn=redrawn, noise_std_deg=noise,
+                          redrawn=redrawn, noise_std_deg=noise, drift=drift,
                           noise_seed=int(np.random.default_rng([seed, 2, i]).integers(
                               0, 2 ** 31 - 1)) if any(noise) else 0))
     return draws

@@ -166,7 +166,8 @@ def plan_from_args(args) -> tuple[CampaignPlan, float]:
         if c not in controllers:
             raise SettingsError('realtime', c, f'one of --controllers {controllers}')
     draws = draw_campaign(args.draws, args.seed, outside=args.outside,
-                          noise_std_deg=args.noise_std)
+                          noise_std_deg=args.noise_std,
+                          drift={'E0_rate': args.drift_E0, 'c_tilde_rate': args.drift_c_tilde})
     plan = CampaignPlan(draws=draws, controllers=controllers, realtime=realtime,
                         limits=parse_limits(args.limit or [], controllers),
                         duration=args.duration, monitor=args.monitor, seed=args.seed,

@@ -33,7 +33,8 @@ from kite_control.experiments.engines import (Engine, LocalEngine, RunResult, Ru
                                               unpack)
 from kite_control.tools.provenance import same_code
 from kite_plant.params import SEED_MAX, KiteParameters, SettingsError, check_int, check_real
-from kite_plant.simulator import DEFAULT_X_INIT_DEG, check_noise_std_deg, check_x0_deg
+from kite_plant.simulator import (DEFAULT_X_INIT_DEG, check_drift, check_noise_std_deg,
+                                  check_x0_deg)
 from kite_plant.wind import wind_from_settings
 
 TABLE4_CONTROLLERS = ('standard_1', 'standard_2', 'standard_3', 'multistage_1', 'multistage_2')
@@ -70,6 +71,8 @@ class StudyRun:
     clock: str = 'lockstep'
     #: ``on``: the estimator node flies beside the loop (kite-run --estimator).
     estimator: str = 'off'
+    #: Linear drift of the true plant [1/s]: ``E0_rate``, ``c_tilde_rate`` (none by default).
+    drift: dict = field(default_factory=dict)
 
     def argv(self, out: Path) -> list[str]:
         a = ['--controller', self.controller, '--out', str(out), '--duration', str(self.duration),
@@ -94,6 +97,9 @@ class StudyRun:
         if any(self.noise_std_deg):
             a += ['--noise-std', ','.join(str(v) for v in self.noise_std_deg),
                   '--noise-seed', str(self.noise_seed)]
+        for key, flag in (('E0_rate', '--drift-E0'), ('c_tilde_rate', '--drift-c-tilde')):
+            if self.drift.get(key):
+                a += [flag, str(self.drift[key])]
         if self.clock != 'lockstep':
             a += ['--clock', self.clock]
         if self.estimator != 'off':
@@ -115,7 +121,7 @@ class StudyRun:
 
 #: The StudyRun fields added after the first studies, with their defaults.
 _LATER_DEFAULTS = {'noise_std_deg': (0.0, 0.0, 0.0), 'noise_seed': 0, 'clock': 'lockstep',
-                   'estimator': 'off'}
+                   'estimator': 'off', 'drift': {}}
 
 
 def recorded_code(run_dir: Path) -> dict | None:
@@ -336,7 +342,7 @@ def case_tag(true: dict) -> str:
 
 #: The keys of a case that are true plant parameters, and the others a case may have.
 TRUE_KEYS = ('E0', 'c_tilde', 'L', 'A', 'h_min', 'rho')
-CASE_KEYS = ('x0_deg', 'wind', 'duration', 'id', 'noise_std_deg', 'noise_seed')
+CASE_KEYS = ('x0_deg', 'wind', 'duration', 'id', 'noise_std_deg', 'noise_seed', 'drift')
 
 
 def true_parameters(case: dict) -> dict:
@@ -362,7 +368,7 @@ def grid_runs(controllers, cases, duration, wind, monitor,
                                  x0_deg=tuple(case.get('x0_deg', DEFAULT_X_INIT_DEG)),
                                  noise_std_deg=tuple(case.get('noise_std_deg', (0.0,) * 3)),
                                  noise_seed=int(case.get('noise_seed', 0)), monitor=monitor,
-                                 estimator=estimator))
+                                 estimator=estimator, drift=dict(case.get('drift', {}))))
     return runs
 
 
@@ -371,7 +377,7 @@ def grid_runs(controllers, cases, duration, wind, monitor,
 def load_grid(path: Path) -> tuple[list, list, float, dict]:
     """A custom study: ``controllers`` (names or paths), ``cases`` (list of mappings with
     E0, c_tilde and optionally L, A, h_min, rho, x0_deg, wind, duration, id,
-    noise_std_deg, noise_seed),
+    noise_std_deg, noise_seed, drift),
     ``duration`` [s] and ``wind`` (defaults for every case)."""
     data = load_yaml(path)
     controllers = data.get('controllers', list(TABLE4_CONTROLLERS))
@@ -409,6 +415,8 @@ def load_grid(path: Path) -> tuple[list, list, float, dict]:
             check_noise_std_deg(f'cases[{i}].noise_std_deg', case['noise_std_deg'])
         if 'noise_seed' in case:
             check_int(f'cases[{i}].noise_seed', case['noise_seed'], 0, SEED_MAX)
+        if 'drift' in case:
+            check_drift(f'cases[{i}].drift', case['drift'])
     folders = {}
     for i, case in enumerate(cases):
         j = folders.setdefault(case_folder(case), i)

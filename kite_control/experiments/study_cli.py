@@ -84,6 +84,10 @@ def main(argv: list[str] | None = None) -> None:
     c.add_argument('--noise-std', type=lambda t: [float(v) for v in t.split(',')],
                    default=[0.0, 0.0, 0.0],
                    help='measurement noise std "theta,phi,psi" [deg] (default none)')
+    c.add_argument('--drift-E0', type=float, default=0.0,
+                   help="every draw's E0 drifts from its drawn value at this rate [1/s]")
+    c.add_argument('--drift-c-tilde', type=float, default=0.0,
+                   help="every draw's c_tilde drifts at this rate [1/s]")
     c.add_argument('--json', action='store_true', help='print the report as JSON on stdout')
     c.add_argument('--report-only', action='store_true',
                    help='write the report from the runs finished so far; run nothing')
