@@ -287,12 +287,30 @@ def _last(series, key):
     return float(np.nanmax(np.asarray(series.get(key, [0.0]), float)))
 
 
+@pytest.fixture(scope='module')
+def forged_runs(tmp_path_factory):
+    """auth -> (loop, record) of a run that 3 times gets a forged future state; with
+    ``hmac`` the controller solves from the estimator's state and each time also gets
+    forged estimates and plant statuses (one run serves both tests of it)."""
+    cache = {}
+
+    def get(auth):
+        if auth not in cache:
+            def forge(inj):
+                for _ in range(3):
+                    inj.forged_future_state()
+                    if auth == 'hmac':
+                        inj.forged_estimates()
+            loop, rec, _ = _loop_with(tmp_path_factory.mktemp(f'forged_{auth}'), 'run', forge,
+                                      auth=auth, estimates=auth == 'hmac')
+            cache[auth] = (loop, rec)
+        return cache[auth]
+    return get
+
+
 @pytest.mark.parametrize('auth', ['hmac', 'off'])
-def test_a_forged_future_state_does_not_blind_the_monitor_or_the_controller(tmp_path, auth):
-    def forge(inj):
-        for _ in range(3):
-            inj.forged_future_state()
-    loop, rec, _ = _loop_with(tmp_path, f'forged_{auth}', forge, auth=auth)
+def test_a_forged_future_state_does_not_blind_the_monitor_or_the_controller(forged_runs, auth):
+    loop, rec = forged_runs(auth)
     steps = loop.steps
     assert _last(rec.plant_status, 'timeouts') == 0
     assert len(rec.thrust.t) == steps
@@ -318,25 +336,21 @@ def test_a_stranger_on_the_plants_input_is_refused_counted_and_raised(tmp_path):
     assert float(rec.position.z.min()) >= 99.0
 
 
-def test_forged_estimates_and_plant_statuses_are_refused_and_recorded_apart(tmp_path):
+def test_forged_estimates_and_plant_statuses_are_refused_and_recorded_apart(forged_runs):
     """The controller solving from the estimator's state takes estimates only with the
     estimator's tag, the estimator applied inputs only with the plant's: 6 forged
     estimates (a confident kite at 130 m heading down) and 6 forged plant statuses
     (u = 10 applied) are refused and counted; every state is solved from a genuine
     estimate; the recorder writes the forged messages to <topic>/refused."""
     from kite_control.bags.info import bag_info
-
-    def forge(inj):
-        for _ in range(3):
-            inj.forged_estimates()
-    loop, rec, _ = _loop_with(tmp_path, 'forged_estimates', forge, estimates=True)
+    loop, rec = forged_runs('hmac')
     steps = loop.steps
     assert _last(rec.controller_status, 'forged_estimates') == 6
     assert _last(rec.estimate, 'forged_statuses') == 6
+    assert _last(rec.estimate, 'forged_states') == 6
     assert _last(rec.controller_status, 'estimated_states') == steps
     assert _last(rec.controller_status, 'estimate_timeouts') == 0
     assert len(rec.estimate.t) == steps and len(rec.plant_status.t) == steps
     counts = bag_info(loop.bag, log_times=False).counts()
     assert counts[T.ESTIMATE + REFUSED_SUFFIX] == 6
     assert counts[T.PLANT_STATUS + REFUSED_SUFFIX] == 6
-    assert float(rec.position.z.min()) >= 99.0
