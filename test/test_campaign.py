@@ -113,6 +113,42 @@ def test_the_report_counts_violations_and_pairs_thrust(tmp_path):
         assert (tmp_path / name).stat().st_size > 100
 
 
+def test_variants_are_paired_with_their_base_and_the_estimator_is_scored(tmp_path):
+    from kite_control.experiments.campaign_report import variant_base
+    names = ['standard_1', 'multistage_1', 'multistage_1_fast', 'multistage_1_adaptive',
+             'multistage_1_fast@realtime', 'multistage_2']
+    assert [variant_base(c, names) for c in names] == [
+        None, None, 'multistage_1', 'multistage_1', 'multistage_1_fast', None]
+    draws = draw_campaign(5, seed=3)
+    results = {}
+    for i, d in enumerate(draws):
+        results[(d.id, 'multistage_1')] = {'avg_thrust_kN': 200.0 + i, 'min_height_m': 100.1}
+        if i < 4:   # the adaptive tree flew 4 of the 5 draws, one of them below 99.5 m
+            results[(d.id, 'multistage_1_adaptive')] = {
+                'avg_thrust_kN': 203.0 + i, 'min_height_m': 99.2 if i == 0 else 100.0,
+                'estimator': {'estimates': 500,
+                              'E0_abs_error': {'at_30s': 0.1 * (i + 1)},
+                              'c_tilde_abs_error': {'at_30s': 0.001},
+                              'v0_abs_error': {'at_30s': 1.0},
+                              'confident_share_after_30s': 0.9}}
+    report = campaign_report(draws, results, ['multistage_1', 'multistage_1_adaptive'],
+                             reference='multistage_1')
+    (pair,) = report['variants']
+    assert (pair['variant'], pair['base'], pair['pairs']) == (
+        'multistage_1_adaptive', 'multistage_1', 4)
+    assert pair['diff_kN_mean'] == pytest.approx(3.0)
+    assert pair['variant_violations']['count'] == 1 and pair['base_violations']['count'] == 0
+    assert pair['variant_violations']['wilson_low'] == pytest.approx(wilson(1, 4)[1])
+    acc = report['estimator']['multistage_1_adaptive']
+    assert acc['runs'] == 4 and acc['E0_abs_error_at_30s']['median'] == pytest.approx(0.25)
+    assert acc['E0_abs_error_at_30s']['p95'] == pytest.approx(np.percentile([.1, .2, .3, .4], 95))
+    assert 'multistage_1' not in report['estimator']
+    write_report(report, draws, results, tmp_path)
+    md = (tmp_path / 'campaign.md').read_text()
+    assert '| multistage_1_adaptive | multistage_1 | 4 | 3.00 [' in md
+    assert '| multistage_1_adaptive | 4 | 0.250 / ' in md
+
+
 def test_a_campaign_plan_flies_every_draw_paired_with_limits_and_realtime_twins():
     from kite_control.experiments.campaign_study import CampaignPlan
     draws = draw_campaign(3, seed=5, noise_std_deg=(0.2, 0.2, 0.5))

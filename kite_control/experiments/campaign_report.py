@@ -2,8 +2,12 @@
 whose minimum height is below h_min - 0.5 m) with its Wilson interval, time below h_min
 and the lowest height; thrust (mean, median, p5, p95) and the paired difference to a
 reference controller with a bootstrap interval; infeasible, failed and fallback steps;
-solve time per step. Inside the tree's box and just outside it separately. Written as
-``campaign.json``, ``campaign.csv``, ``campaign.md`` and three figures.
+solve time per step. Inside the tree's box and just outside it separately. Each design
+variant is also paired with the design it varies (``multistage_1_adaptive`` with
+``multistage_1``, ``multistage_1_fast@realtime`` with ``multistage_1_fast``): the
+thrust difference over the draws both flew and the violations of each there. Where the
+estimator flew beside the runs, its accuracy 30 s in (median and p95 over the draws).
+Written as ``campaign.json``, ``campaign.csv``, ``campaign.md`` and three figures.
 """
 
 from __future__ import annotations
@@ -67,10 +71,60 @@ def controller_figures(draws: Sequence[Draw], results: Results, controller: str,
     return f
 
 
+def variant_base(controller: str, controllers: Sequence[str]) -> str | None:
+    """The design ``controller`` varies, among ``controllers``: the longest other name
+    it extends by ``_<suffix>`` or ``@<clock>`` (None for a design of its own)."""
+    bases = [b for b in controllers if b != controller
+             and (controller.startswith(b + '_') or controller.startswith(b + '@'))]
+    return max(bases, key=len) if bases else None
+
+
+def variant_pair(draws: Sequence[Draw], results: Results, variant: str, base: str,
+                 h_min: float = DEFAULTS.h_min, seed: int = 0) -> dict:
+    """``variant`` against ``base`` over the draws both flew: the paired thrust
+    difference (mean, 95 % bootstrap interval) and each one's violations there (below
+    h_min - VIOLATION_MARGIN_M, Wilson interval)."""
+    both = [d for d in draws if (d.id, variant) in results and (d.id, base) in results]
+    diffs = [results[(d.id, variant)].get('avg_thrust_kN') for d in both]
+    diffs = [a - results[(d.id, base)]['avg_thrust_kN'] for a, d in zip(diffs, both)
+             if a is not None and results[(d.id, base)].get('avg_thrust_kN') is not None]
+    mean, lo, hi = paired_bootstrap(diffs, seed=seed)
+    out = {'variant': variant, 'base': base, 'pairs': len(diffs), 'diff_kN_mean': mean,
+           'diff_kN_ci95_low': lo, 'diff_kN_ci95_high': hi}
+    for who, name in (('variant', variant), ('base', base)):
+        lows = [results[(d.id, name)].get('min_height_m') for d in both]
+        k = sum(1 for h in lows if h is None or h < h_min - VIOLATION_MARGIN_M)
+        p, wlo, whi = wilson(k, len(both))
+        out[f'{who}_violations'] = {'count': k, 'p': p, 'wilson_low': wlo, 'wilson_high': whi}
+    return out
+
+
+def estimator_accuracy(draws: Sequence[Draw], results: Results, controller: str) -> dict | None:
+    """The estimator's errors 30 s in over the runs of ``controller`` that had it
+    (``summary['estimator']``): median and p95 of |E0|, |c_tilde| and |v0| errors, the
+    median share of confident estimates after 30 s; None without such runs."""
+    blocks = [results[(d.id, controller)].get('estimator') for d in draws
+              if (d.id, controller) in results]
+    blocks = [b for b in blocks if isinstance(b, dict) and b.get('estimates')]
+    if not blocks:
+        return None
+    out: dict = {'runs': len(blocks)}
+    for name in ('E0', 'c_tilde', 'v0'):
+        err = _finite([(b.get(f'{name}_abs_error') or {}).get('at_30s') for b in blocks])
+        out[f'{name}_abs_error_at_30s'] = (
+            {'median': float(np.median(err)), 'p95': float(np.percentile(err, 95))}
+            if len(err) else {'median': None, 'p95': None})
+    share = _finite([b.get('confident_share_after_30s') for b in blocks])
+    out['confident_share_after_30s_median'] = float(np.median(share)) if len(share) else None
+    return out
+
+
 def campaign_report(draws: Sequence[Draw], results: Results, controllers: Sequence[str],
                     reference: str = 'standard_1', h_min: float = DEFAULTS.h_min,
                     meta: dict | None = None) -> dict:
-    """Per controller its figures over the draws inside the box and, if any, outside."""
+    """Per controller its figures over the draws inside the box and, if any, outside;
+    each variant against its base design (:func:`variant_pair`), and the estimator's
+    accuracy where it flew (:func:`estimator_accuracy`), inside the box."""
     groups = {'inside': [d for d in draws if not d.outside],
               'outside': [d for d in draws if d.outside]}
     out = {'meta': dict(meta or {}), 'reference': reference, 'h_min_m': h_min,
@@ -81,6 +135,11 @@ def campaign_report(draws: Sequence[Draw], results: Results, controllers: Sequen
         out['controllers'][c] = {
             name: controller_figures(group, results, c, reference, h_min).as_dict()
             for name, group in groups.items() if group}
+    out['variants'] = [variant_pair(groups['inside'], results, c, b, h_min)
+                       for c in controllers
+                       if (b := variant_base(c, controllers)) is not None]
+    out['estimator'] = {c: a for c in controllers
+                        if (a := estimator_accuracy(groups['inside'], results, c)) is not None}
     return out
 
 
@@ -117,6 +176,30 @@ def markdown(report: dict) -> str:
                 f"{f['steps'].get('infeasible_steps', 0)} / "
                 f"{f['steps'].get('fallback_steps', 0)} | "
                 f"{_fmt(solve * 1e3 if solve is not None else None, '.0f')} |")
+        lines.append('')
+    if report.get('variants'):
+        lines += ['### variants against their base design (inside, paired)', '',
+                  '| variant | base | pairs | thrust diff [kN] [95 % CI] | violations variant '
+                  '[95 % CI] | violations base [95 % CI] |', '|---|---|---|---|---|---|']
+        for v in report['variants']:
+            a, b = v['variant_violations'], v['base_violations']
+            lines.append(
+                f"| {v['variant']} | {v['base']} | {v['pairs']} | {_fmt(v['diff_kN_mean'])} "
+                f"[{_fmt(v['diff_kN_ci95_low'])}, {_fmt(v['diff_kN_ci95_high'])}] | "
+                f"{a['count']} [{_fmt(a['wilson_low'], '.3f')}, {_fmt(a['wilson_high'], '.3f')}]"
+                f" | {b['count']} [{_fmt(b['wilson_low'], '.3f')}, "
+                f"{_fmt(b['wilson_high'], '.3f')}] |")
+        lines.append('')
+    if report.get('estimator'):
+        lines += ['### estimator accuracy 30 s in (inside; median / p95 over the runs)', '',
+                  '| controller | runs | abs. E0 error | abs. c_tilde error | abs. v0 error '
+                  '[m/s] | confident after 30 s (median share) |', '|---|---|---|---|---|---|']
+        for c, a in report['estimator'].items():
+            e, ct, v = (a[f'{n}_abs_error_at_30s'] for n in ('E0', 'c_tilde', 'v0'))
+            lines.append(f"| {c} | {a['runs']} | {_fmt(e['median'], '.3f')} / "
+                         f"{_fmt(e['p95'], '.3f')} | {_fmt(ct['median'], '.4f')} / "
+                         f"{_fmt(ct['p95'], '.4f')} | {_fmt(v['median'])} / {_fmt(v['p95'])} | "
+                         f"{_fmt(a['confident_share_after_30s_median'])} |")
         lines.append('')
     return '\n'.join(lines)
 
