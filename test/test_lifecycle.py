@@ -119,6 +119,8 @@ def test_the_manager_configures_all_then_activates_all_in_order_and_restores_a_r
     try:
         assert _spin(executor, lambda: manager.all_active)
         assert log == [('configure', n) for n in names] + [('activate', n) for n in names]
+        # idle once all are active: the fast timer stops (supervision goes on)
+        assert _spin(executor, lambda: manager.timer.is_canceled())
         # part_b restarted (a new process would come up unconfigured): brought up again
         executor.remove_node(parts['part_b'])
         parts['part_b'].destroy_node()
@@ -128,6 +130,7 @@ def test_the_manager_configures_all_then_activates_all_in_order_and_restores_a_r
         assert _spin(executor, lambda: parts['part_b'].active)
         assert manager.restarts == 1 and log[-2:] == [('configure', 'part_b'),
                                                       ('activate', 'part_b')]
+        assert _spin(executor, lambda: manager.all_active and manager.timer.is_canceled())
         assert not manager.finished and manager.exit_code == 0
     finally:
         executor.shutdown()

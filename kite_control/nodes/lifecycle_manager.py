@@ -55,7 +55,9 @@ class LifecycleManager(Node):
         self.all_active = False
         self.restarts = 0
         self.t_step = time.monotonic()
-        self.create_timer(0.02, self.on_timer)
+        # Fast while a plan runs, cancelled once every node is active (a 50 Hz timer of an
+        # idle node cost 3.6 % of a core beside each study run); supervision restarts it.
+        self.timer = self.create_timer(0.02, self.on_timer)
         self.supervise = self.create_timer(SUPERVISE_S, self.on_supervise)
 
     def _fail(self, what: str) -> None:
@@ -87,6 +89,7 @@ class LifecycleManager(Node):
             if not self.all_active:
                 self.all_active = True
                 self.get_logger().info(f"managed nodes active: {', '.join(self.names)}")
+            self.timer.cancel()
             return
         transition, name = self.plan[0]
         client = self.change[name]
@@ -126,6 +129,7 @@ class LifecycleManager(Node):
                              (Transition.TRANSITION_ACTIVATE, name)]
                 self.all_active = False
                 self.t_step = time.monotonic()
+                self.timer.reset()
                 return
 
 

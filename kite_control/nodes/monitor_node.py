@@ -71,6 +71,9 @@ RUNTIME_PARAMETERS = ('warn_margin_m', 'safe_band_m', 'hold_samples', 'stale_com
                       'stale_state_s', 'wind_margin_mps', 'wind_rate_horizon_s')
 #: Wind readings kept before a decision takes them up.
 WIND_BUFFER = 64
+#: [s] of wall time between the monitor's checks for a late command, by clock mode (in
+#: real time a command is stale after 2 Ts; in lock-step the wait is seconds long).
+POLL_S = {'lockstep': 0.1, 'realtime': 0.02}
 NMPC_COMMAND, MONITOR_STATUS, DIAGNOSTICS = (topics.NMPC_COMMAND, topics.MONITOR_STATUS,
                                              topics.DIAGNOSTICS)
 
@@ -186,7 +189,8 @@ class MonitorNode(ManagedNode):
         """The first activation starts listening once the output is matched; while
         inactive the monitor neither gates nor judges (its callbacks return at once)."""
         if self.poll_timer is None:
-            self.poll_timer = self.create_timer(0.02, self.on_poll, clock=self.wall)
+            self.poll_timer = self.create_timer(POLL_S[self.clock_mode], self.on_poll,
+                                                clock=self.wall)
             self.create_timer(1.0, self.on_graph, clock=self.wall)
         else:   # the states it missed while inactive are a gap
             self.judge.resume()

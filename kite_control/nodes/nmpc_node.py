@@ -113,8 +113,10 @@ class NMPCNode(ManagedNode):
         self.judge = StampJudge(self.settings.Ts, lockstep=self.clock_mode == 'lockstep')
         self.diag_level = 'OK'
         self.create_timer(1.0, self.on_graph)
+        if self.state_source == 'estimate':
+            # (its resolution is a twentieth of the 1 s wait)
+            self.create_timer(ESTIMATE_WAIT_S / 20, self.on_estimate_wait)
         if self.adaptation is not None or self.state_source == 'estimate':
-            self.create_timer(0.01, self.on_estimate_wait)
             self.sub_estimate = table_subscription(self, topics.ESTIMATE, self.on_estimate,
                                                    CONTROL_QOS)
         self.get_logger().info(

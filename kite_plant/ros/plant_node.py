@@ -63,7 +63,9 @@ from kite_plant.wind import wind_from_settings
 # [s] of wall time between the start-up and lock-step timeout checks: the samples
 # themselves are driven by the commands (lock-step) or the Ts timer (real time). At 5 ms
 # a lock-step plant waiting for a multi-stage solve took about 20 % of a core.
-POLL_S = 0.05
+#: [s] of wall time between the plant's checks for a start, a timeout or a stale command,
+#: by clock mode (lock-step waits for commands; its timeouts are seconds long).
+POLL_S = {'lockstep': 0.2, 'realtime': 0.05}
 
 
 class PlantNode(ManagedNode):
@@ -182,7 +184,7 @@ class PlantNode(ManagedNode):
         resumes a held simulation with its next sample."""
         if self.poll is None:
             self.t_start = time.monotonic()
-            self.poll = self.create_timer(POLL_S, self.on_poll, clock=self.wall)
+            self.poll = self.create_timer(POLL_S[self.mode], self.on_poll, clock=self.wall)
             self.create_timer(1.0, self.on_graph, clock=self.wall)
             self.get_logger().info('waiting for subscribers')
         elif self.held and not self.session.done:
