@@ -168,10 +168,12 @@ class Injector:
         message)."""
         from diagnostic_msgs.msg import KeyValue
         self.forgeries += 1
-        estimate = {'forgery': self.forgeries, 'theta': 0.33, 'phi': 0.0, 'psi': math.pi, 'E0': 7.0, 'c_tilde': 0.005,
-                    'v0': 10.0, 'E0_std': 0.01, 'c_tilde_std': 1e-4, 'v0_std': 0.1,
-                    'samples': 1000, 'consistent': True, 'confident': True}
-        status = {'forgery': self.forgeries, 't_s': self.t, 'u_applied': 10.0, 'command_source': 'controller'}
+        estimate = {'forgery': self.forgeries, 'theta': 0.33, 'phi': 0.0, 'psi': math.pi,
+                    'E0': 7.0, 'c_tilde': 0.005, 'v0': 10.0, 'E0_std': 0.01,
+                    'c_tilde_std': 1e-4, 'v0_std': 0.1, 'samples': 1000, 'consistent': True,
+                    'confident': True}
+        status = {'forgery': self.forgeries, 't_s': self.t, 'u_applied': 10.0,
+                  'command_source': 'controller'}
         for tag in ('', '0' * TAG_HEX):
             for pub, name, values in ((self.pub_estimate, 'kite_estimator', estimate),
                                       (self.pub_plant_status, 'kite_plant', status)):
