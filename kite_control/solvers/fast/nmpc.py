@@ -137,7 +137,7 @@ class FastEconomicNMPC:
             h_min=desc.h_min, L=desc.model.params.L,
             theta_low=THETA_FLOOR if self.realtime else 0.0,
             soft_weight=self.reference.soft_weight if self.soft else None,
-            soft_states=self.realtime, step_bound=o.step_bound)
+            soft_states=self.realtime)
         self.workspace = self._make_workspace()   # the caller's; the thread has its own
         self.compiled = self.workspace.evaluator.compiled
         self.bridge = IpoptBridge(desc, maps, self.reference, o.substeps)

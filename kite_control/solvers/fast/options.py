@@ -75,14 +75,6 @@ class FastNMPCOptions:
     #: Largest height violation (below h_min) accepted on the simulated prediction; above
     #: it the step falls back [m], 0..100; default 0.5.
     tol_height: float = 0.5
-    #: Largest change of a scaled input (u / u_max) in one SQP iteration, a trust region
-    #: in the QP's input bounds (None: only the input's own bounds) [-], (0, 2] or None;
-    #: default None.
-    step_bound: float | None = None
-    #: Backtracking on an exact-penalty merit (cost, soft height penalty, shooting
-    #: defects weighted above the QP's multipliers) in the step's SQP iterations instead
-    #: of the full step: halved up to 3 times until the merit decreases; default False.
-    line_search: bool = False
     #: SQP iterations after an IPOPT solve, making its plan consistent with the shooting
     #: discretisation (with ``'ipopt_background'``: run in the background thread, at the
     #: state solved for) [-], 0..100; default 5.
@@ -148,10 +140,6 @@ class FastNMPCOptions:
         check_real('solver.fast.hessian_floor', self.hessian_floor, 0.0, 1e3, low_open=True)
         check_real('solver.fast.tol_dynamics', self.tol_dynamics, 0.0, 1.0, low_open=True)
         check_real('solver.fast.tol_height', self.tol_height, 0.0, 100.0)
-        if not isinstance(self.line_search, bool):
-            raise SettingsError('solver.fast.line_search', self.line_search, 'true or false')
-        if self.step_bound is not None:
-            check_real('solver.fast.step_bound', self.step_bound, 0.0, 2.0, low_open=True)
         check_int('solver.fast.background_lead', self.background_lead, 1, 50)
         if not isinstance(self.adaptive_lead, bool):
             raise SettingsError('solver.fast.adaptive_lead', self.adaptive_lead, 'true or false')

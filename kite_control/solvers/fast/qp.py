@@ -47,8 +47,6 @@ class QPSettings:
     theta_low: float
     soft_weight: float | None
     soft_states: bool
-    #: Largest change of a scaled input per iteration (``FastNMPCOptions.step_bound``).
-    step_bound: float | None = None
 
 
 class TreeQP:
@@ -127,9 +125,6 @@ class TreeQP:
         # real time [THETA_FLOOR, THETA_MAX], soft), |phi| <= PHI_MAX (soft in real time).
         qp.lb[:, 0] = -maps.u_bound - it.U
         qp.ub[:, 0] = maps.u_bound - it.U
-        if o.step_bound is not None:
-            np.maximum(qp.lb[:, 0], -o.step_bound, out=qp.lb[:, 0])
-            np.minimum(qp.ub[:, 0], o.step_bound, out=qp.ub[:, 0])
         inner = np.arange(1, Nn)
         off = qp.nu_n[inner]
         qp.lb[inner, off] = o.theta_low - it.X[1:, 0]

@@ -18,7 +18,7 @@ import numpy as np
 from kite_control.solvers.fast.hpipm import HPIPM_STATUS, HPIPM_SUCCESS, HPIPM_USABLE
 from kite_control.solvers.fast.options import FastNMPCOptions
 from kite_control.solvers.fast.qp import TreeQP
-from kite_control.solvers.fast.shooting import Evaluator, heights
+from kite_control.solvers.fast.shooting import Evaluator
 from kite_control.solvers.fast.treemaps import Iterate
 
 NOT_FINITE = -1   # step status: the iterate could not be linearised (not finite)
@@ -95,51 +95,11 @@ class Limits:
     tol_height: float
     h_min: float
     rescue_budget_s: float | None
-    line_search: bool = False
 
     @classmethod
     def of(cls, o: FastNMPCOptions, h_min: float, Ts: float, realtime: bool) -> 'Limits':
         return cls(o.max_iter, o.rescue_iter, o.tol_step, o.tol_dynamics, o.tol_height,
-                   h_min, o.rescue_budget * Ts if realtime else None, o.line_search)
-
-
-#: Backtracking of :func:`line_search`: the step lengths tried after the full step.
-BACKTRACK = (0.5, 0.25, 0.125)
-#: Height penalty per metre and scenario of a hard design in the merit.
-HARD_HEIGHT_WEIGHT = 10.0
-
-
-def merit(ws: Workspace, it: Iterate, x0: np.ndarray, mu: float) -> float:
-    """Exact-penalty merit of ``it`` with its root at ``x0``: the cost, the height
-    penalty (the soft design's L1 weight per metre and scenario), and ``mu`` x the L1
-    norm of the shooting defects and of the root's distance to ``x0``."""
-    out = ws.evaluator.evaluate(it, full=False)
-    s, maps = ws.qp.settings, ws.qp.maps
-    h = heights(s.L, it.X)[0][1:]
-    weight = s.soft_weight if s.soft_weight is not None else HARD_HEIGHT_WEIGHT
-    below = np.maximum(s.h_min - h, 0.0)
-    defects = float(np.abs(out[:, 0:3] - it.X[1:]).sum() + np.abs(it.X[0] - x0).sum())
-    value = float(out[:, 3].sum()) + weight * float(maps.node_scenarios[1:] @ below) + \
-        mu * defects
-    return value if math.isfinite(value) else math.inf
-
-
-def line_search(ws: Workspace, it: Iterate, x0: np.ndarray) -> float:
-    """The step length for the QP solution just found at ``it``: 1 where the full step
-    decreases :func:`merit`, else the first of BACKTRACK that does, else the one of them
-    with the lowest merit. The defect weight is twice the largest multiplier of the
-    QP's dynamics (at least 1)."""
-    mu = max(2.0 * float(np.max(np.abs(ws.qp.qp.pi_sol))), 1.0)
-    base = merit(ws, it, x0, mu)
-    best = (math.inf, 1.0)
-    for alpha in (1.0,) + BACKTRACK:
-        cand = it.copy()
-        ws.qp.apply_step(cand, alpha)
-        value = merit(ws, cand, x0, mu) if cand.finite() else math.inf
-        if value < base:
-            return alpha
-        best = min(best, (value, alpha))
-    return best[1]
+                   h_min, o.rescue_budget * Ts if realtime else None)
 
 
 @dataclass
@@ -214,8 +174,7 @@ def feedback(ws: Workspace, it: Iterate, x0: np.ndarray, limits: Limits,
             fb.qp_iterations += k
             if not fb.qp_usable:
                 break
-            alpha = line_search(ws, it, x0) if limits.line_search else 1.0
-            step = qp.apply_step(it, alpha)
+            step = qp.apply_step(it)
             if not np.isfinite(step):
                 break
             if step < limits.tol_step:
