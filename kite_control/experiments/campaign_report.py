@@ -41,6 +41,11 @@ def _spread(values) -> dict:
             'max': float(a.max())}
 
 
+def _violations(lows, h_min: float) -> int:
+    """Runs whose minimum height (None: none recorded) is below h_min - VIOLATION_MARGIN_M."""
+    return sum(1 for h in lows if h is None or h < h_min - VIOLATION_MARGIN_M)
+
+
 def controller_figures(draws: Sequence[Draw], results: Results, controller: str,
                        reference: str, h_min: float = DEFAULTS.h_min,
                        seed: int = 0) -> ControllerFigures:
@@ -49,7 +54,7 @@ def controller_figures(draws: Sequence[Draw], results: Results, controller: str,
     if not runs:
         return f
     lows = [r.get('min_height_m') for r in runs]
-    f.violations = sum(1 for h in lows if h is None or h < h_min - VIOLATION_MARGIN_M)
+    f.violations = _violations(lows, h_min)
     f.violation = wilson(f.violations, len(runs))
     finite = _finite(lows)
     f.lowest_height_m = float(finite.min()) if len(finite) else None
@@ -92,8 +97,7 @@ def variant_pair(draws: Sequence[Draw], results: Results, variant: str, base: st
     out = {'variant': variant, 'base': base, 'pairs': len(diffs), 'diff_kN_mean': mean,
            'diff_kN_ci95_low': lo, 'diff_kN_ci95_high': hi}
     for who, name in (('variant', variant), ('base', base)):
-        lows = [results[(d.id, name)].get('min_height_m') for d in both]
-        k = sum(1 for h in lows if h is None or h < h_min - VIOLATION_MARGIN_M)
+        k = _violations([results[(d.id, name)].get('min_height_m') for d in both], h_min)
         p, wlo, whi = wilson(k, len(both))
         out[f'{who}_violations'] = {'count': k, 'p': p, 'wilson_low': wlo, 'wilson_high': whi}
     return out
@@ -148,6 +152,18 @@ def _fmt(v, spec: str = '.2f') -> str:
         format(v, spec)
 
 
+def _ci(value, low, high, spec: str = '.2f') -> str:
+    """``value [low, high]``, the bounds formatted by ``spec``."""
+    return f"{value} [{_fmt(low, spec)}, {_fmt(high, spec)}]"
+
+
+def _table(title: str, columns: Sequence[str], rows: Sequence[Sequence[str]]) -> list[str]:
+    """A titled markdown table and the blank line after it."""
+    def row(cells: Sequence[str]) -> str:
+        return '|' + '|'.join(f' {c} ' if c else ' ' for c in cells) + '|'
+    return [f'### {title}', '', row(columns), '|' + '---|' * len(columns), *map(row, rows), '']
+
+
 def markdown(report: dict) -> str:
     lines = [f"Campaign: {report['draws']['inside']} draws inside the tree's box, "
              f"{report['draws']['outside']} just outside; {report['redrawn_starts']} starts "
@@ -155,52 +171,48 @@ def markdown(report: dict) -> str:
              f"{report['violation_margin_m']:g} m (95 % Wilson interval). Paired thrust "
              f"difference to {report['reference']} (95 % bootstrap interval).", '']
     for group in ('inside', 'outside'):
-        rows = [(c, g[group]) for c, g in report['controllers'].items() if group in g]
-        if not rows:
+        figures = [(c, g[group]) for c, g in report['controllers'].items() if group in g]
+        if not figures:
             continue
-        lines += [f'### {group}', '',
-                  '| controller | runs | violations [95 % CI] | lowest h [m] | thrust mean / '
-                  'p5 / p95 [kN] | paired diff [kN] [95 % CI] | infeasible / fallback '
-                  'steps | solve median [ms] |', '|---|---|---|---|---|---|---|---|']
-        for c, f in rows:
+        rows = []
+        for c, f in figures:
             if not f['runs']:   # (listed, none of its runs finished yet)
-                lines.append(f"| {c} | 0 | no run finished yet | | | | | |")
+                rows.append([c, '0', 'no run finished yet', '', '', '', '', ''])
                 continue
             v, t, d = f['violation'], f['thrust_kN'], f['paired_diff_kN']
             solve = f['solve_time_median_s']
-            lines.append(
-                f"| {c} | {f['runs']} | {f['violations']} [{_fmt(v['wilson_low'], '.3f')}, "
-                f"{_fmt(v['wilson_high'], '.3f')}] | {_fmt(f['lowest_height_m'])} | "
-                f"{_fmt(t['mean'])} / {_fmt(t['p5'])} / {_fmt(t['p95'])} | "
-                f"{_fmt(d['mean'])} [{_fmt(d['ci95_low'])}, {_fmt(d['ci95_high'])}] | "
+            rows.append([
+                c, str(f['runs']), _ci(f['violations'], v['wilson_low'], v['wilson_high'], '.3f'),
+                _fmt(f['lowest_height_m']), f"{_fmt(t['mean'])} / {_fmt(t['p5'])} / "
+                f"{_fmt(t['p95'])}", _ci(_fmt(d['mean']), d['ci95_low'], d['ci95_high']),
                 f"{f['steps'].get('infeasible_steps', 0)} / "
-                f"{f['steps'].get('fallback_steps', 0)} | "
-                f"{_fmt(solve * 1e3 if solve is not None else None, '.0f')} |")
-        lines.append('')
+                f"{f['steps'].get('fallback_steps', 0)}",
+                _fmt(solve * 1e3 if solve is not None else None, '.0f')])
+        lines += _table(group, ['controller', 'runs', 'violations [95 % CI]', 'lowest h [m]',
+                                'thrust mean / p5 / p95 [kN]', 'paired diff [kN] [95 % CI]',
+                                'infeasible / fallback steps', 'solve median [ms]'], rows)
     if report.get('variants'):
-        lines += ['### variants against their base design (inside, paired)', '',
-                  '| variant | base | pairs | thrust diff [kN] [95 % CI] | violations variant '
-                  '[95 % CI] | violations base [95 % CI] |', '|---|---|---|---|---|---|']
-        for v in report['variants']:
-            a, b = v['variant_violations'], v['base_violations']
-            lines.append(
-                f"| {v['variant']} | {v['base']} | {v['pairs']} | {_fmt(v['diff_kN_mean'])} "
-                f"[{_fmt(v['diff_kN_ci95_low'])}, {_fmt(v['diff_kN_ci95_high'])}] | "
-                f"{a['count']} [{_fmt(a['wilson_low'], '.3f')}, {_fmt(a['wilson_high'], '.3f')}]"
-                f" | {b['count']} [{_fmt(b['wilson_low'], '.3f')}, "
-                f"{_fmt(b['wilson_high'], '.3f')}] |")
-        lines.append('')
+        lines += _table(
+            'variants against their base design (inside, paired)',
+            ['variant', 'base', 'pairs', 'thrust diff [kN] [95 % CI]',
+             'violations variant [95 % CI]', 'violations base [95 % CI]'],
+            [[v['variant'], v['base'], str(v['pairs']),
+              _ci(_fmt(v['diff_kN_mean']), v['diff_kN_ci95_low'], v['diff_kN_ci95_high']),
+              *(_ci(w['count'], w['wilson_low'], w['wilson_high'], '.3f')
+                for w in (v['variant_violations'], v['base_violations']))]
+             for v in report['variants']])
     if report.get('estimator'):
-        lines += ['### estimator accuracy 30 s in (inside; median / p95 over the runs)', '',
-                  '| controller | runs | abs. E0 error | abs. c_tilde error | abs. v0 error '
-                  '[m/s] | confident after 30 s (median share) |', '|---|---|---|---|---|---|']
+        rows = []
         for c, a in report['estimator'].items():
             e, ct, v = (a[f'{n}_abs_error_at_30s'] for n in ('E0', 'c_tilde', 'v0'))
-            lines.append(f"| {c} | {a['runs']} | {_fmt(e['median'], '.3f')} / "
-                         f"{_fmt(e['p95'], '.3f')} | {_fmt(ct['median'], '.4f')} / "
-                         f"{_fmt(ct['p95'], '.4f')} | {_fmt(v['median'])} / {_fmt(v['p95'])} | "
-                         f"{_fmt(a['confident_share_after_30s_median'])} |")
-        lines.append('')
+            rows.append([c, str(a['runs']),
+                         f"{_fmt(e['median'], '.3f')} / {_fmt(e['p95'], '.3f')}",
+                         f"{_fmt(ct['median'], '.4f')} / {_fmt(ct['p95'], '.4f')}",
+                         f"{_fmt(v['median'])} / {_fmt(v['p95'])}",
+                         _fmt(a['confident_share_after_30s_median'])])
+        lines += _table('estimator accuracy 30 s in (inside; median / p95 over the runs)',
+                        ['controller', 'runs', 'abs. E0 error', 'abs. c_tilde error',
+                         'abs. v0 error [m/s]', 'confident after 30 s (median share)'], rows)
     return '\n'.join(lines)
 
 
