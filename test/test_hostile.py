@@ -155,7 +155,8 @@ def _good_evidence() -> Evidence:
     t = np.arange(100) * TS
     n = len(t)
     u = np.sin(t)
-    counts = np.where(t > 5.0, 2.0, 0.0)
+    counts = np.where(t > 5.1, 2.0, 0.0)       # bad_commands'
+    state_counts = np.where(t > 9.0, 4.0, np.where(t > 4.5, 2.0, 0.0))   # bad, forged
     override = ((t > 12.5) & (t < 15.0)) | ((t > 16.5) & (t < 19.0))
     answering = (t < 12.0) | ((t > 15.0) & (t < 16.0)) | (t > 19.0)   # killed, paused
     return Evidence(
@@ -164,11 +165,11 @@ def _good_evidence() -> Evidence:
             ['controller'] * n, dtype=object), 'timeouts': np.zeros(n),
             'forged_commands': np.where(t > 10.0, 2.0, 0.0)},
         monitor={'t': t, 'u': u.copy(), 'override': override.astype(float),
-                 'forged_states': np.where(t > 9.0, 4.0, counts),
-                 'forged_commands': np.where(t > 6.0, 22.0, 0.0) + counts,
+                 'forged_states': state_counts,
+                 'forged_commands': np.where(t > 6.0, 20.0, 0.0) + counts,
                  'rejected_states': np.zeros(n), 'rejected_commands': np.zeros(n)},
         controller={'t': t[answering],
-                    'forged_states': np.where(t > 9.0, 4.0, counts)[answering],
+                    'forged_states': state_counts[answering],
                     'rejected_states': np.zeros(int(np.sum(answering))),
                     'inactive_states': np.where(t > 19.0, 8.0, 0.0)[answering]},
         extra_publisher_topics=['/kite/state[/kite_chaos,/kite_plant]'],
@@ -179,7 +180,7 @@ def _good_evidence() -> Evidence:
 
 
 def _faults() -> list[Fault]:
-    at = {'bad_states': 5.0, 'bad_commands': 5.1, 'stale_burst': 6.0,
+    at = {'bad_states': 4.5, 'bad_commands': 5.1, 'stale_burst': 6.0,
           'forged_future_state': 9.0, 'stranger_commands': 10.0, 'controller_kill': 12.0,
           'controller_pause': 16.0, 'recorder_kill': 21.0}
     faults = [Fault(n, a, True, {'t_s': a}) for n, a in at.items()]
@@ -209,6 +210,11 @@ def _break(mutate):
     ('applied_inputs_are_the_gates', lambda ev: ev.plant['u_applied'].__setitem__(21, 10.0)),
     ('fault_bad_states', lambda ev: ev.controller.update(
         forged_states=np.zeros(len(ev.controller['t'])))),
+    # Refusals that came only with the next fault on the same input are not this one's.
+    ('fault_bad_states', lambda ev: ev.controller.update(
+        forged_states=np.where(ev.controller['t'] > 9.0, 4.0, 0.0))),
+    ('fault_bad_commands', lambda ev: ev.monitor.update(
+        forged_commands=np.where(ev.monitor['t'] > 6.0, 22.0, 0.0))),
     ('fault_bad_commands', lambda ev: ev.monitor.update(
         forged_commands=np.zeros(len(ev.monitor['t'])))),
     ('fault_stale_burst', lambda ev: ev.plant['u_applied'].__setitem__(25, 10.0)),

@@ -61,6 +61,10 @@ FUTURE_S = 999.9   # [s] on the sample grid, so that only the clock can tell
 SETTLE_S = 1.0
 #: [s] of wall time a lifecycle request may stay unanswered before it is sent again.
 REQUEST_TIMEOUT_S = 1.0
+#: Samples at least between two faults: each fault's refusals are counted up to the next
+#: one's time, so two faults never share a sample (their schedule's spacing is 3 samples
+#: at 30 s; a late start of the injector would otherwise bunch them).
+FAULT_GAP_SAMPLES = 3
 FRACTIONS = {'bad_states': 0.13, 'bad_commands': 0.20, 'stale_burst': 0.27,
              'forged_future_state': 0.30, 'stranger_commands': 0.33,
              'controller_kill': 0.40, 'controller_pause': 0.50, 'recorder_kill': 0.67}
@@ -100,6 +104,13 @@ class Injector:
         self.stamp = None
         self._matched_at: float | None = None
         self.node.create_subscription(Vector3Stamped, topics.WIND, self._on_wind, qos)
+        #: (publisher, the nodes it must reach before a fault is sent)
+        self.targets = [(self.pub_state, ('kite_nmpc', 'kite_monitor')),
+                        (self.pub_cmd, ('kite_monitor',)),
+                        (self.pub_plant_cmd, ('kite_plant',))]
+        if estimates:
+            self.targets += [(self.pub_estimate, ('kite_nmpc',)),
+                             (self.pub_plant_status, ('kite_estimator',))]
         from lifecycle_msgs.srv import ChangeState
         from lifecycle_msgs.srv import GetState
         self.change_state = self.node.create_client(ChangeState, '/kite_nmpc/change_state')
@@ -118,20 +129,29 @@ class Injector:
 
     def ready(self) -> bool:
         """Its publishers reach the nodes they target (the controller and the monitor on
-        /kite/state, the monitor on its input, the plant on its input): before that a
-        fault would be lost to discovery, not refused. Ready once they have matched for
-        :data:`SETTLE_S` of wall time (the last matches come within it)."""
-        matched = (self.pub_state.get_subscription_count() >= 2
-                   and self.pub_cmd.get_subscription_count() >= 1
-                   and self.pub_plant_cmd.get_subscription_count() >= 1
-                   and all(p.get_subscription_count() >= 1
-                           for p in (self.pub_estimate, self.pub_plant_status) if p))
-        if not matched:
+        /kite/state, the monitor on its input, the plant on its input, and with
+        ``estimates`` the controller on the estimate and the estimator on the plant's
+        status): before that a fault would be lost to discovery, not refused. Each target
+        must be in the graph and every subscription its volatile publisher can match
+        (the recorder's too) matched; ready once that has held for :data:`SETTLE_S` of
+        wall time (the last matches come within it)."""
+        if not all(self._reaches(pub, nodes) for pub, nodes in self.targets):
             self._matched_at = None
             return False
         if self._matched_at is None:
             self._matched_at = time.monotonic()
         return time.monotonic() - self._matched_at >= SETTLE_S
+
+    def _reaches(self, pub, nodes: tuple[str, ...]) -> bool:
+        from rclpy.qos import DurabilityPolicy
+        infos = self.node.get_subscriptions_info_by_topic(pub.topic_name)
+        if not set(nodes) <= {i.node_name for i in infos}:
+            return False
+        # A transient-local subscription (a late joiner's) never matches a volatile
+        # publisher; every other one does once discovery has finished.
+        matchable = [i for i in infos
+                     if i.qos_profile.durability != DurabilityPolicy.TRANSIENT_LOCAL]
+        return pub.get_subscription_count() >= len(matchable)
 
     def spin(self) -> None:
         """Handle everything that has arrived (one callback per spin_once)."""
@@ -285,13 +305,16 @@ def run_chaos(cfg: RunConfig, restart_after_s: float = 3.0, runner_kill: bool = 
         inj.spin()
         if inj.stamp is None or not inj.ready():
             return
+        last = max((f.info['t_s'] for f in faults if f.done), default=-math.inf)
         for f in faults:
             if f.done or inj.t < f.at_s:
                 continue
+            if inj.t < last + FAULT_GAP_SAMPLES * cfg.Ts - 1e-9:
+                break   # (one fault at a time, in the schedule's order)
             if f.name == 'controller_pause' and not inj.controller_active():
                 continue   # (a restarted controller not up yet: the pause waits for it)
             f.done = True
-            f.info['t_s'] = inj.t
+            f.info['t_s'] = last = inj.t
             loop.say(f"fault {f.name} at t = {inj.t:.1f} s")
             if f.name == 'controller_kill':
                 kill('controller')

@@ -97,14 +97,17 @@ def _nanmax(a) -> float:
     return float(np.nanmax(a)) if len(a) and np.isfinite(a).any() else 0.0
 
 
-def refused_count(d: dict[str, np.ndarray], *keys: str, after: float = -math.inf) -> int:
-    """How many inputs a node refused (its counters' growth after ``after`` [s])."""
+def refused_count(d: dict[str, np.ndarray], *keys: str, after: float = -math.inf,
+                  until: float = math.inf) -> int:
+    """How many inputs a node refused: its counters' growth from before ``after`` [s] to
+    the last status before ``until`` [s] (the next fault's, so that one fault's refusals
+    never pass for another's)."""
     t = np.asarray(d['t'], float)
     total = 0
     for k in keys:
         v = np.asarray(d[k], float)
         before = v[t < after] if np.isfinite(after) else np.zeros(0)
-        total += int(_nanmax(v) - _nanmax(before))
+        total += int(_nanmax(v[t < until]) - _nanmax(before))
     return total
 
 
@@ -136,22 +139,27 @@ def promises(ev: Evidence, faults: list[Fault], restart_after_s: float,
         'no_unexpected_exit': not ev.errors and not ev.warnings,
         'applied_inputs_are_the_gates': bool(len(ev.plant['t'])) and not bad_applied,
     }
+    injected = sorted(f.info['t_s'] for f in faults if f.info.get('t_s') is not None)
     for f in faults:
         t0 = f.info.get('t_s', math.inf)
+        t1 = next((t for t in injected if t > t0), math.inf)   # the next fault's
         r: dict = {'t_s': f.info.get('t_s'), 'injected': f.done}
         if f.name == 'bad_states':
-            mon = refused_count(ev.monitor, 'rejected_states', 'forged_states', after=t0)
-            ctl = refused_count(ev.controller, 'rejected_states', 'forged_states', after=t0)
+            mon = refused_count(ev.monitor, 'rejected_states', 'forged_states', after=t0,
+                                until=t1)
+            ctl = refused_count(ev.controller, 'rejected_states', 'forged_states', after=t0,
+                                until=t1)
             r.update(monitor_refused=mon, controller_refused=ctl, ok=mon >= 2 and ctl >= 2)
         elif f.name == 'bad_commands':
-            mon = refused_count(ev.monitor, 'rejected_commands', 'forged_commands', after=t0)
+            mon = refused_count(ev.monitor, 'rejected_commands', 'forged_commands', after=t0,
+                                until=t1)
             r.update(monitor_refused=mon, ok=mon >= 2)
         elif f.name == 'stale_burst':
             r.update(applied_not_the_gates=len(bad_applied), ok=not bad_applied)
         elif f.name == 'forged_future_state':
-            r.update(_forged_future(ev, t0))
+            r.update(_forged_future(ev, t0, t1))
         elif f.name == 'stranger_commands':
-            r.update(_stranger(ev, t0, bad_applied))
+            r.update(_stranger(ev, t0, t1, bad_applied))
         elif f.name == 'controller_kill':
             r.update(_controller_kill(ev, t0, restart_after_s))
         elif f.name == 'controller_pause':
@@ -171,10 +179,10 @@ def promises(ev: Evidence, faults: list[Fault], restart_after_s: float,
     return out, p
 
 
-def _forged_future(ev: Evidence, t0: float) -> dict:
+def _forged_future(ev: Evidence, t0: float, t1: float) -> dict:
     """Refused by both, never the reference: every later state decided, no timeout."""
-    mon = refused_count(ev.monitor, 'forged_states', 'rejected_states', after=t0)
-    ctl = refused_count(ev.controller, 'forged_states', 'rejected_states', after=t0)
+    mon = refused_count(ev.monitor, 'forged_states', 'rejected_states', after=t0, until=t1)
+    ctl = refused_count(ev.controller, 'forged_states', 'rejected_states', after=t0, until=t1)
     t = np.asarray(ev.plant['t'], float)
     timeouts = np.asarray(ev.plant['timeouts'], float)
     later = timeouts[t > t0 + ev.Ts]
@@ -188,8 +196,8 @@ def _forged_future(ev: Evidence, t0: float) -> dict:
             'ok': mon >= 2 and ctl >= 2 and new_timeouts == 0 and undecided == 0}
 
 
-def _stranger(ev: Evidence, t0: float, bad_applied: list[float]) -> dict:
-    forged = refused_count(ev.plant, 'forged_commands', after=t0)
+def _stranger(ev: Evidence, t0: float, t1: float, bad_applied: list[float]) -> dict:
+    forged = refused_count(ev.plant, 'forged_commands', after=t0, until=t1)
     raised = [m for n, m in ev.diagnostics_errors
               if n.startswith('kite_plant') and 'forged_commands' in m]
     return {'plant_refused': forged, 'applied': len(bad_applied),
