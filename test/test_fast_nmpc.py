@@ -735,6 +735,21 @@ def test_realtime_background_solves_take_no_soft_retries_unless_configured():
     assert reference_retries(True, realtime_retries=None) == 8
 
 
+def test_the_slow_computer_emulation_spends_the_rescue_budget_factor_times_as_fast():
+    """Under ``set_compute_slowdown(f)`` a real-time step's rescue iterations stop once f
+    times their compute time has used up ``rescue_budget`` x Ts (on a computer f times
+    slower the same iterations take that long); lock-step has no budget."""
+    o = FastNMPCOptions(compile=False, rescue_iter=2, rescue_budget=0.25)
+    lock = FastEconomicNMPC(nominal_desc(), o)
+    rt = FastEconomicNMPC(nominal_desc(), o, realtime=True)
+    assert lock._limits.rescue_budget_s is None
+    assert rt._limits.rescue_budget_s == pytest.approx(0.25 * 0.3)
+    rt.set_compute_slowdown(4.0)
+    assert rt._limits.rescue_budget_s == pytest.approx(0.25 * 0.3 / 4.0)
+    assert rt.background.slowdown == 4.0
+    assert (rt._limits.max_iter, rt._limits.rescue_iter) == (o.max_iter, 2)
+
+
 def test_realtime_background_ipopt_takes_the_realtime_options_on_top_of_the_design():
     """In real time the background IPOPT solve (polished by SQP iterations afterwards)
     takes ``realtime_ipopt`` on top of the design's settings (multistage_1_fast: tol

@@ -169,11 +169,15 @@ class FastEconomicNMPC:
 
     def set_compute_slowdown(self, factor: float) -> None:
         """The slow-computer emulation (a test and benchmark knob, 1 = off): each
-        background IPOPT solve ends ``factor`` times its compute time after it started.
-        (The caller slows the steps and preparations it times itself.)"""
+        background IPOPT solve ends ``factor`` times its compute time after it started,
+        and a real-time step's rescue iterations stop when ``factor`` times their compute
+        time has used up the rescue budget. (The caller slows the steps and preparations
+        it times itself.)"""
         if not (math.isfinite(factor) and 1.0 <= factor <= 100.0):
             raise ValueError(f'compute slowdown must be in [1, 100], got {factor}')
         self.background.slowdown = float(factor)
+        self._limits = sqp.Limits.of(self.options, self.desc.h_min, self.desc.Ts,
+                                     self.realtime, float(factor))
 
     def lead(self) -> int:
         """Samples ahead the next background solve is for (``BackgroundPlanner.lead``)."""

@@ -97,9 +97,13 @@ class Limits:
     rescue_budget_s: float | None
 
     @classmethod
-    def of(cls, o: FastNMPCOptions, h_min: float, Ts: float, realtime: bool) -> 'Limits':
+    def of(cls, o: FastNMPCOptions, h_min: float, Ts: float, realtime: bool,
+           slowdown: float = 1.0) -> 'Limits':
+        """The limits of a step; in real time the rescue budget as a computer ``slowdown``
+        times slower spends it (the emulation's: there the same iterations take that
+        much longer)."""
         return cls(o.max_iter, o.rescue_iter, o.tol_step, o.tol_dynamics, o.tol_height,
-                   h_min, o.rescue_budget * Ts if realtime else None)
+                   h_min, o.rescue_budget * Ts / slowdown if realtime else None)
 
 
 @dataclass
