@@ -64,7 +64,7 @@ from kite_control.solvers.fast.shooting import (THETA_FLOOR, Evaluator,
 from kite_control.solvers.fast.sqp import Feedback, Workspace
 from kite_control.solvers.fast.treemaps import Iterate, TreeMaps
 from kite_control.solvers.nmpc import StepResult
-from kite_plant.params import SettingsError
+from kite_plant.params import SettingsError, check_int
 
 __all__ = ['FastEconomicNMPC', 'FastNMPCOptions', 'THETA_FLOOR']
 
@@ -178,6 +178,25 @@ class FastEconomicNMPC:
         self.background.slowdown = float(factor)
         self._limits = sqp.Limits.of(self.options, self.desc.h_min, self.desc.Ts,
                                      self.realtime, float(factor))
+
+    def set_fixed_lead(self, lead: int) -> None:
+        """The machine-independent slow-computer emulation (a benchmark knob): this
+        real-time controller's background solves are for ``lead`` samples ahead and
+        waited for at their sample, and its rescue iterations have no wall-clock
+        budget, so the loop is the one a computer whose background solve takes ``lead``
+        samples flies, the same on any machine (:mod:`kite_control.experiments.fixed_lead`)."""
+        if not self.realtime:
+            raise SettingsError('realtime', self.realtime,
+                                'True: a fixed lead emulates the real-time fast path')
+        if self.options.prepare_solver != 'ipopt_background':
+            raise SettingsError('solver.fast.prepare_solver', self.options.prepare_solver,
+                                "'ipopt_background' for a fixed lead")
+        check_int('lead', lead, 1, max(self.N // 2, 1))
+        self.options = dataclasses.replace(self.options, adaptive_lead=False,
+                                           background_lead=int(lead))
+        self.background.options = self.options
+        self.background.realtime = False   # (waited for at its sample)
+        self._limits = dataclasses.replace(self._limits, rescue_budget_s=None)
 
     def lead(self) -> int:
         """Samples ahead the next background solve is for (``BackgroundPlanner.lead``)."""
