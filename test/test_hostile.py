@@ -295,7 +295,7 @@ def _last(series, key):
 
 @pytest.fixture(scope='module')
 def forged_runs(tmp_path_factory):
-    """auth -> (loop, record) of a run that 3 times gets a forged future state; with
+    """auth -> (loop, record, diagnostics) of a run that 3 times gets a forged future state; with
     ``hmac`` the controller solves from the estimator's state and each time also gets
     forged estimates and plant statuses (one run serves both tests of it)."""
     cache = {}
@@ -307,16 +307,16 @@ def forged_runs(tmp_path_factory):
                     inj.forged_future_state()
                     if auth == 'hmac':
                         inj.forged_estimates()
-            loop, rec, _ = _loop_with(tmp_path_factory.mktemp(f'forged_{auth}'), 'run', forge,
-                                      auth=auth, estimates=auth == 'hmac')
-            cache[auth] = (loop, rec)
+            loop, rec, diags = _loop_with(tmp_path_factory.mktemp(f'forged_{auth}'), 'run',
+                                          forge, auth=auth, estimates=auth == 'hmac')
+            cache[auth] = (loop, rec, diags)
         return cache[auth]
     return get
 
 
 @pytest.mark.parametrize('auth', ['hmac', 'off'])
 def test_a_forged_future_state_does_not_blind_the_monitor_or_the_controller(forged_runs, auth):
-    loop, rec = forged_runs(auth)
+    loop, rec, _ = forged_runs(auth)
     steps = loop.steps
     assert _last(rec.plant_status, 'timeouts') == 0
     assert len(rec.thrust.t) == steps
@@ -349,11 +349,17 @@ def test_forged_estimates_and_plant_statuses_are_refused_and_recorded_apart(forg
     (u = 10 applied) are refused and counted; every state is solved from a genuine
     estimate; the recorder writes the forged messages to <topic>/refused."""
     from kite_control.bags.info import bag_info
-    loop, rec = forged_runs('hmac')
+    loop, rec, diags = forged_runs('hmac')
     steps = loop.steps
     assert _last(rec.controller_status, 'forged_estimates') == 6
     assert _last(rec.estimate, 'forged_statuses') == 6
     assert _last(rec.estimate, 'forged_states') == 6
+    # Both raise their refusals on /diagnostics.
+    errors = [(n, m) for n, level, m in diags if level == 2]
+    assert any(n.startswith('kite_estimator') and ('forged_statuses' in m
+                                                   or 'forged_states' in m)
+               for n, m in errors), errors
+    assert any(n.startswith('kite_nmpc') and 'forged_estimates' in m for n, m in errors), errors
     assert _last(rec.controller_status, 'estimated_states') == steps
     assert _last(rec.controller_status, 'estimate_timeouts') == 0
     assert len(rec.estimate.t) == steps and len(rec.plant_status.t) == steps

@@ -2,8 +2,9 @@
 from the measured state and the applied inputs (an EKF, :mod:`kite_control.estimation`).
 
 Subscribes to kite/state and kite/plant/status (the input the plant applied over each
-sample; with ``auth_key_file`` both only with the plant's tag, the others counted as
-``forged_states`` / ``forged_statuses``); publishes
+sample; with ``auth_key_file`` both only with the plant's tag, the others refused and
+counted as ``forged_states`` / ``forged_statuses``, which raises ERROR on /diagnostics
+as in the other nodes, as does a second publisher on either input); publishes
 kite/estimate (diagnostic_msgs/DiagnosticArray, stamped with the state it folds in):
 ``theta``, ``phi``, ``psi`` [rad], ``E0``, ``c_tilde``, ``v0`` [m/s], their standard
 deviations (``*_std``), the covariance's upper triangle (``covariance``, 21 numbers,
@@ -31,12 +32,14 @@ from kite_control.estimation.ekf import EKFSettings
 from kite_control.estimation.online import LOOP_Q_PARAM, OnlineEstimator, OnlineSettings
 from kite_plant import topics
 from kite_plant.auth import Authenticator
+from kite_plant.guard import InputGuard
 from kite_plant.params import TS_DEFAULT, TS_RANGE
 from kite_plant.ros import messages
 from kite_plant.ros.lifecycle import ManagedNode
 from kite_plant.ros.qos import CONTROL_QOS, SAMPLE_QOS
 from kite_plant.ros.runner import (declare_float, declare_floats, declare_int, declare_string,
-                                   run_node, table_publisher, table_subscription)
+                                   note_publishers, note_refusal, run_node, table_publisher,
+                                   table_subscription)
 from kite_plant.status import status_values
 
 NAMES = ('theta', 'phi', 'psi', 'E0', 'c_tilde', 'v0')
@@ -69,10 +72,22 @@ class EstimatorNode(ManagedNode):
         self.auth = Authenticator.from_file(key_file) if key_file else None
         self.estimator: OnlineEstimator | None = None
         self.published = 0
-        self.forged_states = 0
-        self.forged_statuses = 0
+        self.guard = InputGuard('kite_estimator')
+        self.diag_level = 'OK'
+        self.last_t = 0.0   # [s] the stamp of the last estimate
+        self.pub_diag = table_publisher(self, topics.DIAGNOSTICS, SAMPLE_QOS)
+        self.sub_state = self.sub_status = None
         self.step_s: list[float] = []
+        self.create_timer(1.0, self.on_graph)
         self.autostart_if_asked()
+
+    @property
+    def forged_states(self) -> int:
+        return self.guard.count('forged_states')
+
+    @property
+    def forged_statuses(self) -> int:
+        return self.guard.count('forged_statuses')
 
     def configure(self) -> None:
         self.estimator = OnlineEstimator(self.ekf_settings, self.online_settings)
@@ -86,7 +101,7 @@ class EstimatorNode(ManagedNode):
             return
         if self.auth is not None and not messages.signed_by(
                 msg, self.auth, 'plant', self.sub_status.topic_name):
-            self.forged_statuses += 1
+            self.refuse('forged_statuses', 'a plant status without the plant\'s tag')
             return
         values = status_values(msg.status[0])
         u = values.get('u_applied')
@@ -99,12 +114,31 @@ class EstimatorNode(ManagedNode):
             return
         if self.auth is not None and not messages.signed_by(
                 msg, self.auth, 'plant', self.sub_state.topic_name):
-            self.forged_states += 1
+            self.refuse('forged_states', 'a state without the plant\'s tag')
             return
         x, problem = messages.state_or_problem(msg)
         if problem:
             return
         self._feed(self.estimator.measured, messages.stamp_seconds(msg.header.stamp), x)
+
+    # --- hostile participants -------------------------------------------------------
+    def refuse(self, reason: str, what: str) -> None:
+        self.publish_diagnostics(force=note_refusal(self, self.guard, reason, what))
+
+    def on_graph(self) -> None:
+        """Note who publishes the estimator's inputs; report a second one on /diagnostics."""
+        if self.sub_state is not None:
+            note_publishers(self, self.guard, [self.sub_state.topic_name,
+                                               self.sub_status.topic_name])
+        self.publish_diagnostics()
+
+    def publish_diagnostics(self, force: bool = False) -> None:
+        """/diagnostics on a change of level, and whenever ``force`` (a new refusal)."""
+        level, msg = messages.guard_status(self.last_t,
+                                           'kite_estimator: input authentication', self.guard)
+        if force or level != self.diag_level:
+            self.diag_level = level
+            self.pub_diag.publish(msg)
 
     def _feed(self, take, *args) -> None:
         """Give the estimator a state or an input; publish what it estimated."""
@@ -113,6 +147,7 @@ class EstimatorNode(ManagedNode):
         if estimates:
             self.step_s.append((time.perf_counter() - t0) / len(estimates))
         for t, est in estimates:
+            self.last_t = max(self.last_t, t)
             judged = self.estimator.judgement()
             z = np.concatenate([est.x, est.p])
             std = np.sqrt(np.clip(np.diag(est.P), 0.0, None))
