@@ -37,9 +37,9 @@ from kite_plant.params import TS_DEFAULT, TS_RANGE
 from kite_plant.ros import messages
 from kite_plant.ros.lifecycle import ManagedNode
 from kite_plant.ros.qos import CONTROL_QOS, SAMPLE_QOS
-from kite_plant.ros.runner import (declare_float, declare_floats, declare_int, declare_string,
-                                   note_publishers, note_refusal, run_node, table_publisher,
-                                   table_subscription)
+from kite_plant.ros.runner import (GuardDiagnostics, declare_float, declare_floats,
+                                   declare_int, declare_string, note_publishers, run_node,
+                                   table_publisher, table_subscription)
 from kite_plant.status import status_values
 
 NAMES = ('theta', 'phi', 'psi', 'E0', 'c_tilde', 'v0')
@@ -73,9 +73,10 @@ class EstimatorNode(ManagedNode):
         self.estimator: OnlineEstimator | None = None
         self.published = 0
         self.guard = InputGuard('kite_estimator')
-        self.diag_level = 'OK'
         self.last_t = 0.0   # [s] the stamp of the last estimate
-        self.pub_diag = table_publisher(self, topics.DIAGNOSTICS, SAMPLE_QOS)
+        self.diagnostics = GuardDiagnostics(
+            self, self.guard, 'kite_estimator: input authentication',
+            table_publisher(self, topics.DIAGNOSTICS, SAMPLE_QOS))
         self.sub_state = self.sub_status = None
         self.step_s: list[float] = []
         self.create_timer(1.0, self.on_graph)
@@ -123,22 +124,14 @@ class EstimatorNode(ManagedNode):
 
     # --- hostile participants -------------------------------------------------------
     def refuse(self, reason: str, what: str) -> None:
-        self.publish_diagnostics(force=note_refusal(self, self.guard, reason, what))
+        self.diagnostics.refuse(reason, what, self.last_t)
 
     def on_graph(self) -> None:
         """Note who publishes the estimator's inputs; report a second one on /diagnostics."""
         if self.sub_state is not None:
             note_publishers(self, self.guard, [self.sub_state.topic_name,
                                                self.sub_status.topic_name])
-        self.publish_diagnostics()
-
-    def publish_diagnostics(self, force: bool = False) -> None:
-        """/diagnostics on a change of level, and whenever ``force`` (a new refusal)."""
-        level, msg = messages.guard_status(self.last_t,
-                                           'kite_estimator: input authentication', self.guard)
-        if force or level != self.diag_level:
-            self.diag_level = level
-            self.pub_diag.publish(msg)
+        self.diagnostics.publish(self.last_t)
 
     def _feed(self, take, *args) -> None:
         """Give the estimator a state or an input; publish what it estimated."""

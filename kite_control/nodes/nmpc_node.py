@@ -40,9 +40,9 @@ from kite_plant.ros import messages
 from kite_plant.ros.lifecycle import ManagedNode
 from kite_plant.ros.qos import CONTROL_QOS, SAMPLE_QOS
 from kite_plant.status import status_values
-from kite_plant.ros.runner import (declare_choice, declare_float, declare_int, declare_string,
-                                   note_publishers, note_refusal, run_node, subscriber_nodes,
-                                   table_publisher, table_subscription)
+from kite_plant.ros.runner import (GuardDiagnostics, declare_choice, declare_float,
+                                   declare_int, declare_string, note_publishers, run_node,
+                                   subscriber_nodes, table_publisher, table_subscription)
 
 # A short queue: a stray message must not evict the state the plant waits for, and a
 # controller slower than Ts still answers the newest state soon.
@@ -111,7 +111,8 @@ class NMPCNode(ManagedNode):
         self.guard = InputGuard('kite_nmpc')
         self.heartbeat = Heartbeat(self, self.auth)
         self.judge = StampJudge(self.settings.Ts, lockstep=self.clock_mode == 'lockstep')
-        self.diag_level = 'OK'
+        self.diagnostics = GuardDiagnostics(self, self.guard, 'kite_nmpc: state authentication',
+                                            self.pub_diag)
         self.create_timer(1.0, self.on_graph)
         if self.state_source == 'estimate':
             # (its resolution is a twentieth of the 1 s wait)
@@ -279,22 +280,14 @@ class NMPCNode(ManagedNode):
 
     # --- hostile participants -------------------------------------------------------
     def refuse(self, reason: str, what: str) -> None:
-        self.publish_diagnostics(force=note_refusal(self, self.guard, reason, what))
+        self.diagnostics.refuse(reason, what, self.last_t or 0.0)
 
     def on_graph(self) -> None:
         """Note who publishes the state; report a second publisher on /diagnostics."""
         if self.sub_state is not None:
             note_publishers(self, self.guard, [self.sub_state.topic_name] + (
                 [self.sub_estimate.topic_name] if self.sub_estimate is not None else []))
-        self.publish_diagnostics(force=True)
-
-    def publish_diagnostics(self, force: bool = False) -> None:
-        """/diagnostics on a change of level, and whenever ``force`` (1 Hz, a new refusal)."""
-        level, msg = messages.guard_status(self.last_t or 0.0, 'kite_nmpc: state authentication',
-                                           self.guard)
-        if force or level != self.diag_level:
-            self.diag_level = level
-            self.pub_diag.publish(msg)
+        self.diagnostics.publish(self.last_t or 0.0, force=True)
 
     def close(self) -> None:
         if self.controller is None:   # (never configured)

@@ -53,9 +53,10 @@ from kite_plant.params import PARAMETER_RANGES, TS_DEFAULT, TS_RANGE, KiteParame
 from kite_plant.recovery import RecoveryLaw
 from kite_plant.ros.lifecycle import ManagedNode
 from kite_plant.ros.qos import CONTROL_QOS, SAMPLE_QOS
-from kite_plant.ros.runner import (declare_choice, declare_float, declare_floats, declare_int,
-                                   declare_string, note_publishers, note_refusal, run_node,
-                                   subscriber_nodes, table_publisher, table_subscription)
+from kite_plant.ros.runner import (GuardDiagnostics, declare_choice, declare_float,
+                                   declare_floats, declare_int, declare_string, note_publishers,
+                                   run_node, subscriber_nodes, table_publisher,
+                                   table_subscription)
 from kite_plant.session import AppliedSample, PlantSession
 from kite_plant.simulator import DEFAULT_X_INIT_DEG, Drift, PlantSimulator
 from kite_plant.wind import wind_from_settings
@@ -177,7 +178,9 @@ class PlantNode(ManagedNode):
 
         self.wall = Clock(clock_type=ClockType.STEADY_TIME)
         self.sample_wall = 0.0
-        self.diag_level = 'OK'
+        self.diagnostics = GuardDiagnostics(self, self.guard,
+                                            'kite_plant: command authentication',
+                                            self.pub_diag)
 
     def activate(self) -> None:
         """The first activation waits for the subscribers, then flies; a later one
@@ -293,20 +296,12 @@ class PlantNode(ManagedNode):
 
     # --- hostile participants -------------------------------------------------------
     def refuse(self, reason: str, what: str) -> None:
-        self.publish_diagnostics(force=note_refusal(self, self.guard, reason, what))
+        self.diagnostics.refuse(reason, what, self.session.current.t)
 
     def on_graph(self) -> None:
         """Note who publishes on the plant's input; report it on /diagnostics."""
         note_publishers(self, self.guard, [self.sub_cmd.topic_name])
-        self.publish_diagnostics(force=True)
-
-    def publish_diagnostics(self, force: bool = False) -> None:
-        """/diagnostics on a change of level, and whenever ``force`` (1 Hz, a new refusal)."""
-        level, msg = messages.guard_status(self.session.current.t,
-                                           'kite_plant: command authentication', self.guard)
-        if force or level != self.diag_level:
-            self.diag_level = level
-            self.pub_diag.publish(msg)
+        self.diagnostics.publish(self.session.current.t, force=True)
 
     def on_heartbeat(self, msg: DiagnosticArray) -> None:
         """The controller is working on a state: in lock-step, the wait for its answer

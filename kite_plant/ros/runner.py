@@ -22,7 +22,7 @@ from rclpy.signals import SignalHandlerOptions
 from kite_plant import topics
 from kite_plant.params import SettingsError
 from kite_plant.parent_watch import NODE_LOG_ENV, ParentWatch
-from kite_plant.ros.messages import message_class
+from kite_plant.ros.messages import guard_status, message_class
 
 #: Exceptions that mean "bad configuration": the node stops with one line.
 SETTINGS_ERRORS = (SettingsError, InvalidParameterValueException, InvalidParameterTypeException,
@@ -193,6 +193,27 @@ def note_refusal(node: Node, guard, reason: str, what: str) -> bool:
         node.get_logger().error(f"{what}: refused ({n} so far)")
         return True
     return False
+
+
+class GuardDiagnostics:
+    """A node's :class:`kite_plant.guard.InputGuard` on /diagnostics as the status
+    ``name``: published on a change of its level and whenever forced (a refusal logged
+    by :func:`note_refusal`, the node's 1 Hz look at its publishers)."""
+
+    def __init__(self, node: Node, guard, name: str, pub) -> None:
+        self.node, self.guard, self.name, self.pub = node, guard, name, pub
+        self.level = 'OK'
+
+    def publish(self, t: float, force: bool = False) -> None:
+        """The guard's status stamped ``t`` [s] (the run's time), if due."""
+        level, msg = guard_status(t, self.name, self.guard)
+        if force or level != self.level:
+            self.level = level
+            self.pub.publish(msg)
+
+    def refuse(self, reason: str, what: str, t: float) -> None:
+        """Count, log and report a refused input (:func:`note_refusal`)."""
+        self.publish(t, force=note_refusal(self.node, self.guard, reason, what))
 
 
 def note_publishers(node: Node, guard, topics: Sequence[str]) -> None:
