@@ -114,7 +114,9 @@ class Contender:
         return elapsed + extra
 
 
-def make_plant(Ts: float) -> PlantSimulator:
-    """The true plant of the benchmark (the same for every implementation)."""
-    return PlantSimulator(params=KiteParameters(E0=TRUE_E0, c_tilde=TRUE_C_TILDE), wind=WIND,
+def make_plant(Ts: float, E0: float = TRUE_E0, c_tilde: float = TRUE_C_TILDE
+               ) -> PlantSimulator:
+    """The true plant of the benchmark (the same for every implementation); ``E0``,
+    ``c_tilde``: another true plant in the benchmark's wind and start."""
+    return PlantSimulator(params=KiteParameters(E0=E0, c_tilde=c_tilde), wind=WIND,
                           x0=np.radians(DEFAULT_X_INIT_DEG), Ts=Ts)

@@ -24,9 +24,8 @@ import numpy as np
 
 from kite_control.design.factory import build_controller
 from kite_control.design.settings import load_controller_settings
-from kite_control.experiments.bench_contender import TRUE_C_TILDE, TRUE_E0, WIND
-from kite_plant.params import KiteParameters, SettingsError, check_int
-from kite_plant.simulator import DEFAULT_X_INIT_DEG, PlantSimulator
+from kite_control.experiments.bench_contender import TRUE_C_TILDE, TRUE_E0, make_plant
+from kite_plant.params import SettingsError, check_int
 
 
 def fly(design: str, lead: int, steps: int, E0: float = TRUE_E0,
@@ -36,8 +35,7 @@ def fly(design: str, lead: int, steps: int, E0: float = TRUE_E0,
     if settings.solver.backend != 'fast':
         raise SettingsError('controller', design, 'a fast-path design (solver.backend fast)')
     check_int('steps', steps, 1, 100000)
-    sim = PlantSimulator(params=KiteParameters(E0=E0, c_tilde=c_tilde), wind=WIND,
-                         x0=np.radians(DEFAULT_X_INIT_DEG), Ts=settings.Ts)
+    sim = make_plant(settings.Ts, E0, c_tilde)
     ctrl = build_controller(settings, realtime=True)
     ctrl.set_fixed_lead(lead)
     s = sim.reset()
