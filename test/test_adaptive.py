@@ -9,7 +9,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from kite_control.design.factory import build_controller
+from kite_control.design.factory import build_controller, scenario_tree
 from kite_control.design.settings import ControllerSettings, load_controller_settings
 from kite_control.estimation.adaptive import AdaptationSettings, adapted_branch_values
 from kite_plant.params import SettingsError
@@ -21,7 +21,9 @@ GOOD = {'E0': 5.2, 'E0_std': 0.05, 'c_tilde': 0.03, 'c_tilde_std': 0.001,
 
 
 def prior_values():
-    return build_controller(PRIOR).desc.tree.branch_values
+    """The prior tree's branch values: the tree build_controller plans over (the test of
+    the parametric NLP below builds the controllers themselves)."""
+    return scenario_tree(PRIOR).branch_values
 
 
 def test_a_confident_estimate_shrinks_the_box_around_it_within_the_prior():
@@ -76,7 +78,9 @@ def test_the_parametric_tree_plans_over_the_values_it_is_given():
     branch moved to another box it gives the plan of a fixed tree over that box (both
     without the glide bound, which the parametric NLP keeps from its prior box)."""
     x0 = np.radians([20.0, 30.0, 0.0])
-    fixed = build_controller(PRIOR).step(x0)
+    fixed_ctrl = build_controller(PRIOR)
+    np.testing.assert_array_equal(fixed_ctrl.desc.tree.branch_values, prior_values())
+    fixed = fixed_ctrl.step(x0)
     adaptive_settings = load_controller_settings('multistage_1_adaptive')
     same = build_controller(adaptive_settings).step(x0)
     assert same.u == pytest.approx(fixed.u, abs=1e-6)

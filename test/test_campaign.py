@@ -216,7 +216,7 @@ def test_a_small_campaign_over_ros_writes_its_files_and_resumes(tmp_path):
     out = tmp_path / 'campaign'
     cmd = [sys.executable, '-m', 'kite_control.experiments.study_cli', 'campaign', '--draws',
            '2', '--seed', '11', '--controllers', 'standard_1', '--duration', '15',
-           '--noise-std', '0.1,0.1,0.1', '--out', str(out), '--json']
+           '--noise-std', '0.1,0.1,0.1', '--out', str(out), '--json', '--jobs', '2']
     first = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     assert first.returncode == 0, first.stderr
     report = json.loads(first.stdout)

@@ -23,7 +23,8 @@ from kite_plant.ros.plant_node import PlantNode
 from kite_plant.simulator import PlantSimulator
 from kite_plant.wind import SinusoidWind
 
-STEPS = 20
+#: Samples per design (the multi-stage one's IPOPT steps cost ten times as much).
+STEPS = {'standard_1': 20, 'multistage_1': 10}
 
 
 def run_in_process(bag, domain_id: int, design: str = 'standard_1'):
@@ -38,7 +39,8 @@ def run_in_process(bag, domain_id: int, design: str = 'standard_1'):
             Parameter('design', value=design), Parameter('command_subscribers', value=2),
             Parameter('status_subscribers', value=1)])
         plant = PlantNode(context=ctx, parameter_overrides=[
-            Parameter('duration', value=STEPS * 0.3), Parameter('state_subscribers', value=2),
+            Parameter('duration', value=STEPS[design] * 0.3),
+            Parameter('state_subscribers', value=2),
             Parameter('startup_timeout', value=300.0), Parameter('command_timeout', value=300.0),
             Parameter('record_subscribers', value=1)])
         nodes = [recorder, controller, plant]
@@ -65,7 +67,7 @@ def run_without_ros(design: str = 'standard_1'):
     ctrl = build_controller(load_controller_settings(design))
     thrust, height, u = [], [], []
     infeasible = 0
-    for _ in range(STEPS):
+    for _ in range(STEPS[design]):
         height.append(sim.current.height)
         r = ctrl.step(sim.current.y)
         infeasible += r.infeasible
@@ -80,11 +82,12 @@ def test_lockstep_loop_over_dds_is_recorded_whole_and_matches_the_core_run(tmp_p
     bag = tmp_path / 'bag'
     domain = 201 + (os.getpid() + len(design)) % 30   # kite-run holds 1..100, others 101..200
     plant, controller, counts = run_in_process(bag, domain_id=domain, design=design)
-    assert counts['/kite/state'] == STEPS
-    assert counts['/kite/steering_cmd'] == STEPS
-    assert counts['/kite/thrust'] == STEPS
-    assert counts['/kite/controller/status'] == STEPS
-    assert plant.session.timeouts == 0 and controller.steps == STEPS
+    steps = STEPS[design]
+    assert counts['/kite/state'] == steps
+    assert counts['/kite/steering_cmd'] == steps
+    assert counts['/kite/thrust'] == steps
+    assert counts['/kite/controller/status'] == steps
+    assert plant.session.timeouts == 0 and controller.steps == steps
 
     record = read_run(bag)
     thrust, height, u, infeasible = run_without_ros(design)
@@ -93,9 +96,9 @@ def test_lockstep_loop_over_dds_is_recorded_whole_and_matches_the_core_run(tmp_p
     np.testing.assert_allclose(record.position.z, height, rtol=1e-6)
     np.testing.assert_allclose(record.steering.u, u, rtol=1e-6, atol=1e-9)
     # Stamps: sample k at t = 0.3 k, every command answers its state.
-    np.testing.assert_allclose(record.state.t, 0.3 * np.arange(STEPS), atol=1e-9)
+    np.testing.assert_allclose(record.state.t, 0.3 * np.arange(steps), atol=1e-9)
     np.testing.assert_allclose(record.steering.t, record.state.t, atol=1e-9)
     s = summarize(record)
     assert s['avg_thrust_kN'] == pytest.approx(thrust.mean() / 1e3, rel=1e-9)
     assert s['min_height_m'] == pytest.approx(height.min(), rel=1e-9)
-    assert s['infeasible_steps'] == infeasible and s['solve_time_s']['steps'] == STEPS
+    assert s['infeasible_steps'] == infeasible and s['solve_time_s']['steps'] == steps

@@ -15,11 +15,16 @@ import pytest
 from kite_control.bags.reader import read_run
 
 
-def _run(out, *extra):
-    proc = subprocess.run([sys.executable, '-m', 'kite_control.tools.run', '--controller',
-                           'standard_1', '--duration', '31.2', '--no-plot', '--quiet', '--out',
-                           str(out), *extra], capture_output=True, text=True, timeout=300)
-    assert proc.returncode == 0, proc.stderr
+def _start(out, *extra) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, '-m', 'kite_control.tools.run', '--controller',
+                             'standard_1', '--duration', '31.2', '--no-plot', '--quiet',
+                             '--out', str(out), *extra], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, stdin=subprocess.DEVNULL, text=True)
+
+
+def _summary(proc: subprocess.Popen, out) -> dict:
+    _, err = proc.communicate(timeout=600)
+    assert proc.returncode == 0, err
     summary = json.loads((out / 'summary.json').read_text())
     assert summary['complete'], summary.get('errors')
     return summary
@@ -27,11 +32,13 @@ def _run(out, *extra):
 
 @pytest.fixture(scope='module')
 def runs(tmp_path_factory):
+    """The three runs at once, each on its own ROS domain (lock-step: their figures do
+    not depend on the load they share)."""
     root = tmp_path_factory.mktemp('estimator')
-    return {'plain': (_run(root / 'plain'), root / 'plain'),
-            'on': (_run(root / 'on', '--estimator', 'on'), root / 'on'),
-            'noisy': (_run(root / 'noisy', '--controller-state', 'estimate', '--noise-std',
-                           '0.1,0.1,0.2'), root / 'noisy')}
+    extra = {'plain': (), 'on': ('--estimator', 'on'),
+             'noisy': ('--controller-state', 'estimate', '--noise-std', '0.1,0.1,0.2')}
+    procs = {name: _start(root / name, *args) for name, args in extra.items()}
+    return {name: (_summary(proc, root / name), root / name) for name, proc in procs.items()}
 
 
 def test_the_estimate_of_the_nominal_plant_converges_within_30_s_and_is_confident(runs):

@@ -25,10 +25,15 @@ def kite_run(tmp_path, name, *args, timeout=300):
 def test_lockstep_run_is_complete_recorded_and_deterministic(tmp_path):
     args = ['--controller', 'standard_1', '--E0', '5', '--c-tilde', '0.028', '--wind', 'sinusoid',
             '--duration', '3.6', '--no-plot']
+    # Both at once, each on its own domain: lock-step figures do not depend on the load.
+    procs = {name: subprocess.Popen(RUN + ['--out', str(tmp_path / name), '--quiet', *args],
+                                    stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                    stdin=subprocess.DEVNULL, text=True) for name in 'ab'}
     results = []
-    for name in ('a', 'b'):
-        proc, out = kite_run(tmp_path, name, *args)
-        assert proc.returncode == 0, proc.stderr
+    for name, proc in procs.items():
+        _, err = proc.communicate(timeout=300)
+        out = tmp_path / name
+        assert proc.returncode == 0, err
         summary = json.loads((out / 'summary.json').read_text())
         assert summary['complete'] and summary['steps'] == 12
         record = read_run(out / 'bag')

@@ -34,20 +34,26 @@ def test_a_beating_controller_is_waited_for_and_a_silent_one_times_out():
     assert capped.expired(2.5)              # never longer than max_s in all
 
 
-def _run(tmp_path, name, *extra):
-    out = tmp_path / name
-    proc = subprocess.run([sys.executable, '-m', 'kite_control.tools.run', '--controller',
-                           'multistage_1', '--duration', '6', '--out', str(out), '--no-plot',
-                           '--quiet', *extra], cwd=REPO, capture_output=True, text=True,
-                          timeout=900)
-    assert proc.returncode == 0, proc.stderr[-3000:]
+def _start(tmp_path, name, *extra) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, '-m', 'kite_control.tools.run', '--controller',
+                             'multistage_1', '--duration', '6', '--out', str(tmp_path / name),
+                             '--no-plot', '--quiet', *extra], cwd=REPO, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, stdin=subprocess.DEVNULL, text=True)
+
+
+def _result(proc: subprocess.Popen, out: Path):
+    _, err = proc.communicate(timeout=900)
+    assert proc.returncode == 0, err[-3000:]
     return json.loads((out / 'summary.json').read_text()), read_run(out / 'bag')
 
 
 def test_a_slow_controller_in_lockstep_gives_the_unhindered_run_to_the_last_digit(tmp_path):
-    fast, fast_rec = _run(tmp_path, 'unhindered')
-    slow, slow_rec = _run(tmp_path, 'slowed', '--compute-slowdown', '2',
-                          '--command-timeout', '0.5')
+    # Both at once (each on its own domain): the load they put on each other is one more
+    # thing a lock-step run must not depend on.
+    procs = (_start(tmp_path, 'unhindered'),
+             _start(tmp_path, 'slowed', '--compute-slowdown', '2', '--command-timeout', '0.5'))
+    (fast, fast_rec), (slow, slow_rec) = (_result(p, tmp_path / n)
+                                          for p, n in zip(procs, ('unhindered', 'slowed')))
     # Most steps took longer than the 0.5 s timeout (twice their solve), and none timed out.
     solve = np.asarray(slow_rec.controller_status['solve_time_s'], float)
     assert np.median(solve) * 2 > 0.5

@@ -159,9 +159,10 @@ def test_two_namespaced_lock_step_loops_on_one_domain_fly_as_each_alone(tmp_path
                       '--ros-args', '-r', '__ns:=/boat2')
     shared = {'boat2': _figures(boat2, tmp_path / 'b2'),
               'boat1': _figures(boat1, tmp_path / 'b1')}
-    alone1 = _figures(_kite_run(tmp_path / 'a1', duration='12'), tmp_path / 'a1')
-    alone2 = _figures(_kite_run(tmp_path / 'a2', '--E0', '4', '--namespace', 'boat2'),
-                      tmp_path / 'a2')
+    # Each alone: both at once, each on a domain of its own.
+    procs = (_kite_run(tmp_path / 'a1', duration='12'),
+             _kite_run(tmp_path / 'a2', '--E0', '4', '--namespace', 'boat2'))
+    alone1, alone2 = (_figures(p, tmp_path / f'a{i}') for i, p in enumerate(procs, 1))
     assert shared['boat1'] == alone1
     assert shared['boat2'] == alone2
     assert alone1[0] != alone2[0]      # the two plants differ, so crossing would show

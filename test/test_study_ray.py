@@ -139,7 +139,7 @@ def _assert_loopback_only(before: set) -> None:
 
 def _grid(tmp_path: Path) -> Path:
     grid = tmp_path / 'grid.yaml'
-    grid.write_text('controllers: [standard_1]\nduration: 6\n'
+    grid.write_text('controllers: [standard_1]\nduration: 3\n'
                     'wind: {kind: sinusoid, mean: 10, amplitude: 5, frequency: 0.1}\n'
                     'cases:\n  - {E0: 5.0, c_tilde: 0.028}\n  - {E0: 7.0, c_tilde: 0.04}\n'
                     '  - {E0: 3.0, c_tilde: 0.005}\n')
