@@ -6,8 +6,13 @@
 # lead follows the solve times (2 samples on an idle machine with the settings below).
 # Lead 2, not 4: with 4 samples of SQP steps between merges, lock-step runs flew into the
 # water on E0 = 5 and 7 with c_tilde = 0.005; with 2 they kept 100.74 and 101.05 m.
-# A step whose 2 iterations end outside the tolerances while still moving gets up to
-# 2 more (lock-step, 150 samples: 2 instead of 15 steps left for IPOPT to re-solve).
+# 4 SQP iterations per step, not 2: in lock-step (lead 2) with 2 the loop went below
+# h_min - 0.5 m on 4 of the campaign's first 4 draws (87.22 m lowest) where multistage_1
+# kept 99.61 m; chosen on draws of another seed (7, turbulent; ROS-free, 2026-12-22):
+# draw 5 fell to 81.49 m with 2, kept 100.65 m with 4 (527.88 kN over 45 s, multistage_1
+# 489.97 kN); draw 9, 75 s: 397.92 / 402.80 kN (min 100.35 / 99.98 m); the nominal
+# plant, 60 s: 243.15 / 266.57 kN, fallbacks 12 / 0. A step that ends outside the
+# tolerances while still moving gets up to 2 more.
 extends: multistage_1
 name: multistage_1_fast
 # In real time the background solve has to end within its lead: it stops at tol 1e-5
@@ -19,11 +24,12 @@ name: multistage_1_fast
 # ways side by side, took 15 instead of 17 iterations and 0.71 x the time, its first
 # input within 1.8e-7 (median, 1.3e-4 max, scaled input) of the speed mode's at 1e-8.
 # Whole steps side by side: 0.81 x the speed mode's median. kite-bench, unloaded, 40
-# steps: 17.9 and 16.3 ms (median, two runs; 24.3 ms in the speed mode, two days before);
+# steps: 17.9 and 16.3 ms (median, two runs, 2 iterations per step then; 24.3 ms in
+# the speed mode, two days before);
 # over the study's nine plants (lock-step over ROS) within -2.43 to +7.04 % of the IPOPT
 # design's thrust (speed mode: -2.47 to +5.35 %).
 solver:
   backend: fast
-  fast: {prepare_solver: ipopt_background, background_lead: 2, prepare_iter: 0, max_iter: 2,
+  fast: {prepare_solver: ipopt_background, background_lead: 2, prepare_iter: 0, max_iter: 4,
        rescue_iter: 2, realtime_ipopt: {tol: 1.0e-5, mu_init: 1.0e-3},
        qp: {mode: speed_abs, tol_comp: 1.0e-10}}
