@@ -11,8 +11,12 @@
 # kept 99.61 m; chosen on draws of another seed (7, turbulent; ROS-free, 2026-12-22):
 # draw 5 fell to 81.49 m with 2, kept 100.65 m with 4 (527.88 kN over 45 s, multistage_1
 # 489.97 kN); draw 9, 75 s: 397.92 / 402.80 kN (min 100.35 / 99.98 m); the nominal
-# plant, 60 s: 243.15 / 266.57 kN, fallbacks 12 / 0. A step that ends outside the
-# tolerances while still moving gets up to 2 more.
+# plant, 60 s: 243.15 / 266.57 kN, fallbacks 12 / 0. In real time iterations 3 and 4
+# start only within the rescue budget (min_iter 2): all 4 always, as on a computer 4x
+# slower (--compute-slowdown 4, 150 s, one run each, 2026-12-22), cost 13 deadline
+# misses and flew 70.78 kN; budgeted, 0 misses and 159.34 kN (2 iterations, 2026-12-19:
+# 2 misses, 142.21 kN). A step that ends outside the tolerances while still moving gets
+# up to 2 more.
 extends: multistage_1
 name: multistage_1_fast
 # In real time the background solve has to end within its lead: it stops at tol 1e-5
@@ -31,5 +35,6 @@ name: multistage_1_fast
 solver:
   backend: fast
   fast: {prepare_solver: ipopt_background, background_lead: 2, prepare_iter: 0, max_iter: 4,
+       min_iter: 2,
        rescue_iter: 2, realtime_ipopt: {tol: 1.0e-5, mu_init: 1.0e-3},
        qp: {mode: speed_abs, tol_comp: 1.0e-10}}

@@ -597,6 +597,33 @@ def test_rescue_iterations_take_a_step_missing_the_tolerances_back_inside_them()
     assert all(r.fallback and t['sqp_iterations'] == 1 for r, t in no_budget)
 
 
+def test_iterations_after_min_iter_run_in_real_time_only_within_the_budget():
+    """max_iter 4 with min_iter 2 (tol_step 0: no step converges): lock-step takes all 4
+    iterations; in real time with a budget of 0 every step stops after its 2, with a
+    whole sample of budget it takes the 4; bad values are refused by name."""
+    def iterations(realtime, budget):
+        fast = FastEconomicNMPC(nominal_desc(), FastNMPCOptions(
+            max_iter=4, min_iter=2, prepare_iter=0, tol_step=1e-300,
+            rescue_budget=budget), realtime=realtime)
+        sim = sinusoid_plant()
+        s = sim.reset()
+        fast.step(s.y)                       # cold start
+        out = []
+        for _ in range(4):
+            fast.prepare()
+            r = fast.step(s.y)
+            out.append(fast.timing['sqp_iterations'])
+            s = sim.step(r.u).next
+        fast.close()
+        return out
+    assert iterations(False, 0.0) == [4] * 4
+    assert iterations(True, 0.0) == [2] * 4
+    assert iterations(True, 1.0) == [4] * 4
+    for bad in (0, 5):
+        with pytest.raises(SettingsError, match='solver.fast.min_iter'):
+            FastNMPCOptions(max_iter=4, min_iter=bad)
+
+
 def test_a_plan_that_cannot_be_linearised_is_dropped_not_raised():
     """A non-finite iterate (a wild full SQP step) must not reach the eigen-decomposition:
     a step whose second linearisation is not finite falls back to IPOPT; a last plan that

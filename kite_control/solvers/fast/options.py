@@ -51,6 +51,11 @@ class FastNMPCOptions:
     prepare_iter: int = 3
     #: SQP iterations per step (1: pure real-time iteration) [-], 1..100; default 2.
     max_iter: int = 2
+    #: Real time only: the SQP iterations a step always takes; the ones after them, up
+    #: to ``max_iter``, start only while the step has taken less than ``rescue_budget``
+    #: x Ts (lock-step takes all ``max_iter``) [-], 1..max_iter or None (all of
+    #: ``max_iter`` always); default None.
+    min_iter: int | None = None
     #: Further SQP iterations for a step whose ``max_iter`` iterations end outside the
     #: tolerances while still moving (not converged), before it falls back [-], 0..100;
     #: default 0.
@@ -132,6 +137,8 @@ class FastNMPCOptions:
         _one_of('integrator', self.integrator, INTEGRATORS)
         _one_of('convexify', self.convexify, CONVEXIFICATIONS)
         check_int('solver.fast.max_iter', self.max_iter, 1, 100)
+        if self.min_iter is not None:
+            check_int('solver.fast.min_iter', self.min_iter, 1, self.max_iter)
         check_int('solver.fast.rescue_iter', self.rescue_iter, 0, 100)
         check_real('solver.fast.rescue_budget', self.rescue_budget, 0.0, 1.0)
         check_int('solver.fast.prepare_iter', self.prepare_iter, 0, 100)

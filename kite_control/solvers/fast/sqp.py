@@ -85,8 +85,8 @@ def prepare_iterations(ws: Workspace, it: Iterate, x_pred: np.ndarray,
 class Limits:
     """How far a step iterates and what it accepts: ``max_iter``, ``rescue_iter``,
     ``tol_step``, ``tol_dynamics`` [rad], ``tol_height`` [m] as in ``FastNMPCOptions``;
-    ``h_min`` [m]; ``rescue_budget_s``: wall time after which no rescue iterations
-    start (None: no limit, lock-step)."""
+    ``h_min`` [m]; ``rescue_budget_s``: wall time after which no iteration after the
+    first ``min_iter`` and no rescue iteration starts (None: no limit, lock-step)."""
 
     max_iter: int
     rescue_iter: int
@@ -95,6 +95,7 @@ class Limits:
     tol_height: float
     h_min: float
     rescue_budget_s: float | None
+    min_iter: int = 1
 
     @classmethod
     def of(cls, o: FastNMPCOptions, h_min: float, Ts: float, realtime: bool,
@@ -103,7 +104,8 @@ class Limits:
         times slower spends it (the emulation's: there the same iterations take that
         much longer)."""
         return cls(o.max_iter, o.rescue_iter, o.tol_step, o.tol_dynamics, o.tol_height,
-                   h_min, o.rescue_budget * Ts / slowdown if realtime else None)
+                   h_min, o.rescue_budget * Ts / slowdown if realtime else None,
+                   o.max_iter if o.min_iter is None else o.min_iter)
 
 
 @dataclass
@@ -150,11 +152,18 @@ class Feedback:
         return f"defect={self.defect:.1e},violation={self.violation:.2f}m"
 
 
+def _late(limits: Limits, t_start: float) -> bool:
+    """The step's wall-clock budget (real time) is spent."""
+    return (limits.rescue_budget_s is not None
+            and time.perf_counter() - t_start > limits.rescue_budget_s)
+
+
 def feedback(ws: Workspace, it: Iterate, x0: np.ndarray, limits: Limits,
              t_start: float) -> Feedback:
     """A step's SQP iterations from ``it`` (linearised in ``ws``, moved in place) with the
     root at the measured ``x0``: up to ``max_iter`` (the first is the real-time
-    iteration), then the acceptance test: the shooting defects and the height of the
+    iteration; in real time those after ``min_iter`` only within ``rescue_budget_s``
+    of ``t_start``), then the acceptance test: the shooting defects and the height of the
     plan as it would fly (simulated from ``x0``, not its states: a defect of 0.005 rad
     per sample is 2 m of height at L = 400 m). A step outside the tolerances but still
     moving had its linearisation off: up to ``rescue_iter`` more iterations (a
@@ -164,6 +173,8 @@ def feedback(ws: Workspace, it: Iterate, x0: np.ndarray, limits: Limits,
     limit = limits.max_iter
     while True:
         while fb.iterations < limit:
+            if fb.iterations >= limits.min_iter and _late(limits, t_start):
+                break
             fb.iterations += 1
             if fb.iterations > 1:
                 t1 = time.perf_counter()
@@ -196,8 +207,7 @@ def feedback(ws: Workspace, it: Iterate, x0: np.ndarray, limits: Limits,
                             else math.inf)
             fb.ok = fb.defect <= limits.tol_dynamics and fb.violation <= limits.tol_height
         fb.eval_s += time.perf_counter() - t1
-        late = (limits.rescue_budget_s is not None
-                and time.perf_counter() - t_start > limits.rescue_budget_s)
+        late = _late(limits, t_start)
         if (fb.ok or fb.converged or fb.iterations != limit or limit > limits.max_iter
                 or late or not limits.rescue_iter or not fb.qp_usable or not it.finite()):
             return fb
