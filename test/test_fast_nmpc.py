@@ -568,25 +568,31 @@ def test_height_check_simulates_the_plan_along_every_scenario():
     fast.close()
 
 
+def _fly(options: FastNMPCOptions, realtime: bool, samples: int) -> list:
+    """(step result, its timing) of ``samples`` prepared steps after a cold start on the
+    sinusoid plant."""
+    fast = FastEconomicNMPC(nominal_desc(), options, realtime=realtime)
+    sim = sinusoid_plant()
+    s = sim.reset()
+    fast.step(s.y)                       # cold start
+    out = []
+    for _ in range(samples):
+        fast.prepare()
+        r = fast.step(s.y)
+        out.append((r, dict(fast.timing)))
+        s = sim.step(r.u).next
+    fast.close()
+    return out
+
+
 def test_rescue_iterations_take_a_step_missing_the_tolerances_back_inside_them():
     """One SQP iteration leaves a shooting defect above a 1e-9 rad tolerance; without
     rescue iterations such steps fall back, with them they are iterated until inside;
     in real time not once the step has used its budget (here none)."""
     def run(rescue, budget=1.0):
-        fast = FastEconomicNMPC(nominal_desc(), FastNMPCOptions(
-            max_iter=1, prepare_iter=0, tol_dynamics=1e-9, tol_step=1e-7, rescue_iter=rescue,
-            rescue_budget=budget), realtime=True)
-        sim = sinusoid_plant()
-        s = sim.reset()
-        fast.step(s.y)                       # cold start
-        out = []
-        for _ in range(6):
-            fast.prepare()
-            r = fast.step(s.y)
-            out.append((r, dict(fast.timing)))
-            s = sim.step(r.u).next
-        fast.close()
-        return out
+        return _fly(FastNMPCOptions(max_iter=1, prepare_iter=0, tol_dynamics=1e-9,
+                                    tol_step=1e-7, rescue_iter=rescue, rescue_budget=budget),
+                    True, 6)
     plain = run(0)
     assert all(r.fallback and t['sqp_iterations'] == 1 for r, t in plain)
     assert all(t['defect'] > 1e-9 for _, t in plain)
@@ -598,24 +604,13 @@ def test_rescue_iterations_take_a_step_missing_the_tolerances_back_inside_them()
 
 
 def test_iterations_after_min_iter_run_in_real_time_only_within_the_budget():
-    """max_iter 4 with min_iter 2 (tol_step 0: no step converges): lock-step takes all 4
-    iterations; in real time with a budget of 0 every step stops after its 2, with a
-    whole sample of budget it takes the 4; bad values are refused by name."""
+    """max_iter 4 with min_iter 2 (tol_step 1e-300: no step converges): lock-step takes
+    all 4 iterations; in real time with a budget of 0 every step stops after its 2, with
+    a whole sample of budget it takes the 4; bad values are refused by name."""
     def iterations(realtime, budget):
-        fast = FastEconomicNMPC(nominal_desc(), FastNMPCOptions(
-            max_iter=4, min_iter=2, prepare_iter=0, tol_step=1e-300,
-            rescue_budget=budget), realtime=realtime)
-        sim = sinusoid_plant()
-        s = sim.reset()
-        fast.step(s.y)                       # cold start
-        out = []
-        for _ in range(4):
-            fast.prepare()
-            r = fast.step(s.y)
-            out.append(fast.timing['sqp_iterations'])
-            s = sim.step(r.u).next
-        fast.close()
-        return out
+        options = FastNMPCOptions(max_iter=4, min_iter=2, prepare_iter=0, tol_step=1e-300,
+                                  rescue_budget=budget)
+        return [t['sqp_iterations'] for _, t in _fly(options, realtime, 4)]
     assert iterations(False, 0.0) == [4] * 4
     assert iterations(True, 0.0) == [2] * 4
     assert iterations(True, 1.0) == [4] * 4
