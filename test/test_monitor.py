@@ -185,3 +185,42 @@ def test_a_longer_lookahead_sees_the_dive_the_one_sample_hold_misses(mode, sampl
     assert plain > 100.0 > ahead.predicted_min_height(x0, 0.0)
     with pytest.raises(SettingsError, match='lookahead_input'):
         MonitorSettings(lookahead_input='guess')
+
+
+def _real_time_dive():
+    """A recorded real-time dive (multistage_1 on its fast path, nominal plant,
+    2026-12-22): 162.9 m at t = 132.6 s, the wind readings before it; the plant flew the
+    previous command -7.07 until the new one, 2.25, arrived 0.115 s into the sample."""
+    m = HeightMonitor(MonitorSettings(realtime=True))
+    for t, v0 in ((131.7, 14.38), (132.0, 14.76), (132.3, 14.96), (132.6, 14.99)):
+        m.wind(t, v0)
+    m.state(132.6, np.radians([27.9, -29.48, -195.52]))
+    return m
+
+
+def test_in_real_time_the_prediction_flies_the_previous_command_for_the_dead_time():
+    """Without the dead time the monitor passed this command (108.3 m predicted), the
+    kite went on diving and the override one sample later could only reach 80.2 m. With
+    the 0.115 s of the previous command it is refused at once."""
+    m = _real_time_dive()
+    x = m.x
+    assert m.predicted_min_height(x, 2.25, hold_s=0.3) > 105.0            # as then
+    assert m.predicted_min_height(x, 2.25, 0.115, u_before=-7.07) < 85.0
+    decision = m.decide(2.25, True, dead_time_s=0.115, u_before=-7.07)
+    assert decision.override and decision.values['dead_time_s'] == pytest.approx(0.115)
+    # With no dead time the input before does not matter, and lock-step is as before.
+    lock = HeightMonitor(MonitorSettings())
+    assert lock.predicted_min_height(x, 2.25) == lock.predicted_min_height(
+        x, 2.25, 0.0, u_before=-7.07)
+
+
+def test_the_wait_for_the_controller_is_only_as_long_as_the_held_input_stays_recoverable():
+    m = HeightMonitor(MonitorSettings(realtime=True))
+    m.state(0.0, SAFE)
+    assert m.wait_budget(0.0) == m.settings.stale_command_s           # 257 m: all of it
+    m = _real_time_dive()
+    assert 0.0 < m.wait_budget(-7.07) < m.settings.stale_command_s     # some, not all
+    m.state(132.9, np.radians([25.24, -31.38, -198.93]))               # one sample on
+    assert m.wait_budget(2.25) == 0.0                                  # override now
+    decision = m.decide(None, False, cannot_wait=True)
+    assert decision.override and 'no time to wait' in decision.message

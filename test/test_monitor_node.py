@@ -122,3 +122,32 @@ def test_the_measured_wind_is_taken_up_one_sample_late_in_lockstep_whatever_its_
     assert seen[0] == 15.0 and seen[1] == 15.0          # 10 m/s: inside the box
     assert seen[2] == pytest.approx(17.0 + 0.5 + 7.0 / 0.3)   # 17 m/s, rising 7 m/s a sample
     assert observer.winds == [(pytest.approx(0.6), 17.0)]     # kept for the next decision
+
+
+def test_in_real_time_a_held_input_that_leaves_no_time_is_overridden_on_the_state():
+    """Real time: the plant flies the last command until the next one arrives. When that
+    input, held any longer, leads below h_min whatever the recovery does after, the
+    monitor overrides on the state's arrival instead of waiting for the controller (a
+    recorded dive: the controller's answer 0.1 s later was already too late)."""
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx, domain_id=229)
+    node = MonitorNode(context=ctx, parameter_overrides=[
+        Parameter('mode', value='gate'), Parameter('clock_mode', value='realtime')])
+    try:
+        published = []
+        node.publish_command = lambda u: (published.append(u),
+                                          setattr(node, 'applied_u', u))
+        s0 = messages.state_msg(0.0, [math.radians(v) for v in (27.9, -29.48, -195.52)])
+        s1 = messages.state_msg(0.3, [math.radians(v) for v in (25.24, -31.38, -198.93)])
+        node.on_state(s0)
+        node.on_command(messages.steering_msg(s0.header.stamp, 2.25))
+        assert published == [2.25] and node.monitor.overrides == 0
+        node.on_state(s1)                       # no command for it yet
+        assert len(published) == 2 and node.monitor.overriding
+        assert published[1] == pytest.approx(node.monitor.recovery_input(node.monitor.x))
+        assert 'no time to wait' in node.last.message
+        node.on_command(messages.steering_msg(s1.header.stamp, 2.66))   # too late
+        assert len(published) == 2
+    finally:
+        node.destroy_node()
+        rclpy.shutdown(context=ctx)

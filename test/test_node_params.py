@@ -51,7 +51,8 @@ def test_the_monitor_takes_its_run_time_thresholds_and_refuses_the_rest():
     import rclpy
     from rclpy.parameter import Parameter
 
-    from kite_control.nodes.monitor_node import RUNTIME_PARAMETERS, MonitorNode
+    from kite_control.nodes.monitor_node import MonitorNode
+    from kite_control.nodes.monitor_params import RUNTIME_PARAMETERS
     rclpy.init()
     try:
         node = MonitorNode()

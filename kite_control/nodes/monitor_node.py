@@ -10,8 +10,10 @@ controller is stale.
 Each state is answered once: when the controller's command for it arrives, or when
 none came within the answer timeout: ``startup_timeout_s`` of wall time until the
 controller has answered once (its cold start; the real-time plant starts its clock at
-the first answer), then ``answer_timeout_s`` (20 s) in lock-step and
-``stale_command_s`` (default 2 Ts) in real time. Publishes /diagnostics
+the first answer), then ``answer_timeout_s`` (20 s) in lock-step and in real time
+``stale_command_s`` (default 2 Ts) at most, and only as long as the input the plant flies
+meanwhile stays recoverable (``HeightMonitor.wait_budget``; none: the recovery law flies
+at the state's arrival). Publishes /diagnostics
 (DiagnosticArray, 1 Hz and on every level change) and /kite/monitor/status (one
 DiagnosticArray per decision).
 Observing a lock-step loop, the plant hears the controller's command when the monitor
@@ -47,28 +49,24 @@ from rclpy.clock import Clock, ClockType
 from rclpy.duration import Duration
 from sensor_msgs.msg import JointState
 
-from kite_control.safety.monitor import (ERROR, LOOKAHEAD_INPUTS, MAX_LOOKAHEAD, STALE,
-                                         HeightMonitor, MonitorSettings, _RANK)
+from kite_control.nodes.monitor_params import RUNTIME_PARAMETERS, declare_monitor_settings
+from kite_control.safety.monitor import ERROR, STALE, HeightMonitor, _RANK
 from kite_plant import topics
 from kite_plant.auth import Authenticator
 from kite_plant.guard import InputGuard, StampJudge
 from kite_plant.heartbeat import AnswerWait
-from kite_plant.params import PARAMETER_RANGES, TS_RANGE, SettingsError
+from kite_plant.params import SettingsError
 from kite_plant.ros import messages
 from kite_plant.ros.lifecycle import ManagedNode
 from kite_plant.ros.qos import CONTROL_QOS, SAMPLE_QOS
-from kite_plant.ros.runner import (declare_choice, declare_float, declare_floats, declare_int,
-                                   declare_string, note_publishers, note_refusal, run_node,
-                                   subscriber_nodes, table_publisher, table_subscription)
+from kite_plant.ros.runner import (declare_choice, declare_float, declare_int, declare_string,
+                                   note_publishers, note_refusal, run_node, subscriber_nodes,
+                                   table_publisher, table_subscription)
 from kite_plant.status import status_values
 
 #: A command may come this many samples ahead of the state the monitor holds (its state
 #: is still on the way) and is kept for it.
 EARLY_SAMPLES = 2
-#: The monitor's thresholds a ``ros2 param set`` changes while it runs (the rest of its
-#: settings shape its compiled prediction, or are the design's: read-only).
-RUNTIME_PARAMETERS = ('warn_margin_m', 'safe_band_m', 'hold_samples', 'stale_command_s',
-                      'stale_state_s', 'wind_margin_mps', 'wind_rate_horizon_s')
 #: Wind readings kept before a decision takes them up.
 WIND_BUFFER = 64
 #: [s] of wall time between the monitor's checks for a late command, by clock mode (in
@@ -89,46 +87,7 @@ class MonitorNode(ManagedNode):
         input_topic = declare_string(self, 'input_topic', default_in, "controller's command")
         self.clock_mode = declare_choice(self, 'clock_mode', 'lockstep', ('lockstep', 'realtime'),
                                          'how staleness is judged')
-        d = MonitorSettings()   # the defaults (kite_plant.params for h_min, Ts, the box)
-        Ts = declare_float(self, 'Ts', d.Ts, *TS_RANGE, 'sample time [s]')
-        settings = MonitorSettings(
-            h_min=declare_float(self, 'h_min', d.h_min, *PARAMETER_RANGES['h_min'][:2],
-                                'minimum height [m]'),
-            warn_margin_m=declare_float(self, 'warn_margin_m', d.warn_margin_m, 0.0, 1000.0,
-                                        'WARN below h_min + this [m]', runtime=True),
-            prediction_s=declare_float(self, 'prediction_s', d.prediction_s, 0.0, 60.0,
-                                       'recovery flight in the worst-case prediction [s]'),
-            E0_range=tuple(declare_floats(self, 'E0_range', d.E0_range, 'E0 [low, high]', 2)),
-            c_tilde_range=tuple(declare_floats(self, 'c_tilde_range', d.c_tilde_range,
-                                               'c_tilde [low, high]', 2)),
-            v0_range=tuple(declare_floats(self, 'v0_range', d.v0_range, 'v0 [low, high] [m/s]',
-                                          2)),
-            Ts=Ts,
-            stale_command_s=declare_float(self, 'stale_command_s', 2 * Ts, 0.001, 3600.0,
-                                          'real-time: a command older than this is stale [s]',
-                                          runtime=True),
-            stale_state_s=declare_float(self, 'stale_state_s', 2 * Ts, 0.001, 3600.0,
-                                        'a state older than this is stale [s]', runtime=True),
-            safe_band_m=declare_float(self, 'safe_band_m', d.safe_band_m, 0.0, 1000.0,
-                                      'hand back above h_min + this [m]', runtime=True),
-            hold_samples=declare_int(self, 'hold_samples', d.hold_samples, 0, 1000,
-                                     'healthy samples before handing back', runtime=True),
-            k_psi=declare_float(self, 'k_psi', d.k_psi, 0.001, 1000.0, 'recovery gain [1/rad]'),
-            k_phi=declare_float(self, 'k_phi', d.k_phi, 0.0, 100.0, 'recovery phi gain [-]'),
-            u_max=declare_float(self, 'u_max', d.u_max, 0.001, 100.0, 'input bound [-]'),
-            L=declare_float(self, 'L', d.L, *PARAMETER_RANGES['L'][:2], 'tether length [m]'),
-            lookahead_samples=declare_int(self, 'lookahead_samples', d.lookahead_samples, 0,
-                                          MAX_LOOKAHEAD, 'samples after the command\'s own '
-                                          'before the recovery law in the prediction'),
-            lookahead_input=declare_choice(self, 'lookahead_input', d.lookahead_input,
-                                           LOOKAHEAD_INPUTS, 'what flies those samples'),
-            wind_margin_mps=declare_float(self, 'wind_margin_mps', d.wind_margin_mps, 0.0,
-                                          60.0, 'the measured wind widens v0_range by this '
-                                          '[m/s] ...', runtime=True),
-            wind_rate_horizon_s=declare_float(self, 'wind_rate_horizon_s',
-                                              d.wind_rate_horizon_s, 0.0, 60.0,
-                                              '... plus its rate of change times this [s]',
-                                              runtime=True))
+        settings = declare_monitor_settings(self, self.clock_mode)
         self.use_wind = declare_choice(self, 'use_wind', 'on', ('on', 'off'),
                                        'on: the worst case covers the wind on /kite/wind') == 'on'
         self.answer_timeout = declare_float(
@@ -176,6 +135,8 @@ class MonitorNode(ManagedNode):
         self.decided_t: float | None = None    # stamp of the last state decided
         self.published_t: float | None = None  # stamp of the last state answered
         self.seen_command = False
+        self.applied_u: float | None = None    # the input the plant flies now
+        self.deadline_s: float | None = None   # real time: the pending state's wait budget
         self.certificates: dict[float, bool] = {}   # state stamp -> controller's plan certifies
         self.winds: list[tuple[float, float]] = []  # (stamp, v0) readings not yet taken up
         self.last_state_wall: float | None = None
@@ -250,10 +211,19 @@ class MonitorNode(ManagedNode):
         if early is not None:
             self._judge(early, t, first=False, now=now)
             return
-        if (self.clock_mode == 'realtime' and self.monitor.overriding
-                and self.monitor.x is not None):
+        self.deadline_s = None
+        if self.clock_mode != 'realtime' or self.monitor.x is None:
+            return
+        if self.monitor.overriding:
             # While the recovery law flies, do not wait for the controller.
             self.publish_command(self.monitor.recovery_input(self.monitor.x))
+        elif self.applied_u is not None:
+            # The plant flies the last command until the next one arrives: wait for the
+            # controller only as long as that stays recoverable; if not at all, now.
+            self._take_winds(t)
+            self.deadline_s = self.monitor.wait_budget(self.applied_u)
+            if self.deadline_s <= 0.0:
+                self.answer(None, healthy=False, cannot_wait=True)
 
     def _clock_s(self) -> float | None:
         """The plant's /clock as this node follows it (lock-step), else None."""
@@ -332,9 +302,14 @@ class MonitorNode(ManagedNode):
             return  # the answer to an older state: stale
         # The first answer ends the cold start; the real-time plant's clock starts with it.
         late = (self.clock_mode == 'realtime' and not first
-                and now - self.pending[2] > self.settings.stale_command_s)
+                and now - self.pending[2] > self._realtime_limit())
         self.answer(u, healthy=not late,
                     certified=self.certificates.get(round(t, 6), False))
+
+    def _realtime_limit(self) -> float:
+        """Real time: how long the pending state waits for the controller's answer."""
+        limit = self.settings.stale_command_s
+        return limit if self.deadline_s is None else min(limit, self.deadline_s)
 
     def _decided(self) -> bool:
         return self.decided_t is not None and abs(self.decided_t - self.pending[1]) < 1e-6
@@ -354,7 +329,7 @@ class MonitorNode(ManagedNode):
                 # real-time plant starts its clock at the first answer.
                 limit = self.startup_timeout
             elif self.clock_mode == 'realtime':
-                limit = self.settings.stale_command_s
+                limit = self._realtime_limit()
             else:
                 limit = self.answer_timeout
             expired = (now - self.pending[2] > limit if self.clock_mode == 'realtime'
@@ -375,6 +350,7 @@ class MonitorNode(ManagedNode):
                 self.published_t is not None and abs(self.published_t - t) < 1e-6):
             self.pub_cmd.publish(messages.sign_joint_state(
                 messages.steering_msg(stamp, u), self.auth, 'monitor', self.pub_cmd.topic_name))
+            self.applied_u = float(u)
         self.published_t = t
 
     def on_wind(self, msg: Vector3Stamped) -> None:
@@ -401,10 +377,19 @@ class MonitorNode(ManagedNode):
                 keep.append((tw, v))
         self.winds = keep
 
-    def answer(self, u: float | None, healthy: bool, certified: bool = False) -> None:
+    def answer(self, u: float | None, healthy: bool, certified: bool = False,
+               cannot_wait: bool = False) -> None:
         self._take_winds(self.pending[1])
         n_switches = len(self.monitor.switches)
-        self._publish_decision(self.monitor.decide(u, healthy, certified), n_switches)
+        # Real time: until this answer reaches the plant it flies the input before it
+        # (from the state's arrival here; the cold start's answer starts the clock).
+        dead = (time.monotonic() - self.pending[2]
+                if self.clock_mode == 'realtime' and self.applied_u is not None else 0.0)
+        decision = self.monitor.decide(u, healthy, certified, dead_time_s=dead,
+                                       u_before=self.applied_u, cannot_wait=cannot_wait)
+        self._publish_decision(decision, n_switches)
+        if self.mode == 'observe' and u is not None:
+            self.applied_u = float(u)   # (the plant flies the controller's command)
         while self.deferred and self._decided():
             self.on_state(self.deferred.pop(0))
 

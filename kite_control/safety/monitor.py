@@ -8,8 +8,13 @@ prediction: the model is integrated (RK4) for every corner of the box of ``E0``,
 ``c_tilde``, ``v0`` (its v0 range widened to cover the measured wind, with a margin for
 its rate of change) with the current command held for one sample, then
 ``lookahead_samples`` more (the dive a controller's next input can start before the next
-check; by default the command held once more), and the recovery law flying for
-``prediction_s`` after it; its minimum is the predicted worst-case height. A command
+check; by default none), and the recovery law flying for ``prediction_s`` after it; its
+minimum is the predicted worst-case height. In real time the plant applies a command
+from its arrival: the prediction first flies the previous input for the dead time (the
+state's age when the command leaves), then the command until the next state plus the
+monitor's own reaction time; at that state the monitor waits for the controller only as
+long as the input flying then stays recoverable (:meth:`HeightMonitor.wait_budget`),
+overriding at once if it does not. A command
 whose prediction stays above h_min leaves the kite recoverable whatever the parameters in
 the box and whatever the controller does next. Checks per command: finite, within
 ``[-u_max, u_max]``, fresh (a command is stale when none arrived for ``stale_command_s``,
@@ -83,6 +88,13 @@ class MonitorSettings:
     #: wind_rate_horizon_s)``, the rate the largest |dv0/dt| of the last readings.
     wind_margin_mps: float = 0.5
     wind_rate_horizon_s: float = 1.0
+    #: Real time: the plant applies a command from its arrival, so the prediction flies
+    #: the input applied before it for the dead time (the state's age when the command
+    #: leaves, :meth:`decide`), then the command until the next state's sample plus
+    #: ``reaction_s`` (the monitor's own reaction: at that state it may override at once,
+    #: :meth:`wait_budget`). False: lock-step (the plant waits for the command).
+    realtime: bool = False
+    reaction_s: float = 0.02
 
     def __post_init__(self) -> None:
         check_real('h_min', self.h_min, *PARAMETER_RANGES['h_min'][:2])
@@ -99,6 +111,9 @@ class MonitorSettings:
                                 f'one of {list(LOOKAHEAD_INPUTS)}')
         check_real('wind_margin_mps', self.wind_margin_mps, 0.0, 60.0)
         check_real('wind_rate_horizon_s', self.wind_rate_horizon_s, 0.0, 60.0)
+        if not isinstance(self.realtime, bool):
+            raise SettingsError('realtime', self.realtime, 'true or false')
+        check_real('reaction_s', self.reaction_s, 0.0, self.Ts)
         for name in ('E0_range', 'c_tilde_range', 'v0_range'):
             lo, hi = getattr(self, name)
             if not (math.isfinite(lo) and math.isfinite(hi)) or lo > hi:
@@ -207,15 +222,20 @@ class HeightMonitor:
 
     # --- prediction and recovery ----------------------------------------------------
     def _build_rollout(self) -> ca.Function:
-        """CasADi function (x, u, P) -> worst-case min height over the corners P (3 x 8):
-        u held for one sample, then ``lookahead_samples`` more of u (``hold``) or of each
-        of -u_max, 0, u_max (``worst``), then the recovery law for prediction_s; RK4 at
-        0.05 s."""
+        """CasADi function (x, u_before, d, u, T, P) -> worst-case min height over the
+        corners P (3 x 8): u_before for the dead time d [s], then u for T [s] (Ts in
+        lock-step), then ``lookahead_samples`` more samples of u (``hold``) or of each of
+        -u_max, 0, u_max (``worst``), then the recovery law for prediction_s; RK4 at
+        0.05 s (each hold in ceil(Ts / 0.05) steps; with d = 0 the dead time's steps leave
+        the state as it is)."""
         s = self.settings
         n_cmd = max(1, int(math.ceil(s.Ts / 0.05)))
         n_rec = int(math.ceil(s.prediction_s / 0.05))
         x = ca.SX.sym('x', 3)
         u = ca.SX.sym('u')
+        u_before = ca.SX.sym('u_before')
+        d = ca.SX.sym('d')
+        T = ca.SX.sym('T')
         p = ca.SX.sym('p', 3)
         ode = self.model.ode
 
@@ -229,9 +249,9 @@ class HeightMonitor:
         def height(xk):
             return s.L * ca.sin(xk[0]) * ca.cos(xk[1])
 
-        def hold(xk, uk, hmin):
+        def hold(xk, uk, hmin, duration=s.Ts):
             for _ in range(n_cmd):
-                xk = rk4(xk, uk, s.Ts / n_cmd)
+                xk = rk4(xk, uk, duration / n_cmd)
                 hmin = ca.fmin(hmin, height(xk))
             return xk, hmin
 
@@ -252,24 +272,52 @@ class HeightMonitor:
             branches = [ahead(*hold(xk, v, hmin), k - 1) for v in (-s.u_max, 0.0, s.u_max)]
             return ca.fmin(ca.fmin(branches[0], branches[1]), branches[2])
 
-        hmin = ahead(*hold(x, u, height(x)), s.lookahead_samples)
-        per_corner = ca.Function('corner_min_height', [x, u, p], [hmin])
+        x_late, h_late = hold(x, u_before, height(x), d)
+        hmin = ahead(*hold(x_late, u, h_late, T), s.lookahead_samples)
+        inputs = [x, u_before, d, u, T]
+        per_corner = ca.Function('corner_min_height', inputs + [p], [hmin])
         n = len(self.corners)
         P = ca.SX.sym('P', 3, n)
-        worst = ca.mmin(per_corner.map(n)(x, u, P))
-        return ca.Function('worst_case_min_height', [x, u, P], [worst]).expand()
+        worst = ca.mmin(per_corner.map(n)(*inputs, P))
+        return ca.Function('worst_case_min_height', inputs + [P], [worst]).expand()
 
-    def predicted_min_height(self, x: np.ndarray, u: float) -> float:
+    def predicted_min_height(self, x: np.ndarray, u: float, dead_time_s: float = 0.0,
+                             u_before: float | None = None,
+                             hold_s: float | None = None) -> float:
         """Worst-case height over the corners of the parameter box (its v0 range widened
-        to the measured wind, :meth:`v0_range`) when ``u`` is held for one sample, then
-        (``lookahead_samples``) the worst admissible input for one more, and the recovery
-        law flies afterwards for ``prediction_s`` (RK4).
+        to the measured wind, :meth:`v0_range`) when ``u_before`` (default ``u``) flies
+        for ``dead_time_s`` and then ``u`` until the next state's sample (``hold_s``;
+        default Ts - dead_time_s, plus ``reaction_s`` in real time), then
+        ``lookahead_samples`` more, and the recovery law flies afterwards for
+        ``prediction_s`` (RK4).
 
         Above h_min means: applying ``u`` now still leaves the kite recoverable.
         """
-        value = float(self._rollout(np.asarray(x, dtype=float), float(u),
-                                    ca.DM(self.corners.T)))
+        s = self.settings
+        d = min(max(float(dead_time_s), 0.0), s.Ts)
+        if hold_s is None:
+            hold_s = s.Ts - d + (s.reaction_s if s.realtime else 0.0)
+        value = float(self._rollout(np.asarray(x, dtype=float),
+                                    float(u if u_before is None else u_before), d, float(u),
+                                    float(hold_s), ca.DM(self.corners.T)))
         return value if math.isfinite(value) else -math.inf
+
+    def wait_budget(self, u_held: float) -> float:
+        """Real time, at a state's arrival: how long the monitor can wait for the
+        controller's answer while ``u_held`` (the input the plant flies) holds, the
+        longest of stale_command_s x (1, 1/2, 1/4, 1/8) after which the recovery law,
+        taking over then (plus ``reaction_s``), keeps the worst case above h_min; 0.0 if
+        none does (the monitor then overrides at once). Commands accepted before
+        (:meth:`decide`) were checked against exactly this override at this state."""
+        s = self.settings
+        if self.x is None:
+            return 0.0
+        for f in (1.0, 0.5, 0.25, 0.125):
+            wait = f * s.stale_command_s
+            if self.predicted_min_height(self.x, u_held, hold_s=wait + s.reaction_s
+                                         ) >= s.h_min:
+                return wait
+        return 0.0
 
     def recovery_input(self, x: np.ndarray) -> float:
         """The recovery law: turn the kite's heading up (psi -> psi_ref near 0)."""
@@ -321,13 +369,18 @@ class HeightMonitor:
                         values=values)
 
     def decide(self, u_ctrl: float | None, controller_healthy: bool,
-               certified: bool = False) -> Decision:
+               certified: bool = False, dead_time_s: float = 0.0,
+               u_before: float | None = None, cannot_wait: bool = False) -> Decision:
         """Decide the command for the latest valid state, once per sample.
 
         ``u_ctrl``: the controller's answer to this state (None if it did not answer);
         ``controller_healthy``: it answered in time and its status is usable;
         ``certified``: its status certifies the command (:meth:`certifies`): then the
         monitor's own worst-case prediction does not trigger an override.
+        Real time: ``dead_time_s`` [s], the state's age when this decision's command
+        leaves, during which the plant still flies ``u_before`` (the command applied
+        before); ``cannot_wait``: decided at the state's arrival, without the controller,
+        because the input the plant flies leaves no time to wait (:meth:`wait_budget`).
         """
         s = self.settings
         if self.x is None:
@@ -339,12 +392,15 @@ class HeightMonitor:
         self._last_height = height
         reasons: list[str] = []
         healthy = controller_healthy and u_ctrl is not None
-        if not healthy:
+        if cannot_wait:
+            reasons.append('no time to wait for the controller (the input flying now, '
+                           'held, then recovery, crosses h_min)')
+        elif not healthy:
             reasons.append('controller stale or unhealthy')
         if u_ctrl is not None:
             self.last_cmd_u = float(u_ctrl)
         u_eval = float(u_ctrl) if u_ctrl is not None else (self.last_cmd_u or 0.0)
-        h_pred = self.predicted_min_height(x, u_eval)
+        h_pred = self.predicted_min_height(x, u_eval, dead_time_s, u_before)
         predicted_crossing = h_pred < s.h_min and not (certified and healthy)
         if predicted_crossing:
             reasons.append(f'worst-case height {h_pred:.1f} m < h_min (command, then recovery)')
@@ -388,6 +444,7 @@ class HeightMonitor:
                   'override': self.overriding, 'overrides': self.overrides,
                   'rejected_states': self.rejected_states,
                   'rejected_commands': self.rejected_commands,
+                  'dead_time_s': min(max(float(dead_time_s), 0.0), s.Ts),
                   'v0_low': float(self.corners[:, 2].min()),
                   'v0_high': float(self.corners[:, 2].max())}
         return Decision(u=u, override=self.overriding, level=level, message=message,
