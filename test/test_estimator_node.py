@@ -6,28 +6,11 @@ and it is passive (the flight is the same without it)."""
 
 from __future__ import annotations
 
-import json
-import subprocess
-import sys
 
 import pytest
 
 from kite_control.bags.reader import read_run
-
-
-def _start(out, *extra) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, '-m', 'kite_control.tools.run', '--controller',
-                             'standard_1', '--duration', '31.2', '--no-plot', '--quiet',
-                             '--out', str(out), *extra], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, stdin=subprocess.DEVNULL, text=True)
-
-
-def _summary(proc: subprocess.Popen, out) -> dict:
-    _, err = proc.communicate(timeout=600)
-    assert proc.returncode == 0, err
-    summary = json.loads((out / 'summary.json').read_text())
-    assert summary['complete'], summary.get('errors')
-    return summary
+from loop_runs import finish_run, start_run
 
 
 @pytest.fixture(scope='module')
@@ -37,8 +20,9 @@ def runs(tmp_path_factory):
     root = tmp_path_factory.mktemp('estimator')
     extra = {'plain': (), 'on': ('--estimator', 'on'),
              'noisy': ('--controller-state', 'estimate', '--noise-std', '0.1,0.1,0.2')}
-    procs = {name: _start(root / name, *args) for name, args in extra.items()}
-    return {name: (_summary(proc, root / name), root / name) for name, proc in procs.items()}
+    procs = {name: start_run(root / name, *args, duration='31.2') for name, args in extra.items()}
+    return {name: (finish_run(proc, root / name, 600), root / name)
+            for name, proc in procs.items()}
 
 
 def test_the_estimate_of_the_nominal_plant_converges_within_30_s_and_is_confident(runs):

@@ -11,6 +11,7 @@ from kite_control.analysis.figures import summarize
 from kite_control.bags.reader import read_run
 from kite_control.tools.loop import solver_design, stop_problem
 from kite_plant.params import SettingsError
+from loop_runs import finish_run, start_run
 
 RUN = [sys.executable, '-m', 'kite_control.tools.run']
 
@@ -23,19 +24,14 @@ def kite_run(tmp_path, name, *args, timeout=300):
 
 
 def test_lockstep_run_is_complete_recorded_and_deterministic(tmp_path):
-    args = ['--controller', 'standard_1', '--E0', '5', '--c-tilde', '0.028', '--wind', 'sinusoid',
-            '--duration', '3.6', '--no-plot']
+    args = ['--E0', '5', '--c-tilde', '0.028', '--wind', 'sinusoid']
     # Both at once, each on its own domain: lock-step figures do not depend on the load.
-    procs = {name: subprocess.Popen(RUN + ['--out', str(tmp_path / name), '--quiet', *args],
-                                    stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                                    stdin=subprocess.DEVNULL, text=True) for name in 'ab'}
+    procs = {name: start_run(tmp_path / name, *args, duration='3.6') for name in 'ab'}
     results = []
     for name, proc in procs.items():
-        _, err = proc.communicate(timeout=300)
         out = tmp_path / name
-        assert proc.returncode == 0, err
-        summary = json.loads((out / 'summary.json').read_text())
-        assert summary['complete'] and summary['steps'] == 12
+        summary = finish_run(proc, out, 300)
+        assert summary['steps'] == 12
         record = read_run(out / 'bag')
         assert record.counts['/kite/state'] == 12 and record.counts['/kite/steering_cmd'] == 12
         assert record.counts['/kite/nmpc/steering_cmd'] == 12   # the monitor gates by default

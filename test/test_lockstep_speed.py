@@ -2,17 +2,13 @@
 and the monitor wait while the controller beats for the state it works on, and the
 command timeout catches only a controller that has stopped."""
 
-import json
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 
 from kite_control.bags.reader import read_run
 from kite_plant.heartbeat import HEARTBEAT_PERIOD_S, AnswerWait
-
-REPO = Path(__file__).resolve().parents[1]
+from loop_runs import finish_run, start_run
 
 
 def test_a_beating_controller_is_waited_for_and_a_silent_one_times_out():
@@ -34,17 +30,12 @@ def test_a_beating_controller_is_waited_for_and_a_silent_one_times_out():
     assert capped.expired(2.5)              # never longer than max_s in all
 
 
-def _start(tmp_path, name, *extra) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, '-m', 'kite_control.tools.run', '--controller',
-                             'multistage_1', '--duration', '6', '--out', str(tmp_path / name),
-                             '--no-plot', '--quiet', *extra], cwd=REPO, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, stdin=subprocess.DEVNULL, text=True)
+def _start(tmp_path, name, *extra):
+    return start_run(tmp_path / name, *extra, controller='multistage_1')
 
 
-def _result(proc: subprocess.Popen, out: Path):
-    _, err = proc.communicate(timeout=900)
-    assert proc.returncode == 0, err[-3000:]
-    return json.loads((out / 'summary.json').read_text()), read_run(out / 'bag')
+def _result(proc, out: Path):
+    return finish_run(proc, out, 900), read_run(out / 'bag')
 
 
 def test_a_slow_controller_in_lockstep_gives_the_unhindered_run_to_the_last_digit(tmp_path):

@@ -7,8 +7,6 @@ from __future__ import annotations
 
 import json
 import os
-import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -23,6 +21,7 @@ from kite_control.tools.loop_nodes import loop_nodes
 from kite_control.tools.run import take_namespace
 from kite_plant import topics
 from kite_plant.params import SettingsError
+from loop_runs import finish_run, start_run
 
 
 @pytest.mark.parametrize('bad', ['1boat', 'boat-1', 'boat//1', 'boat1/', '~boat', 3])
@@ -131,18 +130,8 @@ def test_two_namespaces_share_an_explicit_domain_and_one_namespace_does_not():
         a.release()
 
 
-def _kite_run(out: Path, *extra: str, duration: str = '6') -> subprocess.Popen:
-    argv = [sys.executable, '-m', 'kite_control.tools.run', '--controller', 'standard_1',
-            '--duration', duration, '--no-plot', '--quiet', '--out', str(out), *extra]
-    return subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            stdin=subprocess.DEVNULL)
-
-
-def _figures(proc: subprocess.Popen, out: Path) -> tuple[float, float, int]:
-    _, err = proc.communicate(timeout=180)
-    assert proc.returncode == 0, err
-    s = json.loads((out / 'summary.json').read_text())
-    assert s['complete'], s.get('errors')
+def _figures(proc, out: Path) -> tuple[float, float, int]:
+    s = finish_run(proc, out, 180)
     return s['avg_thrust_kN'], s['min_height_m'], s['monitor_overrides']
 
 
@@ -152,16 +141,16 @@ def test_two_namespaced_lock_step_loops_on_one_domain_fly_as_each_alone(tmp_path
     a namespace): the same figures to the last digit; each bag holds its own loop's
     topics only."""
     d = 201 + (os.getpid() + 11) % 30
-    boat1 = _kite_run(tmp_path / 'b1', '--namespace', 'boat1', '--domain-id', str(d),
+    boat1 = start_run(tmp_path / 'b1', '--namespace', 'boat1', '--domain-id', str(d),
                       duration='12')
     time.sleep(4.0)
-    boat2 = _kite_run(tmp_path / 'b2', '--E0', '4', '--domain-id', str(d),
+    boat2 = start_run(tmp_path / 'b2', '--E0', '4', '--domain-id', str(d),
                       '--ros-args', '-r', '__ns:=/boat2')
     shared = {'boat2': _figures(boat2, tmp_path / 'b2'),
               'boat1': _figures(boat1, tmp_path / 'b1')}
     # Each alone: both at once, each on a domain of its own.
-    procs = (_kite_run(tmp_path / 'a1', duration='12'),
-             _kite_run(tmp_path / 'a2', '--E0', '4', '--namespace', 'boat2'))
+    procs = (start_run(tmp_path / 'a1', duration='12'),
+             start_run(tmp_path / 'a2', '--E0', '4', '--namespace', 'boat2'))
     alone1, alone2 = (_figures(p, tmp_path / f'a{i}') for i, p in enumerate(procs, 1))
     assert shared['boat1'] == alone1
     assert shared['boat2'] == alone2
