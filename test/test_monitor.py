@@ -219,7 +219,13 @@ def test_the_wait_for_the_controller_is_only_as_long_as_the_held_input_stays_rec
     m.state(0.0, SAFE)
     assert m.wait_budget(0.0) == m.settings.stale_command_s           # 257 m: all of it
     m = _real_time_dive()
-    assert 0.0 < m.wait_budget(-7.07) < m.settings.stale_command_s     # some, not all
+    budget = m.wait_budget(-7.07)
+    assert 0.0 < budget < m.settings.stale_command_s                   # some, not all
+
+    def held(wait):   # -7.07 held that long, then the recovery law
+        return m.predicted_min_height(m.x, -7.07, hold_s=wait + m.settings.reaction_s)
+
+    assert held(budget) >= 100.0 > held(budget + m.settings.stale_command_s / 32)
     m.state(132.9, np.radians([25.24, -31.38, -198.93]))               # one sample on
     assert m.wait_budget(2.25) == 0.0                                  # override now
     decision = m.decide(None, False, cannot_wait=True)

@@ -51,6 +51,8 @@ LOOKAHEAD_INPUTS = ('hold', 'worst')
 MAX_LOOKAHEAD = 3
 #: How many wind readings the rate of change is taken over.
 WIND_READINGS = 4
+#: Bisections of the real-time wait budget (HeightMonitor.wait_budget): 1/32 of the range.
+BUDGET_BISECTIONS = 5
 #: The lowest wind the widened range goes down to [m/s] (the model's v0 must be > 0).
 MIN_WIND_MPS = 0.5
 _RANK = {OK: 0, WARN: 1, ERROR: 2, STALE: 3}
@@ -304,20 +306,29 @@ class HeightMonitor:
 
     def wait_budget(self, u_held: float) -> float:
         """Real time, at a state's arrival: how long the monitor can wait for the
-        controller's answer while ``u_held`` (the input the plant flies) holds, the
-        longest of stale_command_s x (1, 1/2, 1/4, 1/8) after which the recovery law,
-        taking over then (plus ``reaction_s``), keeps the worst case above h_min; 0.0 if
-        none does (the monitor then overrides at once). Commands accepted before
-        (:meth:`decide`) were checked against exactly this override at this state."""
+        controller's answer while ``u_held`` (the input the plant flies) holds: the
+        longest wait up to stale_command_s (found to 1/32 of it by bisection, about 1 ms
+        per prediction) after which the recovery law, taking over then (plus
+        ``reaction_s``), keeps the worst case above h_min; 0.0 if not even an override
+        now does (the monitor then overrides at once). Commands accepted before
+        (:meth:`decide`) were checked against exactly that override at this state."""
         s = self.settings
         if self.x is None:
             return 0.0
-        for f in (1.0, 0.5, 0.25, 0.125):
-            wait = f * s.stale_command_s
-            if self.predicted_min_height(self.x, u_held, hold_s=wait + s.reaction_s
-                                         ) >= s.h_min:
-                return wait
-        return 0.0
+
+        def safe(wait: float) -> bool:
+            return self.predicted_min_height(self.x, u_held,
+                                             hold_s=wait + s.reaction_s) >= s.h_min
+
+        lo, hi = 0.0, s.stale_command_s
+        if safe(hi):
+            return hi
+        if not safe(lo):
+            return 0.0
+        for _ in range(BUDGET_BISECTIONS):
+            mid = 0.5 * (lo + hi)
+            lo, hi = (mid, hi) if safe(mid) else (lo, mid)
+        return lo
 
     def recovery_input(self, x: np.ndarray) -> float:
         """The recovery law: turn the kite's heading up (psi -> psi_ref near 0)."""
