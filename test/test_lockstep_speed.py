@@ -8,6 +8,7 @@ import numpy as np
 
 from kite_control.bags.reader import read_run
 from kite_plant.heartbeat import HEARTBEAT_PERIOD_S, AnswerWait
+from kite_plant.ros.plant_node import POLL_S
 from loop_runs import finish_run, start_run
 
 
@@ -45,10 +46,15 @@ def test_a_slow_controller_in_lockstep_gives_the_unhindered_run_to_the_last_digi
              _start(tmp_path, 'slowed', '--compute-slowdown', '2', '--command-timeout', '0.5'))
     (fast, fast_rec), (slow, slow_rec) = (_result(p, tmp_path / n)
                                           for p, n in zip(procs, ('unhindered', 'slowed')))
-    # Most steps took longer than the 0.5 s timeout (twice their solve), and none timed out.
+    # Most steps took longer than the 0.5 s timeout (twice their solve), and none timed
+    # out. The plant counts a wait the heartbeats kept going when it polls past the
+    # timeout: at least every step after the cold start (its own start-up timeout) that
+    # took longer than the timeout plus a poll period. (How many depends on the
+    # machine's speed: 5 of 19 on a quiet one.)
     solve = np.asarray(slow_rec.controller_status['solve_time_s'], float)
-    assert np.median(solve) * 2 > 0.5
-    assert slow['command_timeouts'] == 0 and slow['heartbeat_waits'] >= 10
+    long_steps = int(np.count_nonzero(2 * solve[1:] > 0.5 + POLL_S['lockstep'] + 0.05))
+    assert np.median(solve) * 2 > 0.5 and long_steps >= 2
+    assert slow['command_timeouts'] == 0 and slow['heartbeat_waits'] >= long_steps
     assert slow['steps'] == fast['steps'] == 20
     u_fast = np.asarray(fast_rec.plant_status['u_applied'], float)
     u_slow = np.asarray(slow_rec.plant_status['u_applied'], float)
