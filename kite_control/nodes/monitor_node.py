@@ -206,12 +206,12 @@ class MonitorNode(ManagedNode):
         if self.pending is not None and not self._decided():
             self.answer(None, healthy=False)  # a new state came before the old one's answer
         self.pending = (msg.header.stamp, t, now)
+        self.deadline_s = None   # (the pending state's own, set below in real time)
         self.wait.start(t, now)
         early = self.early.pop(round(t, 6), None)
         if early is not None:
             self._judge(early, t, first=False, now=now)
             return
-        self.deadline_s = None
         if self.clock_mode != 'realtime' or self.monitor.x is None:
             return
         if self.monitor.overriding:
@@ -236,6 +236,7 @@ class MonitorNode(ManagedNode):
         if self.pending is not None and not self._decided():
             self.answer(None, healthy=False)
         self.pending = (msg.header.stamp, t, time.monotonic())
+        self.deadline_s = None
         self.wait.start(t, self.pending[2])
         self.decided_t = None
         n_switches = len(self.monitor.switches)
