@@ -32,7 +32,8 @@ def test_predicted_crossing_overrides_with_the_recovery_law(monitor):
     assert d.values['predicted_min_height_m'] < 100.0
     assert d.override and d.level == WARN
     assert d.u == pytest.approx(monitor.recovery_input(DIVING))
-    assert abs(d.u) == 10.0  # heading down: full deflection to turn up
+    # heading down: full deflection to turn up, as far as E >= 1 in every corner
+    assert abs(d.u) == pytest.approx(monitor.recovery_u_max)
     assert 'worst-case height' in d.message
 
 
@@ -85,18 +86,65 @@ def test_bad_states_and_commands_are_rejected_and_counted(monitor):
                                            (7.0, 0.005, 15.0)])
 def test_recovery_law_climbs_to_the_safe_band_from_a_dive(E0, c_tilde, v0):
     """From a dive the monitor's prediction calls recoverable, the recovery law keeps
-    the kite above h_min on every true plant of the box and reaches h_min + 20 m."""
+    the kite above h_min on every true plant of the box, and above h_min + 20 m, and
+    has it climbing again within 24 s."""
     m = HeightMonitor(MonitorSettings())
     x0 = np.radians([30.0, 30.0, 180.0])    # 173 m, diving
     assert m.predicted_min_height(x0, 0.0) > 100.0
     sim = PlantSimulator(KiteParameters(E0=E0, c_tilde=c_tilde), ConstantWind(v0), x0=x0)
     heights = []
-    for _ in range(40):  # 12 s
+    for _ in range(80):  # 24 s
         heights.append(sim.current.height)
         sim.step(m.recovery_input(sim.current.x))
     heights = np.array(heights)
-    assert heights.min() >= 100.0
-    assert heights[-1] >= 120.0 and heights[-1] > heights[0]
+    # (on (3, 0.04) the law's E = 1 turns slowly: 123.9 m lowest, 133.1 m at 24 s)
+    assert heights.min() >= 120.0 and heights[-1] > heights.min() + 1.0
+
+
+#: A state of a gated standard_3 flight (campaign draw 0, t = 4.2 s, 104.4 m, diving) and
+#: the controller's command there: the prediction of the corners said 100.30 m, the true
+#: plant (3.72, 0.027) flew to 98.92 m, and (3, 0.027) inside the box to 91.84 m.
+DIVE_AT_THE_CORNER = np.array([0.2673024471115079, 0.15354224451977141, 4.647862974777186])
+
+
+KNOWN_GAP = pytest.mark.xfail(strict=True, reason=(
+    'a command beyond the recovery bound held for its sample has E < 0 in the corner '
+    '(3, 0.04): the corners are 1.4 m above the worst of the grid there'))
+
+
+@pytest.mark.parametrize('x,u', [(DIVE_AT_THE_CORNER, u)
+                                 for u in (-10.0, 0.0, 3.736430867540147, 7.07, 10.0)]
+                         + [pytest.param(DIVING, 10.0, marks=KNOWN_GAP)])
+def test_the_worst_case_over_the_corners_is_the_worst_over_the_box(x, u):
+    """The box's corners must be its worst case: at the corner (3, 0.04) an input of
+    |u| > 8.66 makes E = E0 - c_tilde u^2 negative, where the model flies the kite
+    backwards (a kite pointing down climbs). With the recovery law bounded to E >= 1 in
+    every corner, no point of a 9 x 15 x 3 grid of the box goes lower than the corners
+    (before: the corners 100.30 m, the grid 87.68 m, at u = 3.74)."""
+    m = HeightMonitor(MonitorSettings())
+    point = HeightMonitor(MonitorSettings())
+
+    def at(E0, c, v0):
+        point.corners = np.tile([E0, c, v0], (len(point.corners), 1))
+        return point.predicted_min_height(x, u)
+
+    worst_inside = min(at(E0, c, v0) for E0 in np.linspace(3.0, 7.0, 9)
+                       for c in np.linspace(0.005, 0.04, 15) for v0 in (5.0, 10.0, 15.0))
+    assert m.predicted_min_height(x, u) <= worst_inside + 0.01
+
+
+def test_the_recovery_law_keeps_the_glide_ratio_in_every_corner():
+    """The recovery law steers at most sqrt((E0_low - 1) / c_tilde_high): 7.07 for the
+    default box, where the corner (3, 0.04) keeps E = 1; a bound that leaves no steering is
+    refused by name."""
+    m = HeightMonitor(MonitorSettings())
+    assert m.recovery_u_max == pytest.approx(math.sqrt(2.0 / 0.04))
+    assert abs(m.recovery_input(DIVE_AT_THE_CORNER)) == pytest.approx(m.recovery_u_max)
+    wide = HeightMonitor(MonitorSettings(E0_range=(5.0, 7.0), c_tilde_range=(0.005, 0.01)))
+    assert wide.recovery_u_max == pytest.approx(10.0)     # (u_max: E = 4 there)
+    for bad in (0.0, 3.0, -1.0, math.nan):
+        with pytest.raises(SettingsError, match='recovery_min_glide'):
+            MonitorSettings(recovery_min_glide=bad)
 
 
 def test_settings_refuse_inverted_ranges_by_name():
@@ -187,24 +235,27 @@ def test_a_longer_lookahead_sees_the_dive_the_one_sample_hold_misses(mode, sampl
         MonitorSettings(lookahead_input='guess')
 
 
-def _real_time_dive():
+def _real_time_dive(theta_deg: float = 27.9):
     """A recorded real-time dive (multistage_1 on its fast path, nominal plant,
     2026-12-22): 162.9 m at t = 132.6 s, the wind readings before it; the plant flew the
-    previous command -7.07 until the new one, 2.25, arrived 0.115 s into the sample."""
+    previous command -7.07 until the new one, 2.25, arrived 0.115 s into the sample.
+    ``theta_deg``: the same heading and wind higher up (the recorded state is past saving
+    with any command once the worst case is held in the model's range)."""
     m = HeightMonitor(MonitorSettings(realtime=True))
     for t, v0 in ((131.7, 14.38), (132.0, 14.76), (132.3, 14.96), (132.6, 14.99)):
         m.wind(t, v0)
-    m.state(132.6, np.radians([27.9, -29.48, -195.52]))
+    m.state(132.6, np.radians([theta_deg, -29.48, -195.52]))
     return m
 
 
 def test_in_real_time_the_prediction_flies_the_previous_command_for_the_dead_time():
-    """Without the dead time the monitor passed this command (108.3 m predicted), the
-    kite went on diving and the override one sample later could only reach 80.2 m. With
-    the 0.115 s of the previous command it is refused at once."""
-    m = _real_time_dive()
+    """Without the dead time the monitor passed this command (108.3 m predicted then), the
+    kite went on diving and the override one sample later could only reach 80.2 m. 1.1 deg
+    higher the command alone passes (101.7 m); with the 0.115 s of the previous command it
+    is refused at once (66.1 m)."""
+    m = _real_time_dive(29.0)
     x = m.x
-    assert m.predicted_min_height(x, 2.25, hold_s=0.3) > 105.0            # as then
+    assert m.predicted_min_height(x, 2.25, hold_s=0.3) > 100.5
     assert m.predicted_min_height(x, 2.25, 0.115, u_before=-7.07) < 85.0
     decision = m.decide(2.25, True, dead_time_s=0.115, u_before=-7.07)
     assert decision.override and decision.values['dead_time_s'] == pytest.approx(0.115)
@@ -218,12 +269,12 @@ def test_the_wait_for_the_controller_is_only_as_long_as_the_held_input_stays_rec
     m = HeightMonitor(MonitorSettings(realtime=True))
     m.state(0.0, SAFE)
     assert m.wait_budget(0.0) == m.settings.stale_command_s           # 257 m: all of it
-    m = _real_time_dive()
-    budget = m.wait_budget(-7.07)
+    m = _real_time_dive(34.0)
+    budget = m.wait_budget(0.0)
     assert 0.0 < budget < m.settings.stale_command_s                   # some, not all
 
-    def held(wait):   # -7.07 held that long, then the recovery law
-        return m.predicted_min_height(m.x, -7.07, hold_s=wait + m.settings.reaction_s)
+    def held(wait):   # 0 held that long, then the recovery law
+        return m.predicted_min_height(m.x, 0.0, hold_s=wait + m.settings.reaction_s)
 
     assert held(budget) >= 100.0 > held(budget + m.settings.stale_command_s / 32)
     m.state(132.9, np.radians([25.24, -31.38, -198.93]))               # one sample on

@@ -128,7 +128,8 @@ def test_in_real_time_a_held_input_that_leaves_no_time_is_overridden_on_the_stat
     """Real time: the plant flies the last command until the next one arrives. When that
     input, held any longer, leads below h_min whatever the recovery does after, the
     monitor overrides on the state's arrival instead of waiting for the controller (a
-    recorded dive: the controller's answer 0.1 s later was already too late)."""
+    recorded dive, its first state 1.1 deg higher: the controller's answer 0.1 s later
+    was already too late)."""
     ctx = rclpy.Context()
     rclpy.init(context=ctx, domain_id=229)
     node = MonitorNode(context=ctx, parameter_overrides=[
@@ -137,7 +138,7 @@ def test_in_real_time_a_held_input_that_leaves_no_time_is_overridden_on_the_stat
         published = []
         node.publish_command = lambda u: (published.append(u),
                                           setattr(node, 'applied_u', u))
-        s0 = messages.state_msg(0.0, [math.radians(v) for v in (27.9, -29.48, -195.52)])
+        s0 = messages.state_msg(0.0, [math.radians(v) for v in (29.0, -29.48, -195.52)])
         s1 = messages.state_msg(0.3, [math.radians(v) for v in (25.24, -31.38, -198.93)])
         node.on_state(s0)
         node.on_command(messages.steering_msg(s0.header.stamp, 2.25))

@@ -24,6 +24,14 @@ A robust controller's own plan can stand in for the prediction: a successful sol
 scenario tree that covers the monitor's box, with every scenario above h_min, certifies
 its command (the controller publishes its status before its command).
 
+The recovery law steers no harder than keeps E = E0 - c_tilde u^2 >= ``recovery_min_glide``
+in every corner (:attr:`HeightMonitor.recovery_u_max`): where E falls below zero the
+model flies the kite backwards (steering reversed, a kite pointing down climbs), so a
+recovery at u_max = 10 made the corner (3, 0.04) look safer than the plants inside the
+box, and the worst case over the corners was not the worst over the box. A command
+beyond that bound, held for its sample, still has E < 0 in that corner (the gap this
+leaves is measured in test_monitor.py).
+
 Recovery law: :mod:`kite_plant.recovery` (heading turned up, toward psi = 0). Hand back:
 the override holds until the height is at least ``h_min + safe_band_m`` and not falling,
 the worst-case prediction with the controller's command stays above h_min, and the
@@ -97,6 +105,11 @@ class MonitorSettings:
     #: :meth:`wait_budget`). False: lock-step (the plant waits for the command).
     realtime: bool = False
     reaction_s: float = 0.02
+    #: The recovery law steers no harder than keeps E = E0 - c_tilde u^2 at least this in
+    #: every corner of the box: |u| <= sqrt((E0_low - it) / c_tilde_high), 7.07 for the
+    #: default box (the multi-stage designs' min_glide_ratio bound). At u_max = 10 the
+    #: corner (3, 0.04) has E = -1, where the model's kite flies backwards.
+    recovery_min_glide: float = 1.0
 
     def __post_init__(self) -> None:
         check_real('h_min', self.h_min, *PARAMETER_RANGES['h_min'][:2])
@@ -121,6 +134,9 @@ class MonitorSettings:
             if not (math.isfinite(lo) and math.isfinite(hi)) or lo > hi:
                 raise SettingsError(name, [lo, hi], "[low, high] with low <= high")
         KiteParameters(E0=self.E0_range[0], c_tilde=self.c_tilde_range[1], v0=self.v0_range[0])
+        # (below the box's lowest E0, or the recovery law could not steer at all)
+        check_real('recovery_min_glide', self.recovery_min_glide, 0.0, self.E0_range[0],
+                   low_open=True, high_open=True)
         KiteParameters(E0=self.E0_range[1], c_tilde=self.c_tilde_range[0], v0=self.v0_range[1])
         for name in ('stale_command_s', 'stale_state_s'):
             v = getattr(self, name)
@@ -155,7 +171,12 @@ class HeightMonitor:
         self.model = KiteModel.create(KiteParameters(h_min=s.h_min, L=s.L, u_max=s.u_max))
         self.corners = self._corners(s.v0_range)
         self._winds: list[tuple[float, float]] = []   # the last (t, v0) readings
-        self._law = RecoveryLaw(s.k_psi, s.k_phi, s.u_max)
+        c_high = s.c_tilde_range[1]
+        #: The recovery law's input bound: E >= recovery_min_glide in every corner.
+        self.recovery_u_max = (s.u_max if c_high <= 0.0 else
+                               min(s.u_max, math.sqrt((s.E0_range[0] - s.recovery_min_glide)
+                                                      / c_high)))
+        self._law = RecoveryLaw(s.k_psi, s.k_phi, self.recovery_u_max)
         self._rollout = self._build_rollout()
         self.overriding = False
         self.override_reason = ''
