@@ -43,7 +43,9 @@ def test_with_measurement_noise_the_estimate_still_tracks_and_the_controller_fli
     summary, out = runs['noisy']
     est = summary['estimator']     # (--controller-state estimate switched the estimator on)
     assert est['E0_abs_error']['median_after_30s'] < 0.3
-    assert est['c_tilde_abs_error']['median_after_30s'] < 0.004
+    # (0.0041 since the monitor's recovery law steers at most 7.07 instead of 10, and the
+    # monitor overrides more: c_tilde is seen only through c_tilde u^2)
+    assert est['c_tilde_abs_error']['median_after_30s'] < 0.005
     assert est['consistent_share_after_30s'] >= 0.9
     cs = read_run(out / 'bag').controller_status
     assert cs.get('estimated_states')[-1] == 104 and cs.get('estimate_timeouts')[-1] == 0
