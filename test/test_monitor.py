@@ -108,8 +108,8 @@ DIVE_AT_THE_CORNER = np.array([0.2673024471115079, 0.15354224451977141, 4.647862
 
 
 KNOWN_GAP = pytest.mark.xfail(strict=True, reason=(
-    'a command beyond the recovery bound held for its sample has E < 0 in the corner '
-    '(3, 0.04): the corners are 1.4 m above the worst of the grid there'))
+    'the predicted minimum is not monotone in (E0, c_tilde): at u = 10 heading down, '
+    '(3.5, 0.0075) inside the box goes to 31.30 m, every corner stays at 33.77 m or above'))
 
 
 @pytest.mark.parametrize('x,u', [(DIVE_AT_THE_CORNER, u)

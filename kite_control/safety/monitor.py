@@ -28,9 +28,10 @@ The recovery law steers no harder than keeps E = E0 - c_tilde u^2 >= ``recovery_
 in every corner (:attr:`HeightMonitor.recovery_u_max`): where E falls below zero the
 model flies the kite backwards (steering reversed, a kite pointing down climbs), so a
 recovery at u_max = 10 made the corner (3, 0.04) look safer than the plants inside the
-box, and the worst case over the corners was not the worst over the box. A command
-beyond that bound, held for its sample, still has E < 0 in that corner (the gap this
-leaves is measured in test_monitor.py).
+box, and the worst case over the corners was not the worst over the box. Even so the
+corners are not always the box's worst: the predicted minimum is not monotone in E0 and
+c_tilde (heading down, a higher E dives faster), and on one state of test_monitor.py a
+point inside the box goes 2.5 m lower than every corner.
 
 Recovery law: :mod:`kite_plant.recovery` (heading turned up, toward psi = 0). Hand back:
 the override holds until the height is at least ``h_min + safe_band_m`` and not falling,
