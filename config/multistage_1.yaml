@@ -44,5 +44,6 @@ soft_height_weight: 1.0
 soft_retries: 8
 soft_retry_above_m: 0.0
 # Where no plan is robust the retries all fail, at 30 to 60 s a step; after such a step
-# the next 4 softened steps are not retried (a step that meets h_min ends the stretch).
+# the next 4 softened steps are not retried (a step that meets h_min ends the stretch, a
+# step more than twice as far below h_min as the retries ended, plus 1 m, is retried).
 soft_retry_cooldown: 4

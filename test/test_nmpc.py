@@ -169,6 +169,31 @@ def test_retries_pause_for_the_cooldown_after_they_all_failed():
     assert calls == [1, 4, 7]
 
 
+def test_a_step_much_worse_than_the_failed_retries_is_retried_in_the_cooldown():
+    """A cooldown stretch is for a violation that stays; one that grows past twice the
+    violation the retries ended at, plus 1 m, is retried at once (theta 18 deg: 22.8 m
+    short; theta 9 deg: 81.4 m). Without the rule the retries would come at 1 and 4."""
+    ctrl = EconomicNMPC(ocp_description(load_controller_settings('standard_1')),
+                        soft_weight=1.0, height='soft', retries=1, retry_cooldown=2)
+    calls = []
+    retry = ctrl._retry
+
+    def counting(*args):
+        calls.append(len(trace))
+        return retry(*args)
+
+    ctrl._retry = counting
+    trace = []
+    for theta in [None, 18.0, 18.0, 9.0, 18.0, 18.0, 18.0]:
+        r = ctrl.step(X_INIT if theta is None else np.radians([theta, 0.0, 180.0]))
+        trace.append(r.predicted_min_height_m)
+    assert trace[1] == pytest.approx(100.0 - 22.8, abs=0.1)
+    assert trace[3] == pytest.approx(100.0 - 81.4, abs=0.1)
+    # Retried at 1; at 3 in the cooldown (81.4 > 2 * 22.8 + 1); then 4 and 5 skipped
+    # (36 and 40 m short, within 2 * 81.4 + 1), 6 after the cooldown.
+    assert calls == [1, 3, 6]
+
+
 def test_soft_height_needs_a_positive_weight():
     with pytest.raises(ValueError, match='soft_weight'):
         EconomicNMPC(ocp_description(load_controller_settings('standard_1')), height='soft')

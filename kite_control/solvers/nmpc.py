@@ -34,6 +34,10 @@ HEIGHT_MODES = ('hard', 'soften_on_failure', 'soft')
 SOFT_VIOLATION_TOL_M = 1e-3
 #: How many other guesses a softened step can be retried from (see ``EconomicNMPC._retry``).
 MAX_SOFT_RETRIES = 8
+#: A softened step in a retry cooldown is retried anyway when its violation exceeds this
+#: factor times the violation the last retries ended at, plus :data:`COOLDOWN_BREAK_M`.
+COOLDOWN_BREAK_FACTOR = 2.0
+COOLDOWN_BREAK_M = 1.0
 #: CasADi's timers of the NLP's function and derivative evaluations inside an IPOPT solve.
 EVALUATION_TIMERS = ('t_wall_nlp_f', 't_wall_nlp_g', 't_wall_nlp_grad_f', 't_wall_nlp_jac_g',
                      't_wall_nlp_hess_l')
@@ -125,7 +129,8 @@ class EconomicNMPC:
     ``retry_cooldown`` softened steps are not retried (a stretch where the robust
     problem has no solution, e.g. 19 steps in a row on E0 = 3, c_tilde = 0.028, costs
     one set of retries per ``retry_cooldown + 1`` steps); a step that meets h_min ends
-    the stretch.
+    the stretch, and a step whose violation has grown past twice the one the retries
+    ended at, plus 1 m, is retried at once (:meth:`_worsened`).
     """
 
     def __init__(self, desc: OCPDescription, ipopt: IpoptOptions | None = None,
@@ -152,6 +157,7 @@ class EconomicNMPC:
         self.retry_above_m = retry_above_m
         self.retry_cooldown = retry_cooldown
         self._cooldown = 0   # softened steps left to take without retries
+        self._cooldown_violation = 0.0   # [m] where the retries that began it ended
         self.soft_weight = soft_weight
         self._soft = None
         self.ipopt = ipopt or IpoptOptions()
@@ -251,6 +257,16 @@ class EconomicNMPC:
         w = np.asarray(sol['x']).ravel()
         return (bool(stats.get('success', False)) and bool(np.isfinite(w).all())
                 and self._violation(w) > above)
+
+    def _worsened(self, sol: dict) -> bool:
+        """Whether a softened step in a cooldown stretch violates h_min by more than
+        :data:`COOLDOWN_BREAK_FACTOR` times the violation its retries last ended at, plus
+        :data:`COOLDOWN_BREAK_M`: then it is retried anyway. A stretch where the robust
+        problem has no solution keeps about the same violation from step to step; one
+        that grows is a plan falling into the wrong basin (the turn flipping step by
+        step while the shortfall grows), which retries can still mend."""
+        v = self._violation(np.asarray(sol['x']).ravel())
+        return v > COOLDOWN_BREAK_FACTOR * self._cooldown_violation + COOLDOWN_BREAK_M
 
     def _retry(self, x0: np.ndarray, sol: dict, stats: dict,
                start: np.ndarray | None = None) -> tuple[dict, dict, float]:
@@ -359,7 +375,7 @@ class EconomicNMPC:
             elapsed += more
         if (not first and self.height == 'soft' and self.retries > 0
                 and self._softened(sol, stats, max(self.retry_above_m, SOFT_VIOLATION_TOL_M))):
-            if self._cooldown > 0:
+            if self._cooldown > 0 and not self._worsened(sol):
                 self._cooldown -= 1
             else:
                 sol, stats, more = self._retry(x0, sol, stats,
@@ -367,6 +383,7 @@ class EconomicNMPC:
                 elapsed += more
                 if self._softened(sol, stats):
                     self._cooldown = self.retry_cooldown
+                    self._cooldown_violation = self._violation(np.asarray(sol['x']).ravel())
         elif not self._softened(sol, stats):
             self._cooldown = 0
         status = str(stats.get('return_status', 'unknown'))
