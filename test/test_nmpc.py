@@ -147,24 +147,31 @@ def test_retries_from_a_guess_use_the_guess_for_the_shifted_plan():
     assert r.infeasible and 'softened by' in r.status and abs(r.u) <= 10.0
 
 
-def test_retries_pause_for_the_cooldown_after_they_all_failed():
-    """retry_cooldown 2: a softened step retries; when all retries fail, the next 2
-    softened steps do not; a step that meets h_min ends the stretch."""
+def _fly_counting_retries(states):
+    """standard_1 with soft height rows, 1 retry and a cooldown of 2, flown through
+    ``states``: the steps' results and the indices of the steps that retried."""
     ctrl = EconomicNMPC(ocp_description(load_controller_settings('standard_1')),
                         soft_weight=1.0, height='soft', retries=1, retry_cooldown=2)
-    calls = []
+    calls, results = [], []
     retry = ctrl._retry
 
     def counting(*args):
-        calls.append(len(trace))
+        calls.append(len(results))
         return retry(*args)
 
     ctrl._retry = counting
-    trace = []
-    for x in [X_INIT] + [_infeasible_start()] * 5 + [X_INIT, _infeasible_start()]:
-        r = ctrl.step(x)
-        trace.append('ok' if r.success else 'inf')
-    assert trace == ['ok'] + ['inf'] * 5 + ['ok', 'inf']
+    for x in states:
+        results.append(ctrl.step(x))
+    return results, calls
+
+
+def test_retries_pause_for_the_cooldown_after_they_all_failed():
+    """retry_cooldown 2: a softened step retries; when all retries fail, the next 2
+    softened steps do not; a step that meets h_min ends the stretch."""
+    results, calls = _fly_counting_retries(
+        [X_INIT] + [_infeasible_start()] * 5 + [X_INIT, _infeasible_start()])
+    assert ['ok' if r.success else 'inf' for r in results] == \
+        ['ok'] + ['inf'] * 5 + ['ok', 'inf']
     # Steps 1..5 infeasible: retried at 1 and 4; after the feasible step 6, at once at 7.
     assert calls == [1, 4, 7]
 
@@ -173,22 +180,11 @@ def test_a_step_much_worse_than_the_failed_retries_is_retried_in_the_cooldown():
     """A cooldown stretch is for a violation that stays; one that grows past twice the
     violation the retries ended at, plus 1 m, is retried at once (theta 18 deg: 22.8 m
     short; theta 9 deg: 81.4 m). Without the rule the retries would come at 1 and 4."""
-    ctrl = EconomicNMPC(ocp_description(load_controller_settings('standard_1')),
-                        soft_weight=1.0, height='soft', retries=1, retry_cooldown=2)
-    calls = []
-    retry = ctrl._retry
-
-    def counting(*args):
-        calls.append(len(trace))
-        return retry(*args)
-
-    ctrl._retry = counting
-    trace = []
-    for theta in [None, 18.0, 18.0, 9.0, 18.0, 18.0, 18.0]:
-        r = ctrl.step(X_INIT if theta is None else np.radians([theta, 0.0, 180.0]))
-        trace.append(r.predicted_min_height_m)
-    assert trace[1] == pytest.approx(100.0 - 22.8, abs=0.1)
-    assert trace[3] == pytest.approx(100.0 - 81.4, abs=0.1)
+    results, calls = _fly_counting_retries(
+        [X_INIT] + [np.radians([theta, 0.0, 180.0]) for theta in (18, 18, 9, 18, 18, 18)])
+    heights = [r.predicted_min_height_m for r in results]
+    assert heights[1] == pytest.approx(100.0 - 22.8, abs=0.1)
+    assert heights[3] == pytest.approx(100.0 - 81.4, abs=0.1)
     # Retried at 1; at 3 in the cooldown (81.4 > 2 * 22.8 + 1); then 4 and 5 skipped
     # (36 and 40 m short, within 2 * 81.4 + 1), 6 after the cooldown.
     assert calls == [1, 3, 6]
