@@ -46,6 +46,42 @@ def test_the_box_is_cut_to_the_prior_and_never_narrower_than_the_uncertainty():
     np.testing.assert_array_equal(tree.values, prior_values())
 
 
+def test_a_wind_margin_widens_the_wind_to_the_estimate_and_never_narrows_it():
+    windy = AdaptationSettings(wind_margin=2.0)
+    gust = {**GOOD, 'v0': 14.5, 'v0_std': 1.0}     # half width max(3 x 1.0, 2) = 3
+    box = adapted_branch_values(prior_values(), gust, 0.0, windy).box()
+    assert box['v0'] == pytest.approx((5.0, 17.5))
+    assert box['E0'] == pytest.approx((5.2 - 0.25, 5.2 + 0.25))   # as without the margin
+    lull = {**GOOD, 'v0': 4.0, 'v0_std': 0.1}      # half width max(0.3, 2) = 2
+    assert adapted_branch_values(prior_values(), lull, 0.0, windy).box()['v0'] == \
+        pytest.approx((2.0, 15.0))
+    calm = {**GOOD, 'v0': 10.0, 'v0_std': 0.5}     # inside: the prior's values
+    assert adapted_branch_values(prior_values(), calm, 0.0, windy).box()['v0'] == (5.0, 15.0)
+    still = {**GOOD, 'v0': 0.5, 'v0_std': 0.1}     # never below WIND_FLOOR
+    assert adapted_branch_values(prior_values(), still, 0.0, windy).box()['v0'][0] == 1.0
+    tree = adapted_branch_values(prior_values(), GOOD, 0.0, windy)   # no wind estimate
+    assert not tree.adapted and 'v0 missing' in tree.reason
+
+
+def test_a_design_can_take_the_estimated_state():
+    base = dict(PRIOR.as_dict(), name='filtered')
+    assert 'state_source' not in PRIOR.as_dict()          # (left out at its default)
+    assert ControllerSettings.from_mapping(
+        {**base, 'state_source': 'estimate'}).state_source == 'estimate'
+    with pytest.raises(SettingsError) as err:
+        ControllerSettings.from_mapping({**base, 'state_source': 'filtered'})
+    assert err.value.field == 'state_source'
+    from kite_control.tools.loop import RunConfig, validate
+    cfg = RunConfig(controller='multistage_1_adaptive')
+    validate(cfg)
+    assert cfg.estimator == 'on'
+    assert cfg.controller_state == load_controller_settings(
+        'multistage_1_adaptive').state_source
+    cfg = RunConfig(controller='standard_1', controller_state='estimate')
+    validate(cfg)
+    assert (cfg.estimator, cfg.controller_state) == ('on', 'estimate')
+
+
 @pytest.mark.parametrize('estimate,age,reason', [
     (None, 0.0, 'no estimate'),
     (GOOD, 3.0, 'samples old'),
@@ -64,6 +100,7 @@ def test_bad_adaptation_settings_are_refused_by_name():
     for adaptation, field in [({'kind': 'weights'}, 'adaptation.kind'),
                               ({'k_sigma': -1}, 'adaptation.k_sigma'),
                               ({'min_half_width': {'v0': 1.0}}, 'adaptation.min_half_width'),
+                              ({'wind_margin': -1}, 'adaptation.wind_margin'),
                               ({'speed': 1}, 'adaptation.speed')]:
         with pytest.raises(SettingsError) as err:
             ControllerSettings.from_mapping({**base, 'adaptation': adaptation})
@@ -108,7 +145,8 @@ def test_over_ros_the_tree_adapts_once_confident_and_the_monitor_does_not_certif
         tmp_path):
     """multistage_1_adaptive for 12 s over ROS (the estimator switched on for it): the
     first steps plan over the prior box, later ones over a box the estimate shrank; the
-    monitor, whose box is the prior one, never takes an adapted plan as a certificate."""
+    monitor, whose box is the prior one, never takes an adapted plan as a certificate;
+    every step but the first solves from the estimated state."""
     import json
     import subprocess
     import sys
@@ -130,3 +168,6 @@ def test_over_ros_the_tree_adapts_once_confident_and_the_monitor_does_not_certif
     narrow = {round(t, 6) for t, w in zip(cs.t, width) if w < 4.0 - 1e-9}
     certified = {round(t, 6) for t, c in zip(ms.t, ms.get('certified')) if c}
     assert narrow and not (narrow & certified)
+    # the design solves from the estimator's state (state_source: estimate)
+    assert set(cs.get('state_source')) == {'estimate'}
+    assert cs.get('estimated_states')[-1] >= len(cs.t) - 2

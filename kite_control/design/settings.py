@@ -135,6 +135,9 @@ class ControllerSettings:
     shared_inputs: int = 1
     min_glide_ratio: float | None = None
     adaptation: AdaptationSettings | None = None
+    #: 'estimate': the controller solves from the estimator's state (kite-run switches
+    #: the estimator on, as ``--controller-state estimate``); 'measured' by default.
+    state_source: str = 'measured'
 
     @property
     def multistage(self) -> bool:
@@ -172,6 +175,9 @@ class ControllerSettings:
             'soft_height_weight': self.soft_height_weight, 'soft_retries': self.soft_retries,
             'soft_retry_above_m': self.soft_retry_above_m,
             'soft_retry_cooldown': self.soft_retry_cooldown,
+            # (left out at its default, so that the runs of the designs before it stay
+            # finished in a study that resumes)
+            **({} if self.state_source == 'measured' else {'state_source': self.state_source}),
         }
 
     @classmethod
@@ -181,7 +187,7 @@ class ControllerSettings:
                  'robust_horizon', 'weights', 'solver', 'fallback', 'height_constraint',
                  'soft_height_weight', 'soft_retries', 'soft_retry_above_m',
                  'soft_retry_cooldown', 'shared_inputs', 'min_glide_ratio', 'adaptation',
-                 'description'}
+                 'state_source', 'description'}
         for key in data:
             if key not in known:
                 raise SettingsError(key, data[key], f"one of the keys {sorted(known)}")
@@ -263,6 +269,9 @@ class ControllerSettings:
                 raise SettingsError('adaptation', data['adaptation'],
                                     "null unless solver.backend is 'ipopt' (the fast path "
                                     "plans over a fixed tree)")
+        state_source = data.get('state_source', cls.state_source)
+        if state_source not in STATE_SOURCES:
+            raise SettingsError('state_source', state_source, f"one of {list(STATE_SOURCES)}")
         settings = cls(name=name, horizon=horizon, Ts=Ts, scheme=scheme, degree=degree,
                        elements=elements, cost_sample=cost_sample, model=model,
                        uncertainty=uncertainty, robust_horizon=robust_horizon,
@@ -270,10 +279,13 @@ class ControllerSettings:
                        height_constraint=height, soft_height_weight=soft,
                        soft_retries=retries, soft_retry_above_m=above,
                        soft_retry_cooldown=cooldown, shared_inputs=shared_inputs,
-                       min_glide_ratio=glide, adaptation=adaptation)
+                       min_glide_ratio=glide, adaptation=adaptation,
+                       state_source=state_source)
         return settings
 
 
+#: Where a design's controller takes its state from.
+STATE_SOURCES = ('measured', 'estimate')
 #: The keys of a design's ``collocation`` mapping.
 COLLOCATION_KEYS = ('scheme', 'degree', 'elements')
 #: The most scenarios a design's tree may have (as :class:`ScenarioTree` allows).

@@ -6,8 +6,12 @@ With ``adaptation: {kind: box}`` in a design, each step plans over the branches 
 ``estimate +- max(k_sigma * std, min_half_width)`` cut to the prior box, the tree's
 values mapped into it (its lowest value to the interval's low end, its highest to the
 high end). So the adapted box never leaves the prior box and is never narrower than the
-estimate's own uncertainty allows. The wind ``v0`` keeps the prior's values (it changes
-within a flight; the monitor covers the measured wind itself).
+estimate's own uncertainty allows. The wind ``v0`` is never narrowed (it changes within a
+flight): it keeps the prior's values, or with ``wind_margin`` [m/s] set, spans the prior's
+interval joined with ``estimate +- max(k_sigma * std, wind_margin)``, so that a wind the
+estimator sees beyond the prior's (a gust above its 15 m/s) is planned for. With the
+parameters' box shrunk, the plans lose the slack the prior box's far corners gave
+against such a wind.
 
 It falls back to the prior box when the estimate is missing or stale (older than
 ``max_age_samples`` samples), not consistent with the measurements (the estimator's NIS
@@ -21,23 +25,28 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from kite_plant.params import SettingsError, check_int, check_real
+from kite_plant.params import PARAMETER_RANGES, SettingsError, check_int, check_real
 
 ADAPTATION_KINDS = ('box',)
 #: The adapted parameters and their columns in a tree's branch values.
 ADAPTED = {'E0': 0, 'c_tilde': 1}
+#: The wind's column, and the lowest wind [m/s] a widened branch plans for.
+WIND = 2
+WIND_FLOOR = 1.0
 
 
 @dataclass(frozen=True)
 class AdaptationSettings:
     """``k_sigma``: the adapted interval's half width in estimate standard deviations;
     ``min_half_width``: its least half width per parameter; ``max_age_samples``: an
-    older estimate is stale."""
+    older estimate is stale; ``wind_margin`` [m/s]: None keeps the prior's wind values,
+    a number widens them to cover the estimated wind (see the module docstring)."""
 
     kind: str = 'box'
     k_sigma: float = 3.0
     min_half_width: tuple[float, float] = (0.25, 0.002)
     max_age_samples: int = 2
+    wind_margin: float | None = None
 
     @classmethod
     def from_mapping(cls, data: Any) -> 'AdaptationSettings':
@@ -45,7 +54,7 @@ class AdaptationSettings:
         SettingsError naming it (``adaptation.<key>``)."""
         if not isinstance(data, Mapping):
             raise SettingsError('adaptation', data, "a mapping such as {kind: box}")
-        known = {'kind', 'k_sigma', 'min_half_width', 'max_age_samples'}
+        known = {'kind', 'k_sigma', 'min_half_width', 'max_age_samples', 'wind_margin'}
         for key in data:
             if key not in known:
                 raise SettingsError(f'adaptation.{key}', data[key], f'one of {sorted(known)}')
@@ -66,12 +75,17 @@ class AdaptationSettings:
                    min_half_width=widths,
                    max_age_samples=check_int('adaptation.max_age_samples',
                                              data.get('max_age_samples', d.max_age_samples),
-                                             0, 1000))
+                                             0, 1000),
+                   wind_margin=None if data.get('wind_margin') is None else check_real(
+                       'adaptation.wind_margin', data['wind_margin'], 0.0, 100.0))
 
     def as_dict(self) -> dict:
-        return {'kind': self.kind, 'k_sigma': self.k_sigma,
-                'min_half_width': dict(zip(ADAPTED, self.min_half_width)),
-                'max_age_samples': self.max_age_samples}
+        out = {'kind': self.kind, 'k_sigma': self.k_sigma,
+               'min_half_width': dict(zip(ADAPTED, self.min_half_width)),
+               'max_age_samples': self.max_age_samples}
+        if self.wind_margin is not None:
+            out['wind_margin'] = self.wind_margin
+        return out
 
 
 @dataclass(frozen=True)
@@ -117,4 +131,16 @@ def adapted_branch_values(prior: np.ndarray, estimate: Mapping[str, Any] | None,
         if hi <= lo:
             return AdaptedTree(prior, False, f'estimate of {name} outside the prior box')
         out[:, col] = lo + (prior[:, col] - lo0) / (hi0 - lo0) * (hi - lo)
+    if settings.wind_margin is not None:
+        value, std = estimate.get('v0'), estimate.get('v0_std')
+        if not (isinstance(value, (int, float)) and isinstance(std, (int, float))
+                and np.isfinite(value) and np.isfinite(std) and std >= 0):
+            return AdaptedTree(prior, False, 'estimate of v0 missing')
+        col = prior[:, WIND]
+        lo0, hi0 = float(col.min()), float(col.max())
+        half = max(settings.k_sigma * float(std), settings.wind_margin)
+        lo = max(min(lo0, float(value) - half), WIND_FLOOR)
+        hi = min(max(hi0, float(value) + half), PARAMETER_RANGES['v0'][1])
+        if hi0 > lo0:
+            out[:, WIND] = lo + (col - lo0) / (hi0 - lo0) * (hi - lo)
     return AdaptedTree(out, True, 'adapted')

@@ -61,8 +61,9 @@ class RunConfig:
     auth: str = 'hmac'
     #: 'on': the estimator node runs beside the loop (kite/estimate, recorded)
     estimator: str = 'off'
-    #: 'estimate': the controller solves from the estimator's state (estimator on)
-    controller_state: str = 'measured'
+    #: 'estimate': the controller solves from the estimator's state (estimator on);
+    #: '' takes the design's ``state_source`` (measured unless it says estimate)
+    controller_state: str = ''
     recovery_after: int = 3
     compute_slowdown: float = 1.0
     #: [s] the longest lock-step wait for one command while the controller beats (a
@@ -159,6 +160,8 @@ def validate(cfg: RunConfig) -> None:
     cfg.namespace = check_namespace(cfg.namespace)
     if cfg.estimator not in ESTIMATOR_MODES:
         raise SettingsError('estimator', cfg.estimator, f'one of {list(ESTIMATOR_MODES)}')
+    if not cfg.controller_state:
+        cfg.controller_state = load_controller_settings(cfg.controller).state_source
     if cfg.controller_state not in CONTROLLER_STATES:
         raise SettingsError('controller_state', cfg.controller_state,
                             f'one of {list(CONTROLLER_STATES)}')

@@ -185,9 +185,10 @@ def parser() -> argparse.ArgumentParser:
     r.add_argument('--estimator', choices=ESTIMATOR_MODES, default='off',
                    help='on: the estimator node (EKF of state, E0, c_tilde, wind) runs '
                         'beside the loop; kite/estimate is recorded and summarised')
-    r.add_argument('--controller-state', choices=CONTROLLER_STATES, default='measured',
+    r.add_argument('--controller-state', choices=CONTROLLER_STATES, default='',
                    help="estimate: the controller solves from the estimator's state "
-                        '(switches the estimator on); default measured')
+                        "(switches the estimator on); default: the design's state_source "
+                        '(measured unless the design says estimate)')
     r.add_argument('--auth', choices=AUTH_MODES, default='hmac',
                    help='hmac (default): states, commands and statuses signed with a '
                         'per-run key, anything else refused; off: no tags')
