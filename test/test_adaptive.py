@@ -63,6 +63,26 @@ def test_a_wind_margin_widens_the_wind_to_the_estimate_and_never_narrows_it():
     assert not tree.adapted and 'v0 missing' in tree.reason
 
 
+def test_a_height_margin_raises_the_planned_height_by_that_much():
+    """From a state where the plan rides h_min, a margin of 1 m lifts the plan's lowest
+    height to 101 m (every scenario) and costs thrust; the margin is refused when it is
+    not a number >= 0."""
+    ctrl = build_controller(load_controller_settings('multistage_1_adaptive'))
+    x0 = np.radians([16.0, 10.0, 0.0])
+    at = ctrl.step(x0)
+    assert at.predicted_min_height_m == pytest.approx(100.0, abs=1e-3)
+    ctrl.set_height_margin(1.0)
+    lifted = ctrl.step(x0)
+    assert lifted.predicted_min_height_m == pytest.approx(101.0, abs=1e-3)
+    assert lifted.predicted_avg_thrust_kN < at.predicted_avg_thrust_kN
+    for bad in (-0.5, float('nan')):
+        with pytest.raises(ValueError, match='height margin'):
+            ctrl.set_height_margin(bad)
+    with pytest.raises(SettingsError) as err:
+        AdaptationSettings.from_mapping({'height_margin': -1})
+    assert err.value.field == 'adaptation.height_margin'
+
+
 def test_a_design_can_take_the_estimated_state():
     base = dict(PRIOR.as_dict(), name='filtered')
     assert 'state_source' not in PRIOR.as_dict()          # (left out at its default)

@@ -11,7 +11,11 @@ flight): it keeps the prior's values, or with ``wind_margin`` [m/s] set, spans t
 interval joined with ``estimate +- max(k_sigma * std, wind_margin)``, so that a wind the
 estimator sees beyond the prior's (a gust above its 15 m/s) is planned for. With the
 parameters' box shrunk, the plans lose the slack the prior box's far corners gave
-against such a wind.
+against such a wind and against what the tree leaves out (the wind's change within the
+horizon, turbulence, the state estimate's error): ``height_margin`` [m] makes an adapted
+step plan for h >= h_min + height_margin (the caller sets it on the controller,
+:meth:`~kite_control.solvers.nmpc.EconomicNMPC.set_height_margin`, when
+:attr:`AdaptedTree.adapted`).
 
 It falls back to the prior box when the estimate is missing or stale (older than
 ``max_age_samples`` samples), not consistent with the measurements (the estimator's NIS
@@ -40,13 +44,15 @@ class AdaptationSettings:
     """``k_sigma``: the adapted interval's half width in estimate standard deviations;
     ``min_half_width``: its least half width per parameter; ``max_age_samples``: an
     older estimate is stale; ``wind_margin`` [m/s]: None keeps the prior's wind values,
-    a number widens them to cover the estimated wind (see the module docstring)."""
+    a number widens them to cover the estimated wind (see the module docstring);
+    ``height_margin`` [m]: an adapted step plans for h >= h_min + this."""
 
     kind: str = 'box'
     k_sigma: float = 3.0
     min_half_width: tuple[float, float] = (0.25, 0.002)
     max_age_samples: int = 2
     wind_margin: float | None = None
+    height_margin: float = 0.0
 
     @classmethod
     def from_mapping(cls, data: Any) -> 'AdaptationSettings':
@@ -54,7 +60,8 @@ class AdaptationSettings:
         SettingsError naming it (``adaptation.<key>``)."""
         if not isinstance(data, Mapping):
             raise SettingsError('adaptation', data, "a mapping such as {kind: box}")
-        known = {'kind', 'k_sigma', 'min_half_width', 'max_age_samples', 'wind_margin'}
+        known = {'kind', 'k_sigma', 'min_half_width', 'max_age_samples', 'wind_margin',
+                 'height_margin'}
         for key in data:
             if key not in known:
                 raise SettingsError(f'adaptation.{key}', data[key], f'one of {sorted(known)}')
@@ -77,7 +84,10 @@ class AdaptationSettings:
                                              data.get('max_age_samples', d.max_age_samples),
                                              0, 1000),
                    wind_margin=None if data.get('wind_margin') is None else check_real(
-                       'adaptation.wind_margin', data['wind_margin'], 0.0, 100.0))
+                       'adaptation.wind_margin', data['wind_margin'], 0.0, 100.0),
+                   height_margin=check_real('adaptation.height_margin',
+                                            data.get('height_margin', d.height_margin),
+                                            0.0, 100.0))
 
     def as_dict(self) -> dict:
         out = {'kind': self.kind, 'k_sigma': self.k_sigma,
@@ -85,6 +95,8 @@ class AdaptationSettings:
                'max_age_samples': self.max_age_samples}
         if self.wind_margin is not None:
             out['wind_margin'] = self.wind_margin
+        if self.height_margin:
+            out['height_margin'] = self.height_margin
         return out
 
 

@@ -156,6 +156,8 @@ class NMPCNode(ManagedNode):
         tree = adapted_branch_values(self.prior_values, self.estimates.get(newest), age,
                                      self.adaptation)
         self.controller.set_branch_values(tree.values)
+        self.controller.set_height_margin(self.adaptation.height_margin if tree.adapted
+                                          else 0.0)
         self._set_box(tree.values)
         self.adapt_reason = tree.reason
         self.adapted_steps += int(tree.adapted)
@@ -257,6 +259,7 @@ class NMPCNode(ManagedNode):
                 'reanchored_states': self.judge.reanchors, **self.guard.values(),
                 **self.box, **background, 'adaptation': self.adapt_reason,
                 'adapted_steps': self.adapted_steps, 'state_source': self.state_source,
+                'height_margin_m': getattr(self.controller, 'height_margin', 0.0),
                 'estimated_states': self.estimated_states,
                 'estimate_timeouts': self.estimate_timeouts,
             }, hardware_id=self.settings.name), self.auth, 'controller',

@@ -166,6 +166,8 @@ class EconomicNMPC:
             dataclasses.replace(desc, soft_height_weight=soft_weight) if height == 'soft'
             else desc)
         self._n_hard = self.nlp.layout.n_w  # the slacks (if soft) come after
+        #: [m] the next solves plan for h >= h_min + this (:meth:`set_height_margin`).
+        self.height_margin = 0.0
         #: The branches' [E0, c_tilde, v0] the next solve plans for (a parametric tree's
         #: can be changed between solves: :meth:`set_branch_values`).
         self.branch_values = np.array(desc.tree.branch_values, dtype=float)
@@ -226,7 +228,7 @@ class EconomicNMPC:
             w0 = self._seed_slacks(w0)
         t0 = time.perf_counter()
         sol = solver(x0=w0, p=self._p(x0), lbx=self.nlp.lbw, ubx=self.nlp.ubw,
-                     lbg=self.nlp.lbg, ubg=self.nlp.ubg)
+                     lbg=self._lbg(self.nlp), ubg=self.nlp.ubg)
         elapsed = time.perf_counter() - t0
         stats = solver.stats()
         self._note_solve(stats, elapsed)
@@ -244,8 +246,23 @@ class EconomicNMPC:
         """The guess ``w`` with each height slack set to the violation it implies."""
         w = np.array(w, dtype=float)
         h = np.asarray(self.nlp.heights(w))[:, 1:].ravel()
-        w[self._n_hard:] = np.maximum(self.desc.h_min - h, 0.0)
+        w[self._n_hard:] = np.maximum(self.desc.h_min + self.height_margin - h, 0.0)
         return w
+
+    def set_height_margin(self, margin_m: float) -> None:
+        """Plan the next solves for h >= h_min + ``margin_m`` [m] (0: h_min itself); an
+        adaptive tree's back-off (:mod:`kite_control.estimation.adaptive`)."""
+        if not (math.isfinite(margin_m) and margin_m >= 0.0):
+            raise ValueError(f'height margin must be a finite number >= 0, got {margin_m}')
+        self.height_margin = float(margin_m)
+
+    def _lbg(self, nlp) -> np.ndarray:
+        """``nlp``'s lower constraint bounds with the height rows raised by the margin."""
+        if self.height_margin == 0.0:
+            return nlp.lbg
+        lbg = np.array(nlp.lbg, dtype=float)
+        lbg[nlp.layout.g_height] += self.height_margin
+        return lbg
 
     def _violation(self, w: np.ndarray) -> float:
         """Largest height slack of a softened solution [m] (0 in the hard problem)."""
@@ -324,7 +341,7 @@ class EconomicNMPC:
         w0_full = np.concatenate([w0, np.zeros(nlp.lbw.size - w0.size)])
         t0 = time.perf_counter()
         sol = solver(x0=np.clip(w0_full, nlp.lbw, nlp.ubw), p=self._p(x0), lbx=nlp.lbw,
-                     ubx=nlp.ubw, lbg=nlp.lbg, ubg=nlp.ubg)
+                     ubx=nlp.ubw, lbg=self._lbg(nlp), ubg=nlp.ubg)
         elapsed = time.perf_counter() - t0
         self._note_solve(solver.stats(), elapsed)
         w = np.asarray(sol['x']).ravel()
