@@ -131,28 +131,44 @@ def adapted_branch_values(prior: np.ndarray, estimate: Mapping[str, Any] | None,
         return AdaptedTree(prior, False, 'estimate not confident yet')
     out = prior.copy()
     for i, (name, col) in enumerate(ADAPTED.items()):
-        value, std = estimate.get(name), estimate.get(f'{name}_std')
-        if not (isinstance(value, (int, float)) and isinstance(std, (int, float))
-                and np.isfinite(value) and np.isfinite(std) and std >= 0):
+        found = _value_and_std(estimate, name)
+        if found is None:
             return AdaptedTree(prior, False, f'estimate of {name} missing')
+        value, std = found
         lo0, hi0 = float(prior[:, col].min()), float(prior[:, col].max())
         if hi0 <= lo0:
             continue   # (not uncertain in this tree)
-        half = max(settings.k_sigma * float(std), settings.min_half_width[i])
-        lo, hi = max(lo0, float(value) - half), min(hi0, float(value) + half)
+        half = max(settings.k_sigma * std, settings.min_half_width[i])
+        lo, hi = max(lo0, value - half), min(hi0, value + half)
         if hi <= lo:
             return AdaptedTree(prior, False, f'estimate of {name} outside the prior box')
-        out[:, col] = lo + (prior[:, col] - lo0) / (hi0 - lo0) * (hi - lo)
+        out[:, col] = _mapped(prior[:, col], lo, hi)
     if settings.wind_margin is not None:
-        value, std = estimate.get('v0'), estimate.get('v0_std')
-        if not (isinstance(value, (int, float)) and isinstance(std, (int, float))
-                and np.isfinite(value) and np.isfinite(std) and std >= 0):
+        found = _value_and_std(estimate, 'v0')
+        if found is None:
             return AdaptedTree(prior, False, 'estimate of v0 missing')
+        value, std = found
         col = prior[:, WIND]
-        lo0, hi0 = float(col.min()), float(col.max())
-        half = max(settings.k_sigma * float(std), settings.wind_margin)
-        lo = max(min(lo0, float(value) - half), WIND_FLOOR)
-        hi = min(max(hi0, float(value) + half), PARAMETER_RANGES['v0'][1])
-        if hi0 > lo0:
-            out[:, WIND] = lo + (col - lo0) / (hi0 - lo0) * (hi - lo)
+        half = max(settings.k_sigma * std, settings.wind_margin)
+        lo = max(min(float(col.min()), value - half), WIND_FLOOR)
+        hi = min(max(float(col.max()), value + half), PARAMETER_RANGES['v0'][1])
+        if col.max() > col.min():
+            out[:, WIND] = _mapped(col, lo, hi)
     return AdaptedTree(out, True, 'adapted')
+
+
+def _value_and_std(estimate: Mapping[str, Any], name: str) -> tuple[float, float] | None:
+    """The estimate of ``name`` and its standard deviation, or None when either is
+    missing, not finite, or the deviation is negative."""
+    value, std = estimate.get(name), estimate.get(f'{name}_std')
+    if not (isinstance(value, (int, float)) and isinstance(std, (int, float))
+            and np.isfinite(value) and np.isfinite(std) and std >= 0):
+        return None
+    return float(value), float(std)
+
+
+def _mapped(col: np.ndarray, lo: float, hi: float) -> np.ndarray:
+    """A tree's values of one parameter mapped onto [lo, hi] (its lowest to lo, its
+    highest to hi; the column is not constant)."""
+    lo0, hi0 = float(col.min()), float(col.max())
+    return lo + (col - lo0) / (hi0 - lo0) * (hi - lo)

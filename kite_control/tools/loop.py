@@ -160,13 +160,13 @@ def validate(cfg: RunConfig) -> None:
     cfg.namespace = check_namespace(cfg.namespace)
     if cfg.estimator not in ESTIMATOR_MODES:
         raise SettingsError('estimator', cfg.estimator, f'one of {list(ESTIMATOR_MODES)}')
+    design = load_controller_settings(cfg.controller)
     if not cfg.controller_state:
-        cfg.controller_state = load_controller_settings(cfg.controller).state_source
+        cfg.controller_state = design.state_source
     if cfg.controller_state not in CONTROLLER_STATES:
         raise SettingsError('controller_state', cfg.controller_state,
                             f'one of {list(CONTROLLER_STATES)}')
-    if load_controller_settings(cfg.controller).adaptation is not None \
-            or cfg.controller_state == 'estimate':
+    if design.adaptation is not None or cfg.controller_state == 'estimate':
         cfg.estimator = 'on'   # an adaptive tree, or a controller on estimated states
     if cfg.auth not in AUTH_MODES:
         raise SettingsError('auth', cfg.auth, f"one of {list(AUTH_MODES)}")
@@ -174,7 +174,6 @@ def validate(cfg: RunConfig) -> None:
     check_real('compute_slowdown', cfg.compute_slowdown, 1.0, 100.0)
     check_real('heartbeat_max_s', cfg.heartbeat_max_s, 0.001, 1e5)
     from kite_control.design.factory import check_design
-    design = load_controller_settings(cfg.controller)
     check_design(design)
     if abs(design.Ts - cfg.Ts) > 1e-9:
         raise SettingsError('Ts', design.Ts, f"the plant's sample time {cfg.Ts:g} s: design "
