@@ -270,6 +270,10 @@ class EconomicNMPC:
             return 0.0
         return float(np.max(w[self._n_hard:], initial=0.0))
 
+    def _sol_violation(self, sol: dict) -> float:
+        """:meth:`_violation` of an IPOPT solution dict."""
+        return self._violation(np.asarray(sol['x']).ravel())
+
     def _softened(self, sol: dict, stats: dict, above: float = SOFT_VIOLATION_TOL_M) -> bool:
         w = np.asarray(sol['x']).ravel()
         return (bool(stats.get('success', False)) and bool(np.isfinite(w).all())
@@ -282,7 +286,7 @@ class EconomicNMPC:
         problem has no solution keeps about the same violation from step to step; one
         that grows is a plan falling into the wrong basin (the turn flipping step by
         step while the shortfall grows), which retries can still mend."""
-        v = self._violation(np.asarray(sol['x']).ravel())
+        v = self._sol_violation(sol)
         return v > COOLDOWN_BREAK_FACTOR * self._cooldown_violation + COOLDOWN_BREAK_M
 
     def _retry(self, x0: np.ndarray, sol: dict, stats: dict,
@@ -325,7 +329,7 @@ class EconomicNMPC:
                 continue
             if float(cand['f']) < float(best['f']) - 1e-9:
                 best, best_stats = cand, cand_stats
-            if self._violation(np.asarray(best['x']).ravel()) <= SOFT_VIOLATION_TOL_M:
+            if self._sol_violation(best) <= SOFT_VIOLATION_TOL_M:
                 break
         return best, best_stats, elapsed
 
@@ -400,7 +404,7 @@ class EconomicNMPC:
                 elapsed += more
                 if self._softened(sol, stats):
                     self._cooldown = self.retry_cooldown
-                    self._cooldown_violation = self._violation(np.asarray(sol['x']).ravel())
+                    self._cooldown_violation = self._sol_violation(sol)
         elif not self._softened(sol, stats):
             self._cooldown = 0
         status = str(stats.get('return_status', 'unknown'))
