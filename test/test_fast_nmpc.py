@@ -379,6 +379,32 @@ def test_a_background_plan_started_before_an_ipopt_fallback_is_never_merged_afte
     assert np.abs(np.array(inputs) - [r.u for r in r_ip]).max() < 1e-3
 
 
+def test_a_flown_ipopt_step_is_retried_after_a_background_solve_whose_retries_failed():
+    """The background solves (for predicted states) keep their own retry cooldown: one
+    whose retries all failed does not make the IPOPT step flown next skip its retries.
+    (Shared, it did: multistage_1_fast on the campaign's draw 4 flew +7.07 into a plan
+    9.41 m under h_min at sample 397, and went down to 92.83 m.)"""
+    fast = FastEconomicNMPC(nominal_desc(), FastNMPCOptions(**BACKGROUND, background_lead=2,
+                                                            tol_dynamics=1e-14),
+                            soft_weight=1.0, height='soft', retries=1, retry_cooldown=2)
+    ref = fast.reference
+    calls = []
+    retry = ref._retry
+    ref._retry = lambda *args: calls.append(len(calls)) or retry(*args)
+    assert fast.step(sinusoid_plant().reset().y).success
+    fast.prepare()
+    fast.background.wait()
+    low = np.radians([15.0, 0.0, 180.0])   # low and diving: no plan is robust
+    r_bg, _ = fast.background.solve_ahead(low, fast._guess.copy())
+    assert r_bg.infeasible and len(calls) == 1
+    assert fast.background.cooldown.left == 2 and ref.cooldown.left == 0
+    r = fast.step(low)   # every fast step misses tol_dynamics: IPOPT's step is flown
+    fast.close()
+    assert r.status.startswith('ipopt_fallback') and r.infeasible
+    assert len(calls) == 2 and ref.cooldown.left == 2
+    assert fast.background.cooldown.left == 2
+
+
 def hold_background(fast, seconds):
     """Every background solve of ``fast`` takes at least ``seconds`` longer."""
     solve = fast.background.solve_ahead

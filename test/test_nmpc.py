@@ -6,7 +6,7 @@ import pytest
 from kite_control.design.factory import build_controller, ocp_description
 from kite_control.design.settings import load_controller_settings
 from kite_control.ocp.transcription import shift_solution, trajectories
-from kite_control.solvers.nmpc import EconomicNMPC
+from kite_control.solvers.nmpc import EconomicNMPC, RetryCooldown
 from kite_plant.simulator import PlantSimulator
 from kite_plant.wind import ConstantWind
 
@@ -188,6 +188,25 @@ def test_a_step_much_worse_than_the_failed_retries_is_retried_in_the_cooldown():
     # Retried at 1; at 3 in the cooldown (81.4 > 2 * 22.8 + 1); then 4 and 5 skipped
     # (36 and 40 m short, within 2 * 81.4 + 1), 6 after the cooldown.
     assert calls == [1, 3, 6]
+
+
+def test_steps_of_another_sequence_keep_their_own_cooldown():
+    """A step given another sequence's cooldown (the fast path's solves for predicted
+    states) starts and spends that one: the flown steps' retries do not pause for it."""
+    ctrl = EconomicNMPC(ocp_description(load_controller_settings('standard_1')),
+                        soft_weight=1.0, height='soft', retries=1, retry_cooldown=2)
+    calls = []
+    retry = ctrl._retry
+    ctrl._retry = lambda *args: calls.append(len(calls)) or retry(*args)
+    assert ctrl.step(X_INIT).success
+    other = RetryCooldown()
+    assert ctrl.step(_infeasible_start(), cooldown=other).infeasible
+    assert len(calls) == 1 and other.left == 2 and other.violation_m > 1.0
+    assert ctrl.cooldown.left == 0
+    assert ctrl.step(_infeasible_start()).infeasible   # a flown step: retried
+    assert len(calls) == 2 and ctrl.cooldown.left == 2
+    assert ctrl.step(_infeasible_start(), cooldown=other).infeasible   # paused
+    assert len(calls) == 2 and other.left == 1
 
 
 def test_soft_height_needs_a_positive_weight():

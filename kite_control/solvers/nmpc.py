@@ -48,6 +48,19 @@ def empty_profile() -> dict:
     return {'solves': 0, 'iterations': 0, 'solve_s': 0.0, 'evaluation_s': 0.0}
 
 
+@dataclass
+class RetryCooldown:
+    """The retry cooldown of one sequence of steps (see :class:`EconomicNMPC`):
+    ``left`` softened steps to take without retries, begun by retries that all ended
+    ``violation_m`` [m] under h_min. A controller whose solver also plans for other
+    states than the flown ones (the fast path's background solves, at predicted
+    states) keeps one per sequence, so that the retries a flown step needs are not
+    skipped because a plan for another state had no robust solution."""
+
+    left: int = 0
+    violation_m: float = 0.0
+
+
 @dataclass(frozen=True)
 class IpoptOptions:
     """IPOPT settings: ``tol``, ``max_iter`` per step (``first_max_iter`` for the cold
@@ -156,8 +169,8 @@ class EconomicNMPC:
         self.retries = retries
         self.retry_above_m = retry_above_m
         self.retry_cooldown = retry_cooldown
-        self._cooldown = 0   # softened steps left to take without retries
-        self._cooldown_violation = 0.0   # [m] where the retries that began it ended
+        #: The flown steps' retry cooldown (``step(..., cooldown=)`` for another sequence).
+        self.cooldown = RetryCooldown()
         self.soft_weight = soft_weight
         self._soft = None
         self.ipopt = ipopt or IpoptOptions()
@@ -214,7 +227,7 @@ class EconomicNMPC:
     def reset(self) -> None:
         self._w = None
         self._plan = None
-        self._cooldown = 0
+        self.cooldown = RetryCooldown()
 
     def _solve(self, x0: np.ndarray, w0: np.ndarray, first: bool):
         solver = self._solver
@@ -279,7 +292,7 @@ class EconomicNMPC:
         return (bool(stats.get('success', False)) and bool(np.isfinite(w).all())
                 and self._violation(w) > above)
 
-    def _worsened(self, sol: dict) -> bool:
+    def _worsened(self, sol: dict, cooldown: RetryCooldown) -> bool:
         """Whether a softened step in a cooldown stretch violates h_min by more than
         :data:`COOLDOWN_BREAK_FACTOR` times the violation its retries last ended at, plus
         :data:`COOLDOWN_BREAK_M`: then it is retried anyway. A stretch where the robust
@@ -287,7 +300,7 @@ class EconomicNMPC:
         that grows is a plan falling into the wrong basin (the turn flipping step by
         step while the shortfall grows), which retries can still mend."""
         v = self._sol_violation(sol)
-        return v > COOLDOWN_BREAK_FACTOR * self._cooldown_violation + COOLDOWN_BREAK_M
+        return v > COOLDOWN_BREAK_FACTOR * cooldown.violation_m + COOLDOWN_BREAK_M
 
     def _retry(self, x0: np.ndarray, sol: dict, stats: dict,
                start: np.ndarray | None = None) -> tuple[dict, dict, float]:
@@ -363,10 +376,13 @@ class EconomicNMPC:
             return constant_guess(self.nlp, x0), r.solve_time_s
         return tree_guess_from(self.nlp, nominal.nlp, nominal._w), r.solve_time_s
 
-    def step(self, x0, guess: np.ndarray | None = None) -> StepResult:
+    def step(self, x0, guess: np.ndarray | None = None,
+             cooldown: RetryCooldown | None = None) -> StepResult:
         """One NMPC step at the measured state ``x0``. ``guess``: a primal point of
         this NLP (e.g. another solver's plan) to start from instead of the shifted last
-        solution; the retries and the fallback work as without it."""
+        solution; the retries and the fallback work as without it. ``cooldown``: the
+        retry cooldown of the sequence this step belongs to (default :attr:`cooldown`,
+        the flown steps')."""
         x0 = np.asarray(x0, dtype=float).ravel()
         if x0.shape != (3,) or not np.isfinite(x0).all():
             raise ValueError(f"state must be 3 finite numbers [theta, phi, psi], got {x0}")
@@ -375,6 +391,7 @@ class EconomicNMPC:
             if guess.shape != self.nlp.lbw.shape or not np.isfinite(guess).all():
                 raise ValueError(f"guess must be {self.nlp.lbw.size} finite numbers, "
                                  f"got shape {guess.shape}")
+        cd = self.cooldown if cooldown is None else cooldown
         first = self._w is None and guess is None
         elapsed = 0.0
         self._profile = empty_profile()
@@ -396,17 +413,17 @@ class EconomicNMPC:
             elapsed += more
         if (not first and self.height == 'soft' and self.retries > 0
                 and self._softened(sol, stats, max(self.retry_above_m, SOFT_VIOLATION_TOL_M))):
-            if self._cooldown > 0 and not self._worsened(sol):
-                self._cooldown -= 1
+            if cd.left > 0 and not self._worsened(sol, cd):
+                cd.left -= 1
             else:
                 sol, stats, more = self._retry(x0, sol, stats,
                                                None if guess is None else w0)
                 elapsed += more
                 if self._softened(sol, stats):
-                    self._cooldown = self.retry_cooldown
-                    self._cooldown_violation = self._sol_violation(sol)
+                    cd.left = self.retry_cooldown
+                    cd.violation_m = self._sol_violation(sol)
         elif not self._softened(sol, stats):
-            self._cooldown = 0
+            cd.left = 0
         status = str(stats.get('return_status', 'unknown'))
         iterations = int(stats.get('iter_count', -1))
         w = np.asarray(sol['x']).ravel()

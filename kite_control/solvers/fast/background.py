@@ -24,7 +24,7 @@ from kite_control.solvers.fast.bridge import IpoptBridge
 from kite_control.solvers.fast.options import FastNMPCOptions
 from kite_control.solvers.fast.sqp import Workspace
 from kite_control.solvers.fast.treemaps import Iterate
-from kite_control.solvers.nmpc import StepResult
+from kite_control.solvers.nmpc import RetryCooldown, StepResult
 
 
 def background_counts() -> dict:
@@ -76,7 +76,10 @@ class BackgroundPlanner:
     ``bridge``: the IPOPT controller (only the thread touches it while a solve runs) and
     its NLP <-> tree conversions; ``workspace``: the caller's (for shifting
     and merging); ``make_workspace``: builds the thread's own, at its first polish.
-    ``job``: the solve queued (running or finished), ``stats``: ``background_counts()``.
+    ``job``: the solve queued (running or finished), ``stats``: ``background_counts()``;
+    ``cooldown``: the reference controller's retry cooldown of the solves for predicted
+    states (the flown IPOPT steps keep their own: one that follows a background solve
+    whose retries all failed is still retried).
     """
 
     def __init__(self, options: FastNMPCOptions, realtime: bool, Ts: float, N: int,
@@ -88,6 +91,7 @@ class BackgroundPlanner:
         self._thread_ws: Workspace | None = None   # the background thread's, made there
         self.job: BackgroundSolve | None = None
         self.stats = background_counts()
+        self.cooldown = RetryCooldown()
         #: The slow-computer emulation of the background solves (1 = off).
         self.slowdown = 1.0
 
@@ -177,10 +181,15 @@ class BackgroundPlanner:
         predicted state, warm-started from the plan (converted to the collocation NLP
         here; the reference shifts it once more itself), and its solution made
         shooting-consistent there by ``polish_iter`` SQP iterations (in the thread's own
-        workspace); only this thread touches the reference controller while a job runs."""
+        workspace); only this thread touches the reference controller while a job runs.
+        Its retries pause by the planner's own :attr:`cooldown`: with one shared with the
+        flown steps, multistage_1_fast on the campaign's draw 4 (lock-step) skipped the
+        retries of the IPOPT step it flew at sample 397, where a background solve's had
+        just failed, and flew +7.07 into a plan 9.41 m under h_min; the kite went down
+        to 92.83 m."""
         ref = self.bridge.reference
         ref._w, ref._plan = self.bridge.to_w(plan), None
-        r = ref.step(x_target)
+        r = ref.step(x_target, cooldown=self.cooldown)
         solved = self.bridge.solved_plan(r)
         o = self.options
         if solved is not None and o.polish_iter:

@@ -63,7 +63,7 @@ from kite_control.solvers.fast.shooting import (THETA_FLOOR, Evaluator,
                                                 build_shooting_functions)
 from kite_control.solvers.fast.sqp import Feedback, Workspace
 from kite_control.solvers.fast.treemaps import Iterate, TreeMaps
-from kite_control.solvers.nmpc import StepResult
+from kite_control.solvers.nmpc import RetryCooldown, StepResult
 from kite_plant.params import SettingsError, check_int
 
 __all__ = ['FastEconomicNMPC', 'FastNMPCOptions', 'THETA_FLOOR']
@@ -205,6 +205,7 @@ class FastEconomicNMPC:
     def reset(self) -> None:
         self.close()   # the reference controller is the background solve's until it ends
         self.reference.reset()
+        self.background.cooldown = RetryCooldown()
         self._it = None
         self._guess = None
         self._guess_linearised = True
@@ -369,7 +370,8 @@ class FastEconomicNMPC:
         """The reference IPOPT controller's step at the predicted initial state (its own
         warm start, height handling and retries); its plan, made shooting-consistent at
         ``x_pred``, replaces ``it`` when the solve succeeded and it can be linearised."""
-        r = self.reference.step(x_pred)
+        # (A solve for a predicted state, as the background solves are: their cooldown.)
+        r = self.reference.step(x_pred, cooldown=self.background.cooldown)
         self.advanced_step_status = r.status
         new = self.bridge.solved_plan(r)
         if new is None:
