@@ -39,21 +39,29 @@ def _result(proc, out: Path):
     return finish_run(proc, out, 900), read_run(out / 'bag')
 
 
+#: The slowed run: each step takes SLOWDOWN times its solve, against a command timeout
+#: of TIMEOUT_S. At 2x a quiet machine's multistage_1 steps (0.15 s median over the 20
+#: samples, 2026-12-24) stayed under the 0.5 s timeout, and the run tested nothing.
+SLOWDOWN, TIMEOUT_S = 4.0, 0.5
+
+
 def test_a_slow_controller_in_lockstep_gives_the_unhindered_run_to_the_last_digit(tmp_path):
     # Both at once (each on its own domain): the load they put on each other is one more
     # thing a lock-step run must not depend on.
     procs = (_start(tmp_path, 'unhindered'),
-             _start(tmp_path, 'slowed', '--compute-slowdown', '2', '--command-timeout', '0.5'))
+             _start(tmp_path, 'slowed', '--compute-slowdown', str(SLOWDOWN),
+                    '--command-timeout', str(TIMEOUT_S)))
     (fast, fast_rec), (slow, slow_rec) = (_result(p, tmp_path / n)
                                           for p, n in zip(procs, ('unhindered', 'slowed')))
-    # Most steps took longer than the 0.5 s timeout (twice their solve), and none timed
+    # Most steps took longer than the timeout (SLOWDOWN times their solve), and none timed
     # out. The plant counts a wait the heartbeats kept going when it polls past the
     # timeout: at least every step after the cold start (its own start-up timeout) that
     # took longer than the timeout plus a poll period. (How many depends on the
     # machine's speed: 5 of 19 on a quiet one.)
     solve = np.asarray(slow_rec.controller_status['solve_time_s'], float)
-    long_steps = int(np.count_nonzero(2 * solve[1:] > 0.5 + POLL_S['lockstep'] + 0.05))
-    assert np.median(solve) * 2 > 0.5 and long_steps >= 2
+    long_steps = int(np.count_nonzero(SLOWDOWN * solve[1:]
+                                      > TIMEOUT_S + POLL_S['lockstep'] + 0.05))
+    assert np.median(solve) * SLOWDOWN > TIMEOUT_S and long_steps >= 2
     assert slow['command_timeouts'] == 0 and slow['heartbeat_waits'] >= long_steps
     assert slow['steps'] == fast['steps'] == 20
     u_fast = np.asarray(fast_rec.plant_status['u_applied'], float)
