@@ -135,6 +135,9 @@ def killed_recorder_run(tmp_path_factory):
     from kite_control.bags.recover import recover
     from kite_control.tools.loop import ClosedLoop, RunConfig
     out = tmp_path_factory.mktemp('loss') / 'run'
+    # The controller is paused while the new recorders start (each start waits for its
+    # node to be ready): the plant waits for its command meanwhile, so the flight cannot
+    # end before they record. The command timeout (30 s) outlasts the pause.
     loop = ClosedLoop(RunConfig(controller='standard_1', out=out, duration=60.0, quiet=True,
                                 plot=False))
     bags = {'durable': out / 'bag_durable', 'volatile': out / 'bag_volatile'}
@@ -161,9 +164,16 @@ def killed_recorder_run(tmp_path_factory):
         elif state['killed'] and not state['restarted'] \
                 and time.monotonic() - state['killed'] > 2.0:
             state['restarted'] = time.monotonic()
-            loop.start_node('recorder_2', loop.recorder_params(bags['durable'], 'recorder_2'))
-            loop.start_node('recorder_3', volatile)
-            state['ready_s'] = time.monotonic() - state['restarted']
+            controller = loop.procs['controller']
+            controller.signal(signal.SIGSTOP)
+            try:
+                loop.start_node('recorder_2',
+                                loop.recorder_params(bags['durable'], 'recorder_2'))
+                loop.start_node('recorder_3', volatile)
+                state['ready_s'] = time.monotonic() - state['restarted']
+                time.sleep(1.0)   # for their subscriptions to match the publishers
+            finally:
+                controller.signal(signal.SIGCONT)
     loop.run(tick)
     assert not loop.errors, loop.errors
     assert state['restarted'], 'the run ended before the recorders were restarted'
@@ -198,6 +208,7 @@ def test_a_recorder_without_history_leaves_a_hole_that_is_reported(killed_record
     loop, bags, _, _ = killed_recorder_run
     from kite_control.tools.run import run_summary
     first, third = read_run(loop.bag), read_run(bags['volatile'])
+    assert len(third.state.t) > 0, 'the recorder started late recorded no state'
     gaps = recording_gaps([first, third], loop.cfg.Ts, loop.steps)
     g = gaps.topics[T.STATE]
     assert g.missing_samples > 0 and len(g.ranges) == 1
