@@ -184,6 +184,54 @@ def test_a_campaign_plan_flies_every_draw_paired_with_limits_and_realtime_twins(
     assert '--estimator' not in a and 'estimator' not in plain_lock[0][1].config()
 
 
+def test_a_slowed_twin_flies_the_real_time_draws_again_beside_its_unslowed_twin():
+    """``--slowed multistage_1_fast=4``: each real-time draw once more with the controller
+    slowed 4x, right after its unslowed twin; its own label, paired with that twin."""
+    import argparse
+
+    from kite_control.experiments.campaign_report import variant_base
+    from kite_control.experiments.campaign_study import plan_from_args
+    from kite_plant.params import SettingsError
+
+    def args(**kw):
+        base = dict(controllers='standard_1,multistage_1_fast', realtime='multistage_1_fast',
+                    draws=3, seed=5, outside=0.0, noise_std=[0.0] * 3, drift_E0=0.0,
+                    drift_c_tilde=0.0, duration=20.0, monitor='gate', estimator='off',
+                    limit=[], slowed=['multistage_1_fast=4'])
+        return argparse.Namespace(**{**base, **kw})
+
+    plan, _ = plan_from_args(args(limit=['multistage_1_fast@realtime_4x=2']))
+    lock, real = plan.runs()
+    assert len(lock) == 6
+    assert [(d, r.run_id) for d, r in real] == [
+        ('draw0000', 'multistage_1_fast-realtime__draw0000'),
+        ('draw0000', 'multistage_1_fast-realtime-4x__draw0000'),
+        ('draw0001', 'multistage_1_fast-realtime__draw0001'),
+        ('draw0001', 'multistage_1_fast-realtime-4x__draw0001'),
+        ('draw0002', 'multistage_1_fast-realtime__draw0002')]
+    tmp = Path('/nonexistent')
+    slow, fast = real[1][1], real[0][1]
+    a = slow.argv(tmp)
+    assert a[a.index('--compute-slowdown') + 1] == '4.0' and a[a.index('--clock') + 1] == 'realtime'
+    assert '--compute-slowdown' not in fast.argv(tmp)
+    assert slow.config()['compute_slowdown'] == 4.0 and 'compute_slowdown' not in fast.config()
+    # the rest of the run is its unslowed twin's
+    assert {k: v for k, v in slow.config().items() if k not in ('run_id', 'compute_slowdown')} \
+        == {k: v for k, v in fast.config().items() if k != 'run_id'}
+    assert plan.labels[-1] == 'multistage_1_fast@realtime_4x'
+    assert variant_base(plan.labels[-1], plan.labels) == 'multistage_1_fast@realtime'
+    # a real-time twin takes its design's limit; a slowed twin its real-time twin's
+    plan, _ = plan_from_args(args(limit=['multistage_1_fast=1']))
+    assert [r.run_id for _, r in plan.runs()[1]] == [
+        'multistage_1_fast-realtime__draw0000', 'multistage_1_fast-realtime-4x__draw0000']
+    for bad in (['standard_1=4'], ['multistage_1_fast=1'], ['multistage_1_fast=200'],
+                ['multistage_1_fast=fast']):
+        with pytest.raises(SettingsError, match='slowed.*--realtime'):
+            plan_from_args(args(slowed=bad))
+    with pytest.raises(SettingsError, match='limit'):
+        plan_from_args(args(limit=['multistage_1_fast@realtime_2x=1']))
+
+
 def test_a_drifting_campaign_flies_the_same_draws_with_the_drift_in_every_run(tmp_path):
     from kite_control.experiments.campaign_study import CampaignPlan
     from kite_plant.params import SettingsError

@@ -5,7 +5,9 @@ The draws (:func:`~kite_control.experiments.campaign.draw_campaign`) go to
 flies every draw in lock-step (``--limit NAME=K``: that controller only the first K
 draws), and each controller listed under ``--realtime`` flies them once more on the wall
 clock, one run at a time, after the lock-step runs (a real-time run measures the
-machine, so it gets the machine alone). The runs live in ``DIR/runs`` and are resumed
+machine, so it gets the machine alone); ``--slowed NAME=F`` flies a real-time design's
+runs once more with its controller slowed F times (``kite-run --compute-slowdown``, as on
+an F times slower computer), each beside its unslowed twin. The runs live in ``DIR/runs`` and are resumed
 like every study's; ``campaign.json``, ``.csv``, ``.md`` and the figures are written from
 the runs finished so far at the end of every invocation (also after Ctrl-C).
 """
@@ -29,12 +31,23 @@ from kite_plant.params import SettingsError
 
 #: How a real-time run is named beside its lock-step twin (``multistage_1_fast@realtime``).
 REALTIME_SUFFIX = '@realtime'
+#: The allowed slowdown factors of ``--slowed`` (kite-run's ``--compute-slowdown``).
+SLOWDOWN_RANGE = (1.0, 100.0)
+
+
+def slowed_label(controller: str, factor: float) -> str:
+    """How a slowed real-time run is named: ``multistage_1_fast@realtime_4x`` (a variant
+    of ``multistage_1_fast@realtime``, so the report pairs the two)."""
+    return f'{controller}{REALTIME_SUFFIX}_{factor:g}x'
 
 
 @dataclass(frozen=True)
 class CampaignPlan:
     """What a campaign flies: ``draws`` by ``controllers`` (lock-step), the ``realtime``
-    ones again on the wall clock, ``limits`` (controller -> first K draws only)."""
+    ones again on the wall clock, the ``slowed`` ones (design -> slowdown factor) once
+    more on the wall clock with their controller slowed, ``limits`` (label -> first K
+    draws only; a real-time twin takes its design's limit unless it has its own, a
+    slowed twin its real-time twin's)."""
 
     draws: list[Draw]
     controllers: list[str]
@@ -44,11 +57,21 @@ class CampaignPlan:
     monitor: str = 'observe'
     seed: int = 0
     estimator: str = 'off'
+    slowed: dict[str, float] = field(default_factory=dict)
 
     @property
     def labels(self) -> list[str]:
-        """Every controller of the report: the lock-step ones, then the real-time ones."""
-        return list(self.controllers) + [c + REALTIME_SUFFIX for c in self.realtime]
+        """Every controller of the report: the lock-step ones, then the real-time ones,
+        then the slowed real-time ones."""
+        return (list(self.controllers) + [c + REALTIME_SUFFIX for c in self.realtime]
+                + [slowed_label(c, f) for c, f in self.slowed.items()])
+
+    def _limit(self, *labels: str) -> int:
+        """The first of ``labels`` with a limit gives it (all draws without one)."""
+        for label in labels:
+            if label in self.limits:
+                return self.limits[label]
+        return len(self.draws)
 
     def runs(self) -> tuple[list[tuple[str, StudyRun]], list[tuple[str, StudyRun]]]:
         """(lock-step runs, real-time runs), each as (draw id, run), draw by draw: every
@@ -57,22 +80,52 @@ class CampaignPlan:
         for i, draw in enumerate(self.draws):
             case = draw.case()
             for c in self.controllers:
-                if i < self.limits.get(c, len(self.draws)):
-                    (r,) = grid_runs([c], [case], self.duration, {}, self.monitor,
-                                     self.estimator)
-                    lock.append((draw.id, r))
+                if i < self._limit(c):
+                    lock.append((draw.id, self._run(c, case)))
             for c in self.realtime:
-                if i < self.limits.get(c, len(self.draws)):
-                    (r,) = grid_runs([c], [case], self.duration, {}, self.monitor,
-                                     self.estimator)
+                if i < self._limit(c + REALTIME_SUFFIX, c):
+                    real.append((draw.id, self._run(c, case, REALTIME_SUFFIX)))
+            for c, factor in self.slowed.items():
+                if i < self._limit(slowed_label(c, factor), c + REALTIME_SUFFIX, c):
                     real.append((draw.id, dataclasses.replace(
-                        r, clock='realtime', run_id=r.run_id.replace(
-                            '__', REALTIME_SUFFIX.replace('@', '-') + '__', 1))))
+                        self._run(c, case, slowed_label(c, factor)[len(c):]),
+                        compute_slowdown=float(factor))))
         return lock, real
+
+    def _run(self, controller: str, case: dict, suffix: str = '') -> StudyRun:
+        """``controller``'s run of ``case``; with a suffix (``@realtime``...) on the wall
+        clock, its run id ``controller-realtime...__draw...``."""
+        (r,) = grid_runs([controller], [case], self.duration, {}, self.monitor,
+                         self.estimator)
+        if not suffix:
+            return r
+        return dataclasses.replace(r, clock='realtime', run_id=r.run_id.replace(
+            '__', suffix.replace('@', '-').replace('_', '-') + '__', 1))
+
+
+def parse_slowed(items: Sequence[str], realtime: Sequence[str]) -> dict[str, float]:
+    """``--slowed multistage_1_fast=4``: a ``--realtime`` design flies its real-time runs
+    once more with its controller slowed F times."""
+    slowed = {}
+    low, high = SLOWDOWN_RANGE
+    allowed = f'NAME=F with NAME one of --realtime {list(realtime)} and {low:g} < F <= {high:g}'
+    for item in items:
+        name, _, f = item.partition('=')
+        if name not in realtime:
+            raise SettingsError('slowed', item, allowed)
+        try:
+            factor = float(f)
+        except ValueError:
+            raise SettingsError('slowed', item, allowed) from None
+        if not low < factor <= high:
+            raise SettingsError('slowed', item, allowed)
+        slowed[name] = factor
+    return slowed
 
 
 def parse_limits(items: Sequence[str], controllers: Sequence[str]) -> dict[str, int]:
-    """``--limit multistage_2=20``: a listed controller flies only the first K draws."""
+    """``--limit multistage_2=20``: a listed controller (or a real-time or slowed twin's
+    label, ``multistage_1_fast@realtime_4x``) flies only the first K draws."""
     limits = {}
     for item in items:
         name, _, k = item.partition('=')
@@ -112,6 +165,8 @@ def run_campaign(out: Path, plan: CampaignPlan, jobs: int, reference: str = 'sta
     grid = grid_file(plan.draws, plan.controllers, plan.duration, plan.seed)
     grid['campaign'].update(outside_share=outside, limits=plan.limits,
                             realtime=list(plan.realtime))
+    if plan.slowed:
+        grid['campaign']['slowed'] = dict(plan.slowed)
     _check_same_draws(out / 'draws.yaml', grid)
     (out / 'draws.yaml').write_text(yaml.safe_dump(grid, sort_keys=False))
     lock, real = plan.runs()
@@ -141,13 +196,17 @@ def _report(out: Path, plan: CampaignPlan, lock, real, reference: str, outside: 
     for (draw_id, run), summary in zip(pairs, summaries):
         if summary.get('pending'):
             continue
-        label = run.controller + (REALTIME_SUFFIX if run.clock == 'realtime' else '')
+        label = run.controller
+        if run.compute_slowdown != 1.0:
+            label = slowed_label(run.controller, run.compute_slowdown)
+        elif run.clock == 'realtime':
+            label += REALTIME_SUFFIX
         results[(draw_id, label)] = summary
         run_wall += float(summary.get('wall_time_s') or 0.0)
     planned = len(pairs)
     meta = {'seed': plan.seed, 'draws': len(plan.draws), 'duration_s': plan.duration,
             'outside_share': outside, 'monitor': plan.monitor, 'estimator': plan.estimator,
-            'limits': plan.limits,
+            'limits': plan.limits, **({'slowed': plan.slowed} if plan.slowed else {}),
             'runs_planned': planned, 'runs_finished': len(results),
             'wall_time_this_invocation_s': round(wall_s, 1),
             'run_wall_time_sum_s': round(run_wall, 1)}
@@ -169,9 +228,10 @@ def plan_from_args(args) -> tuple[CampaignPlan, float]:
                           noise_std_deg=args.noise_std,
                           drift={'E0_rate': args.drift_E0, 'c_tilde_rate': args.drift_c_tilde})
     plan = CampaignPlan(draws=draws, controllers=controllers, realtime=realtime,
-                        limits=parse_limits(args.limit or [], controllers),
                         duration=args.duration, monitor=args.monitor, seed=args.seed,
-                        estimator=args.estimator)
+                        estimator=args.estimator,
+                        slowed=parse_slowed(getattr(args, 'slowed', None) or [], realtime))
+    plan = dataclasses.replace(plan, limits=parse_limits(args.limit or [], plan.labels))
     return plan, args.outside
 
 

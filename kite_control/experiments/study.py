@@ -73,6 +73,9 @@ class StudyRun:
     estimator: str = 'off'
     #: Linear drift of the true plant [1/s]: ``E0_rate``, ``c_tilde_rate`` (none by default).
     drift: dict = field(default_factory=dict)
+    #: The slow-computer emulation (kite-run --compute-slowdown): the controller's every
+    #: step takes this many times its compute time (1: off).
+    compute_slowdown: float = 1.0
 
     def argv(self, out: Path) -> list[str]:
         a = ['--controller', self.controller, '--out', str(out), '--duration', str(self.duration),
@@ -104,6 +107,8 @@ class StudyRun:
             a += ['--clock', self.clock]
         if self.estimator != 'off':
             a += ['--estimator', self.estimator]
+        if self.compute_slowdown != 1.0:
+            a += ['--compute-slowdown', str(self.compute_slowdown)]
         if monitor_supported():
             a += ['--monitor', self.monitor]
         return a
@@ -121,7 +126,7 @@ class StudyRun:
 
 #: The StudyRun fields added after the first studies, with their defaults.
 _LATER_DEFAULTS = {'noise_std_deg': (0.0, 0.0, 0.0), 'noise_seed': 0, 'clock': 'lockstep',
-                   'estimator': 'off', 'drift': {}}
+                   'estimator': 'off', 'drift': {}, 'compute_slowdown': 1.0}
 
 
 def recorded_code(run_dir: Path) -> dict | None:

@@ -74,8 +74,13 @@ def main(argv: list[str] | None = None) -> None:
     c.add_argument('--realtime', default='',
                    help='comma-separated designs of --controllers that also fly every draw on '
                         'the wall clock (one run at a time, after the lock-step runs)')
+    c.add_argument('--slowed', action='append', metavar='NAME=F',
+                   help='a --realtime design flies its real-time runs once more with its '
+                        'controller slowed F times, as on an F times slower computer '
+                        '(kite-run --compute-slowdown; label NAME@realtime_Fx; repeatable)')
     c.add_argument('--limit', action='append', metavar='NAME=K',
-                   help='controller NAME flies only the first K draws (repeatable)')
+                   help='controller NAME (or a twin: NAME@realtime, NAME@realtime_Fx) flies '
+                        'only the first K draws (repeatable)')
     c.add_argument('--reference', default='standard_1',
                    help='the controller the paired thrust differences are taken to')
     c.add_argument('--duration', type=float, default=150.0, help='run length [s] (default 150)')
