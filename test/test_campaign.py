@@ -194,10 +194,11 @@ def test_a_slowed_twin_flies_the_real_time_draws_again_beside_its_unslowed_twin(
     from kite_plant.params import SettingsError
 
     def args(**kw):
-        base = dict(controllers='standard_1,multistage_1_fast', realtime='multistage_1_fast',
-                    draws=3, seed=5, outside=0.0, noise_std=[0.0] * 3, drift_E0=0.0,
-                    drift_c_tilde=0.0, duration=20.0, monitor='gate', estimator='off',
-                    limit=[], slowed=['multistage_1_fast=4'])
+        base = {'controllers': 'standard_1,multistage_1_fast',
+                'realtime': 'multistage_1_fast', 'draws': 3, 'seed': 5, 'outside': 0.0,
+                'noise_std': [0.0] * 3, 'drift_E0': 0.0, 'drift_c_tilde': 0.0,
+                'duration': 20.0, 'monitor': 'gate', 'estimator': 'off', 'limit': [],
+                'slowed': ['multistage_1_fast=4']}
         return argparse.Namespace(**{**base, **kw})
 
     plan, _ = plan_from_args(args(limit=['multistage_1_fast@realtime_4x=2']))
@@ -212,7 +213,8 @@ def test_a_slowed_twin_flies_the_real_time_draws_again_beside_its_unslowed_twin(
     tmp = Path('/nonexistent')
     slow, fast = real[1][1], real[0][1]
     a = slow.argv(tmp)
-    assert a[a.index('--compute-slowdown') + 1] == '4.0' and a[a.index('--clock') + 1] == 'realtime'
+    assert a[a.index('--compute-slowdown') + 1] == '4.0'
+    assert a[a.index('--clock') + 1] == 'realtime'
     assert '--compute-slowdown' not in fast.argv(tmp)
     assert slow.config()['compute_slowdown'] == 4.0 and 'compute_slowdown' not in fast.config()
     # the rest of the run is its unslowed twin's

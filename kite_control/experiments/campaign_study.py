@@ -5,11 +5,12 @@ The draws (:func:`~kite_control.experiments.campaign.draw_campaign`) go to
 flies every draw in lock-step (``--limit NAME=K``: that controller only the first K
 draws), and each controller listed under ``--realtime`` flies them once more on the wall
 clock, one run at a time, after the lock-step runs (a real-time run measures the
-machine, so it gets the machine alone); ``--slowed NAME=F`` flies a real-time design's
-runs once more with its controller slowed F times (``kite-run --compute-slowdown``, as on
-an F times slower computer), each beside its unslowed twin. The runs live in ``DIR/runs`` and are resumed
-like every study's; ``campaign.json``, ``.csv``, ``.md`` and the figures are written from
-the runs finished so far at the end of every invocation (also after Ctrl-C).
+machine, so it gets the machine alone); ``--slowed NAME=F`` flies a real-time
+design's runs once more with its controller slowed F times (``kite-run
+--compute-slowdown``, as on an F times slower computer), each beside its unslowed twin.
+The runs live in ``DIR/runs`` and are resumed like every study's; ``campaign.json``,
+``.csv``, ``.md`` and the figures are written from the runs finished so far at the end of
+every invocation (also after Ctrl-C).
 """
 
 from __future__ import annotations
