@@ -36,10 +36,15 @@ REALTIME_SUFFIX = '@realtime'
 SLOWDOWN_RANGE = (1.0, 100.0)
 
 
+def slowed_suffix(factor: float) -> str:
+    """How a slowed real-time run is named after its design: ``@realtime_4x``, so that
+    ``multistage_1_fast@realtime_4x`` is a variant of ``multistage_1_fast@realtime``
+    and the report pairs the two."""
+    return f'{REALTIME_SUFFIX}_{factor:g}x'
+
+
 def slowed_label(controller: str, factor: float) -> str:
-    """How a slowed real-time run is named: ``multistage_1_fast@realtime_4x`` (a variant
-    of ``multistage_1_fast@realtime``, so the report pairs the two)."""
-    return f'{controller}{REALTIME_SUFFIX}_{factor:g}x'
+    return controller + slowed_suffix(factor)
 
 
 @dataclass(frozen=True)
@@ -89,7 +94,7 @@ class CampaignPlan:
             for c, factor in self.slowed.items():
                 if i < self._limit(slowed_label(c, factor), c + REALTIME_SUFFIX, c):
                     real.append((draw.id, dataclasses.replace(
-                        self._run(c, case, slowed_label(c, factor)[len(c):]),
+                        self._run(c, case, slowed_suffix(factor)),
                         compute_slowdown=float(factor))))
         return lock, real
 
@@ -231,7 +236,7 @@ def plan_from_args(args) -> tuple[CampaignPlan, float]:
     plan = CampaignPlan(draws=draws, controllers=controllers, realtime=realtime,
                         duration=args.duration, monitor=args.monitor, seed=args.seed,
                         estimator=args.estimator,
-                        slowed=parse_slowed(getattr(args, 'slowed', None) or [], realtime))
+                        slowed=parse_slowed(args.slowed or [], realtime))
     plan = dataclasses.replace(plan, limits=parse_limits(args.limit or [], plan.labels))
     return plan, args.outside
 
