@@ -133,6 +133,7 @@ def killed_recorder_run(tmp_path_factory):
     recorder is SIGKILLed at t = 6 s; 2 s of wall time later a durable recorder
     (``recorder_2``) and a volatile one (``recorder_3``, ``durable: false``) start."""
     from kite_control.bags.recover import recover
+    from kite_control.nodes.recorder_node import MATCHED_TEXT
     from kite_control.tools.loop import ClosedLoop, RunConfig
     out = tmp_path_factory.mktemp('loss') / 'run'
     # The controller is paused while the new recorders start (each start waits for its
@@ -167,16 +168,30 @@ def killed_recorder_run(tmp_path_factory):
             controller = loop.procs['controller']
             controller.signal(signal.SIGSTOP)
             try:
-                loop.start_node('recorder_2',
-                                loop.recorder_params(bags['durable'], 'recorder_2'))
-                loop.start_node('recorder_3', volatile)
+                started = [loop.start_node('recorder_2',
+                                           loop.recorder_params(bags['durable'], 'recorder_2')),
+                           loop.start_node('recorder_3', volatile)]
                 state['ready_s'] = time.monotonic() - state['restarted']
-                time.sleep(1.0)   # for their subscriptions to match the publishers
+                # Discovery of the busy plant can outlast the rest of the flight (seen on
+                # 2 loaded cores): resume once both recorders receive from every publisher
+                # of the plant and the monitor.
+                t_end = time.monotonic() + 20.0
+                for proc in started:
+                    for topic in (*PLANT_TOPICS, T.STEERING_CMD, T.MONITOR_STATUS):
+                        proc.wait_for_line(f'{topic}: {MATCHED_TEXT}',
+                                           max(0.0, t_end - time.monotonic()))
+                state['matched_s'] = time.monotonic() - state['restarted']
+                state['unmatched'] = [
+                    f'{proc.name} {topic}' for proc in started
+                    for topic in (*PLANT_TOPICS, T.STEERING_CMD, T.MONITOR_STATUS)
+                    if not any(f'{topic}: {MATCHED_TEXT}' in line for line in proc.lines)]
+                time.sleep(0.5)   # for the publishers to match them too
             finally:
                 controller.signal(signal.SIGCONT)
     loop.run(tick)
     assert not loop.errors, loop.errors
     assert state['restarted'], 'the run ended before the recorders were restarted'
+    assert not state['unmatched'], f"not matched within 20 s: {state['unmatched']}"
     report = recover(loop.bag)
     return loop, bags, report, state
 

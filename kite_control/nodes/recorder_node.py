@@ -6,8 +6,9 @@ outside the topic table), ``max_chunk_seconds`` (crash-loss bound [s], default 1
 ``durable`` (default true: subscribe transient-local, :data:`kite_plant.ros.qos.RECORDER_QOS`,
 so that a recorder started late, e.g. after a crash, receives from each transient-local
 publisher's history what it missed; false: volatile, only what is published from now on),
-``use_sim_time``. ``main`` prints ``kite_recorder ready`` to stdout once subscribed;
-SIGINT and SIGTERM close the bag with its metadata.
+``use_sim_time``. ``main`` prints ``kite_recorder ready`` to stdout once subscribed,
+and each topic's first matched publisher is logged (``/kite/state: matched a
+publisher``); SIGINT and SIGTERM close the bag with its metadata.
 
 Log times (:func:`log_time_ns`): a message delivered live gets the node clock's now()
 [ns] at its arrival (the simulation time in lock-step). A message delivered late (more
@@ -52,6 +53,8 @@ from kite_plant.ros.runner import run_node
 from kite_plant.topics import RECORDED_TOPICS, REFUSED_SUFFIX, SIGNERS_GATED
 
 READY_LINE = 'kite_recorder ready'
+#: Logged after a topic's name when its first publisher is matched.
+MATCHED_TEXT = 'matched a publisher'
 
 #: The volatile variant of RECORDER_QOS (``durable: false`` and the companion
 #: subscriptions of volatile publishers).
@@ -224,10 +227,12 @@ class RecorderNode(Node):
         # Under sim time before the first /clock: (topic, raw, info, stamp) in arrival order
         self._held: list[tuple[str, bytes, dict, int | None]] = []
         self._held_ticks = 0
+        self._matched_topics: set[str] = set()
         try:
             for topic, cls in classes.items():
-                events = (SubscriptionEventCallbacks(
-                    incompatible_qos=lambda event, topic=topic: self._incompatible(topic))
+                events = SubscriptionEventCallbacks(
+                    matched=lambda event, topic=topic: self._matched(topic, event),
+                    incompatible_qos=(lambda event, topic=topic: self._incompatible(topic))
                     if self._durable else None)
                 self.create_subscription(
                     cls, topic, self._callback(topic),
@@ -259,6 +264,14 @@ class RecorderNode(Node):
             return []
         return [rosbags_qos(info.qos_profile)
                 for info in self.get_publishers_info_by_topic(topic)]
+
+    def _matched(self, topic: str, event) -> None:
+        """Log a topic's first matched publisher (``TOPIC: matched a publisher``): from
+        then on the recorder receives what it publishes (a volatile subscription nothing
+        before; discovery of a busy publisher can take seconds)."""
+        if event.current_count > 0 and topic not in self._matched_topics:
+            self._matched_topics.add(topic)
+            self.get_logger().info(f"{topic}: {MATCHED_TEXT}")
 
     def _incompatible(self, topic: str) -> None:
         """A volatile publisher on a durable topic: record it through a volatile companion
