@@ -63,6 +63,29 @@ def test_a_wind_margin_widens_the_wind_to_the_estimate_and_never_narrows_it():
     assert not tree.adapted and 'v0 missing' in tree.reason
 
 
+def test_a_drift_lookahead_spans_e0_now_and_where_its_rate_takes_it():
+    ahead = AdaptationSettings(drift_lookahead_s=12.0)
+    falling = {**GOOD, 'E0_rate': -0.01, 'E0_rate_std': 0.001}
+    # E0 5.2 now, 5.08 in 12 s; half width max(3 hypot(0.05, 0.012), 0.25) = 0.25
+    box = adapted_branch_values(prior_values(), falling, 0.0, ahead).box()
+    assert box['E0'] == pytest.approx((5.08 - 0.25, 5.2 + 0.25))
+    unsure = {**falling, 'E0_std': 0.1, 'E0_rate_std': 0.01}   # 3 hypot(0.1, 0.12) = 0.469
+    box = adapted_branch_values(prior_values(), unsure, 0.0, ahead).box()
+    half = 3 * np.hypot(0.1, 0.12)
+    assert box['E0'] == pytest.approx((5.08 - half, 5.2 + half))
+    rising = {**GOOD, 'E0': 6.9, 'E0_rate': 0.02, 'E0_rate_std': 0.0}
+    assert adapted_branch_values(prior_values(), rising, 0.0, ahead).box()['E0'] == \
+        pytest.approx((6.9 - 0.25, 7.0))                     # cut to the prior box
+    assert adapted_branch_values(prior_values(), falling, 0.0, SETTINGS).box()['E0'] == \
+        pytest.approx((5.2 - 0.25, 5.2 + 0.25))              # no lookahead: as before
+    tree = adapted_branch_values(prior_values(), GOOD, 0.0, ahead)
+    assert not tree.adapted and 'E0_rate missing' in tree.reason
+    assert AdaptationSettings.from_mapping(
+        {'kind': 'box', 'drift_lookahead_s': 12}).as_dict()['drift_lookahead_s'] == 12.0
+    with pytest.raises(SettingsError, match='adaptation.drift_lookahead_s'):
+        AdaptationSettings.from_mapping({'kind': 'box', 'drift_lookahead_s': -1})
+
+
 def test_a_height_margin_raises_the_planned_height_by_that_much():
     """From a state where the plan rides h_min, a margin of 1 m lifts the plan's lowest
     height to 101 m (every scenario) and costs thrust; the margin is refused when it is

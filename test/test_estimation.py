@@ -10,8 +10,9 @@ import pytest
 from kite_control.design.factory import build_controller
 from kite_control.design.settings import load_controller_settings
 from kite_control.estimation.ekf import NIS_95, EKFSettings, KiteEKF
+from kite_control.estimation.online import LOOP_E0_RATE, LOOP_Q_PARAM
 from kite_plant.params import KiteParameters, SettingsError
-from kite_plant.simulator import PlantSimulator
+from kite_plant.simulator import Drift, PlantSimulator
 from kite_plant.wind import wind_from_settings
 
 TRUE = {'E0': 6.5, 'c_tilde': 0.012}
@@ -54,6 +55,35 @@ def test_with_noise_and_a_changing_wind_it_still_tracks():
     rms = math.sqrt(np.mean([(e.p[2] - v0) ** 2 for e, v0, _ in late]))
     assert rms < 1.5                      # 12 +- 3 m/s at 0.1 Hz, followed about 1 s late
     assert np.mean([e.nis for e, _, _ in late]) < NIS_95
+
+
+def test_a_rate_state_follows_a_drifting_e0_that_a_random_walk_lags():
+    # E0 loses 0.01 per second (6.5 to 5.0 over 150 s), noise 0.1 deg; two filters watch
+    # the same flight: the loop's random walk alone, and with the loop's drift rate state.
+    std = tuple(math.radians(v) for v in (0.1, 0.1, 0.2))
+    plant = PlantSimulator(KiteParameters(**TRUE), wind_from_settings(
+        {'kind': 'constant', 'mean': 12.0}), x0=np.radians([20.0, 30.0, 0.0]),
+        noise_std=std, seed=3, drift=Drift(E0_rate=-0.01))
+    ctrl = build_controller(load_controller_settings('standard_1'))
+    walk = KiteEKF(settings=EKFSettings(r_state=std, q_param=LOOP_Q_PARAM))
+    rate = KiteEKF(settings=EKFSettings(r_state=std, q_param=LOOP_Q_PARAM,
+                                        E0_rate_std=LOOP_E0_RATE[0],
+                                        q_E0_rate=LOOP_E0_RATE[1]))
+    u, errors = None, []
+    for k in range(500):
+        y = plant.current.y
+        ests = [walk.step(y, u), rate.step(y, u)]
+        if k * 0.3 >= 30:
+            true = plant.true_parameters(plant.current.t)[0]
+            errors.append([e.p[0] - true for e in ests])
+        u = ctrl.step(y).u
+        plant.step(u)
+    walk_err, rate_err = np.abs(np.array(errors)).T
+    assert np.median(walk_err) > 0.1                 # the random walk lags the drift ...
+    assert np.median(rate_err) < np.median(walk_err) / 2   # ... the rate state does not
+    assert ests[1].E0_rate == pytest.approx(-0.01, abs=0.002)
+    assert 0 < ests[1].E0_rate_std < 0.002
+    assert ests[0].E0_rate == 0.0 and ests[0].E0_rate_std == 0.0
 
 
 def test_bad_input_is_refused_by_name():

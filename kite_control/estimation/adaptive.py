@@ -6,7 +6,11 @@ With ``adaptation: {kind: box}`` in a design, each step plans over the branches 
 ``estimate +- max(k_sigma * std, min_half_width)`` cut to the prior box, the tree's
 values mapped into it (its lowest value to the interval's low end, its highest to the
 high end). So the adapted box never leaves the prior box and is never narrower than the
-estimate's own uncertainty allows. The wind ``v0`` is never narrowed (it changes within a
+estimate's own uncertainty allows. With ``drift_lookahead_s`` T > 0 and an estimate of
+E0's drift rate r (``E0_rate``, ``E0_rate_std``), E0's interval spans the estimate now
+and T ahead: ``[min(E0, E0 + r T) - half, max(E0, E0 + r T) + half]`` with ``half`` from
+the standard deviation of E0 + r T: a drifting kite is planned for where it will be
+within the horizon, not where it was. The wind ``v0`` is never narrowed (it changes within a
 flight): it keeps the prior's values, or with ``wind_margin`` [m/s] set, spans the prior's
 interval joined with ``estimate +- max(k_sigma * std, wind_margin)``, so that a wind the
 estimator sees beyond the prior's (a gust above its 15 m/s) is planned for. With the
@@ -45,7 +49,8 @@ class AdaptationSettings:
     ``min_half_width``: its least half width per parameter; ``max_age_samples``: an
     older estimate is stale; ``wind_margin`` [m/s]: None keeps the prior's wind values,
     a number widens them to cover the estimated wind (see the module docstring);
-    ``height_margin`` [m]: an adapted step plans for h >= h_min + this."""
+    ``height_margin`` [m]: an adapted step plans for h >= h_min + this;
+    ``drift_lookahead_s`` [s]: E0's interval also covers its drift this far ahead."""
 
     kind: str = 'box'
     k_sigma: float = 3.0
@@ -53,6 +58,7 @@ class AdaptationSettings:
     max_age_samples: int = 2
     wind_margin: float | None = None
     height_margin: float = 0.0
+    drift_lookahead_s: float = 0.0
 
     @classmethod
     def from_mapping(cls, data: Any) -> 'AdaptationSettings':
@@ -61,7 +67,7 @@ class AdaptationSettings:
         if not isinstance(data, Mapping):
             raise SettingsError('adaptation', data, "a mapping such as {kind: box}")
         known = {'kind', 'k_sigma', 'min_half_width', 'max_age_samples', 'wind_margin',
-                 'height_margin'}
+                 'height_margin', 'drift_lookahead_s'}
         for key in data:
             if key not in known:
                 raise SettingsError(f'adaptation.{key}', data[key], f'one of {sorted(known)}')
@@ -87,7 +93,10 @@ class AdaptationSettings:
                        'adaptation.wind_margin', data['wind_margin'], 0.0, 100.0),
                    height_margin=check_real('adaptation.height_margin',
                                             data.get('height_margin', d.height_margin),
-                                            0.0, 100.0))
+                                            0.0, 100.0),
+                   drift_lookahead_s=check_real(
+                       'adaptation.drift_lookahead_s',
+                       data.get('drift_lookahead_s', d.drift_lookahead_s), 0.0, 3600.0))
 
     def as_dict(self) -> dict:
         out = {'kind': self.kind, 'k_sigma': self.k_sigma,
@@ -97,6 +106,8 @@ class AdaptationSettings:
             out['wind_margin'] = self.wind_margin
         if self.height_margin:
             out['height_margin'] = self.height_margin
+        if self.drift_lookahead_s:
+            out['drift_lookahead_s'] = self.drift_lookahead_s
         return out
 
 
@@ -138,8 +149,17 @@ def adapted_branch_values(prior: np.ndarray, estimate: Mapping[str, Any] | None,
         lo0, hi0 = float(prior[:, col].min()), float(prior[:, col].max())
         if hi0 <= lo0:
             continue   # (not uncertain in this tree)
+        ahead = value
+        if name == 'E0' and settings.drift_lookahead_s > 0:
+            rate = _value_and_std(estimate, 'E0_rate')
+            if rate is None:
+                return AdaptedTree(prior, False, 'estimate of E0_rate missing')
+            T = settings.drift_lookahead_s
+            ahead = value + rate[0] * T
+            std = float(np.hypot(std, T * rate[1]))
         half = max(settings.k_sigma * std, settings.min_half_width[i])
-        lo, hi = max(lo0, value - half), min(hi0, value + half)
+        lo = max(lo0, min(value, ahead) - half)
+        hi = min(hi0, max(value, ahead) + half)
         if hi <= lo:
             return AdaptedTree(prior, False, f'estimate of {name} outside the prior box')
         out[:, col] = _mapped(prior[:, col], lo, hi)

@@ -34,6 +34,11 @@ from kite_plant.params import SettingsError, check_int, check_real
 #: change of the study's sinusoid (5 m/s at 0.1 Hz: up to 0.94 m/s per 0.3 s sample);
 #: with the EKF's default 0.3 m/s the NIS test fails there (too sure of a moving wind).
 LOOP_Q_PARAM = (1e-3, 1e-5, 1.0)
+#: E0's drift rate in a loop: prior standard deviation [1/s] and random walk per sample
+#: [1/s]. Without the rate state the random-walk E0 lags a drift of 0.01/s by up to 0.6
+#: (seed-7 draws, docs/design.md, adaptive tree); with it the lag goes, and a plant
+#: without drift is estimated as well as before.
+LOOP_E0_RATE = (0.01, 1e-5)
 #: z of the one-sided 99 % point of the standard normal distribution.
 Z_99 = 2.3263478740408408
 

@@ -64,7 +64,7 @@ from kite_control.design.factory import build_controller
 from kite_control.design.settings import (ControllerSettings, available_designs,
                                           load_controller_settings)
 from kite_control.estimation.ekf import EKFSettings
-from kite_control.estimation.online import LOOP_Q_PARAM, OnlineEstimator
+from kite_control.estimation.online import LOOP_E0_RATE, LOOP_Q_PARAM, OnlineEstimator
 from kite_control.experiments.bench_contender import (TRUE_C_TILDE, TRUE_E0, WIND, Contender,
                                                       make_plant)
 from kite_control.experiments.bench_report import (PATHS, ratio, format_report, json_ready,
@@ -122,8 +122,9 @@ def build_contenders(settings: ControllerSettings, use_fast: bool, use_dompc: bo
     out.append(Contender('ours_ipopt', 'ours (IPOPT)', ctrl, make_plant(settings.Ts),
                          time.perf_counter() - t0, lambda r: r.solve_time_s,
                          size=_nlp_size(ctrl),
-                         estimator=OnlineEstimator(EKFSettings(Ts=settings.Ts,
-                                                               q_param=LOOP_Q_PARAM))))
+                         estimator=OnlineEstimator(EKFSettings(
+                             Ts=settings.Ts, q_param=LOOP_Q_PARAM,
+                             E0_rate_std=LOOP_E0_RATE[0], q_E0_rate=LOOP_E0_RATE[1]))))
     log(f'[{name}] ours (IPOPT) built in {out[-1].setup_s:.1f} s')
 
     if use_fast:

@@ -29,7 +29,8 @@ from diagnostic_msgs.msg import DiagnosticArray
 from sensor_msgs.msg import JointState
 
 from kite_control.estimation.ekf import EKFSettings
-from kite_control.estimation.online import LOOP_Q_PARAM, OnlineEstimator, OnlineSettings
+from kite_control.estimation.online import (LOOP_E0_RATE, LOOP_Q_PARAM, OnlineEstimator,
+                                            OnlineSettings)
 from kite_plant import topics
 from kite_plant.auth import Authenticator
 from kite_plant.guard import InputGuard
@@ -58,6 +59,10 @@ class EstimatorNode(ManagedNode):
                                            'prior standard deviations', length=3)),
             q_param=tuple(declare_floats(self, 'q_param', LOOP_Q_PARAM,
                                          'parameter random walk per sample', length=3)),
+            E0_rate_std=declare_float(self, 'E0_rate_std', LOOP_E0_RATE[0], 0.0, 1.0,
+                                      "prior std of E0's drift rate [1/s] (0: no drift)"),
+            q_E0_rate=declare_float(self, 'q_E0_rate', LOOP_E0_RATE[1], 0.0, 1.0,
+                                    "random walk of E0's drift rate per sample [1/s]"),
             r_state=tuple(math.radians(v) for v in declare_floats(
                 self, 'r_state_deg', [math.degrees(v) for v in d.r_state],
                 'measurement noise standard deviation [deg]', length=3)))
@@ -149,6 +154,7 @@ class EstimatorNode(ManagedNode):
                      'WARN' if judged.consistent or judged.samples < 2 else 'ERROR')
             values = {**{n: float(v) for n, v in zip(NAMES, z)},
                       **{f'{n}_std': float(s) for n, s in zip(NAMES, std)},
+                      'E0_rate': est.E0_rate, 'E0_rate_std': est.E0_rate_std,
                       'nis': est.nis, 'nis_mean': judged.nis_mean,
                       'nis_limit': judged.nis_limit, 'samples': judged.samples,
                       'consistent': judged.consistent, 'confident': judged.confident,
