@@ -246,6 +246,20 @@ def test_each_chaos_promise_fails_when_its_fault_is_not_absorbed(promise, mutate
     assert sum(not v for v in held.values()) >= 1
 
 
+def test_an_override_held_past_the_restart_is_kept_only_for_the_height():
+    # After the pause (16 s + 3 s) the monitor overrides to the end of the run.
+    ev = _good_evidence()
+    t = ev.monitor['t']
+    ev.monitor['override'] = (((t > 12.5) & (t < 15.0)) | (t > 16.5)).astype(float)
+    ev.monitor['controller_healthy'] = np.ones(len(t))
+    ev.monitor['predicted_min_height_m'] = np.full(len(t), 104.0)
+    assert _judge(ev)['fault_controller_pause'] is False     # the fault's: not handed back
+    ev.monitor['predicted_min_height_m'][t > 20.0] = 98.9    # the healthy plan goes below
+    assert _judge(ev)['fault_controller_pause'] is True      # the height's
+    ev.monitor['controller_healthy'][t > 19.0] = 0.0         # ... unless not healthy
+    assert _judge(ev)['fault_controller_pause'] is False
+
+
 def test_a_stale_command_applied_as_the_controllers_is_caught():
     ev = _good_evidence()
     ev.plant['u_applied'][30] = 10.0

@@ -77,7 +77,8 @@ def evidence_from(parts, diagnostics: list[tuple[str, int, str]], h_min: float, 
                    {'u_applied': np.nan, 'command_source': '', 'timeouts': 0.0,
                     'forged_commands': 0.0})
     monitor = _merge([p.monitor_status for p in parts],
-                     {'u': np.nan, 'override': 0.0, 'forged_states': 0.0,
+                     {'u': np.nan, 'override': 0.0, 'controller_healthy': 0.0,
+                      'predicted_min_height_m': np.nan, 'forged_states': 0.0,
                       'forged_commands': 0.0, 'rejected_states': 0.0,
                       'rejected_commands': 0.0})
     controller = _merge([p.controller_status for p in parts],
@@ -211,16 +212,26 @@ def _controller_kill(ev: Evidence, t0: float, restart_after_s: float) -> dict:
     window = (ot > t0 + 0.5) & (ot < t0 + restart_after_s)
     covered = bool(window.any() and override[window].all())
     resumed = bool(np.any(np.asarray(ev.controller['t'], float) > t0 + restart_after_s))
-    handed_back = bool(np.any(~override[ot > t0 + restart_after_s]))
+    after = ot > t0 + restart_after_s
+    handed_back = bool(np.any(~override[after]))
+    # Holding on is right where the controller's own plan went below h_min once it was
+    # back (the monitor's worst case of a healthy controller's command): that override
+    # is the height's, not the fault's.
+    n = len(ot)
+    healthy = np.asarray(ev.monitor.get('controller_healthy', np.zeros(n)), float) > 0.5
+    worst = np.asarray(ev.monitor.get('predicted_min_height_m', np.full(n, np.nan)), float)
+    held_for_height = bool(np.any(after & healthy & (worst < ev.h_min)))
     return {'monitor_covered_the_gap': covered, 'controller_resumed': resumed,
-            'handed_back': handed_back, 'ok': covered and resumed and handed_back}
+            'handed_back': handed_back, 'held_for_height': held_for_height,
+            'ok': covered and resumed and (handed_back or held_for_height)}
 
 
 def _controller_pause(ev: Evidence, t0: float, pause_s: float,
                       transitions: dict[str, bool | None]) -> dict:
     """The controller, deactivated for ``pause_s``, answered no state meanwhile (it
     counts the states it left unanswered), the monitor flew the kite through the pause,
-    and handed back once the controller was active again."""
+    and handed back once the controller was active again (or held on for the height:
+    see :func:`_controller_kill`)."""
     r = _controller_kill(ev, t0, pause_s)
     ct = np.asarray(ev.controller['t'], float)
     answered = int(np.count_nonzero((ct > t0 + ev.Ts) & (ct < t0 + pause_s - ev.Ts)))
