@@ -260,6 +260,55 @@ def test_a_drifting_campaign_flies_the_same_draws_with_the_drift_in_every_run(tm
         load_grid(path)
 
 
+def _folder(path: Path, draws, runs: dict[str, tuple[float, float]], monitor: str) -> Path:
+    """A campaign folder with the draws and complete runs ``run_id -> (thrust, min h)``."""
+    path.mkdir()
+    (path / 'draws.yaml').write_text(yaml.safe_dump(grid_file(draws, ['standard_1'], 15.0, 5)))
+    for run_id, (thrust, low) in runs.items():
+        (path / 'runs' / run_id).mkdir(parents=True)
+        (path / 'runs' / run_id / 'summary.json').write_text(json.dumps(
+            {'complete': True, 'avg_thrust_kN': thrust, 'min_height_m': low,
+             'monitor': monitor}))
+    return path
+
+
+def test_kite_study_pair_pairs_designs_of_two_folders_of_the_same_draws(tmp_path, capsys):
+    from kite_control.experiments.campaign_study import run_id_prefix
+    from kite_control.experiments.study_cli import main
+    draws = draw_campaign(3, seed=5)
+    a = _folder(tmp_path / 'a', draws, {
+        'multistage_1__draw0000': (300.0, 99.8), 'multistage_1__draw0001': (250.0, 99.2),
+        'multistage_1__draw0002': (200.0, 100.4),
+        'multistage_1_fast-realtime__draw0001': (240.0, 101.0)}, 'observe')
+    b = _folder(tmp_path / 'b', draws, {
+        'standard_1__draw0000': (290.0, 103.0), 'standard_1__draw0001': (260.0, 102.0)},
+        'gate')
+    (a / 'runs' / 'multistage_1__draw0002' / 'summary.json').write_text(json.dumps(
+        {'complete': False, 'avg_thrust_kN': 1.0, 'min_height_m': 0.0}))   # not finished
+    main(['pair', f'{a}:multistage_1', f'{b}:standard_1', '--json'])
+    r = json.loads(capsys.readouterr().out)
+    assert r['pairs'] == 2 and r['draws'] == ['draw0000', 'draw0001']
+    assert r['thrust_diff_kN'] == pytest.approx(0.0)                   # +10 and -10
+    assert r['thrust_diff_ci_kN'] == pytest.approx(list(paired_bootstrap([10.0, -10.0])[1:]))
+    assert (r['a']['violations'], r['b']['violations']) == (1, 0)      # 99.2 < 99.5
+    assert r['a']['violation_ci'] == pytest.approx(list(wilson(1, 2)[1:]))
+    assert (r['a']['lowest_m'], r['b']['lowest_m'], r['b']['monitor']) == (99.2, 102.0, 'gate')
+    main(['pair', f'{a}:multistage_1_fast@realtime', f'{b}:standard_1'])
+    text = capsys.readouterr().out
+    assert 'multistage_1_fast@realtime (a) - standard_1 (b): -20.00 kN' in text
+    assert '1 paired draws' in text
+    assert run_id_prefix('multistage_1_fast@realtime_4x') == 'multistage_1_fast-realtime-4x__'
+    other = _folder(tmp_path / 'c', draw_campaign(3, seed=6), {
+        'standard_1__draw0000': (290.0, 103.0)}, 'gate')
+    for bad, match in (([f'{a}:multistage_1', f'{other}:standard_1'], 'same draws'),
+                       ([f'{a}:standard_1', f'{b}:standard_1'], 'none in common'),
+                       ([str(a), f'{b}:standard_1'], 'FOLDER:DESIGN'),
+                       ([f'{tmp_path}:x', f'{b}:standard_1'], 'no draws.yaml')):
+        with pytest.raises(SystemExit) as stop:
+            main(['pair', *bad])
+        assert stop.value.code == 2 and match in capsys.readouterr().err
+
+
 def test_a_small_campaign_over_ros_writes_its_files_and_resumes(tmp_path):
     import subprocess
     import sys

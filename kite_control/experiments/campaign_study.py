@@ -47,6 +47,13 @@ def slowed_label(controller: str, factor: float) -> str:
     return controller + slowed_suffix(factor)
 
 
+def run_id_prefix(label: str) -> str:
+    """The run ids of a label's runs start with this: ``multistage_1__``,
+    ``multistage_1_fast-realtime__``, ``multistage_1_fast-realtime-4x__``."""
+    design, at, clock = label.partition('@')
+    return design + ('-' + clock.replace('_', '-') if at else '') + '__'
+
+
 @dataclass(frozen=True)
 class CampaignPlan:
     """What a campaign flies: ``draws`` by ``controllers`` (lock-step), the ``realtime``
@@ -106,7 +113,7 @@ class CampaignPlan:
         if not suffix:
             return r
         return dataclasses.replace(r, clock='realtime', run_id=r.run_id.replace(
-            '__', suffix.replace('@', '-').replace('_', '-') + '__', 1))
+            controller + '__', run_id_prefix(controller + suffix), 1))
 
 
 def parse_slowed(items: Sequence[str], realtime: Sequence[str]) -> dict[str, float]:

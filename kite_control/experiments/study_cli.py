@@ -9,11 +9,13 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import json
 import sys
 from pathlib import Path
 
 from kite_control.cli import OneLineParser, check_out_dir
 from kite_control.design.settings import load_controller_settings
+from kite_control.experiments.campaign_pair import Side, describe, pair
 from kite_control.experiments.campaign_study import plan_from_args, report_json, run_campaign
 from kite_control.experiments.engines import ENGINES, make_engine
 from kite_control.experiments.study import (TABLE4_CONTROLLERS, Study, engine_scope, grid_runs,
@@ -103,7 +105,15 @@ def main(argv: list[str] | None = None) -> None:
         p.add_argument('--estimator', choices=('off', 'on'), default='off',
                        help='the estimator node beside every run (default off; on anyway '
                             'for a design with an adaptive tree)')
+    pr = sub.add_parser('pair', help='one design of a campaign folder against one of '
+                                     'another folder of the same draws, paired')
+    pr.add_argument('a', help='FOLDER:DESIGN, e.g. runs/campaign:multistage_1')
+    pr.add_argument('b', help='FOLDER:DESIGN, e.g. runs/campaign_gated:standard_1')
+    pr.add_argument('--json', action='store_true', help='print the figures as JSON')
     args = ap.parse_args(argv)
+    if args.study == 'pair':
+        _pair(args)
+        return
     stop_signals_as_interrupt()
     try:
         check_out_dir('out', args.out)
@@ -126,6 +136,17 @@ def main(argv: list[str] | None = None) -> None:
         sys.exit(2)
     except KeyboardInterrupt:
         sys.exit(130)
+
+
+def _pair(args: argparse.Namespace) -> None:
+    """``kite-study pair A B``: print the pair's figures (campaign_pair)."""
+    try:
+        a, b = Side.parse('a', args.a), Side.parse('b', args.b)
+        result = pair(a, b)
+    except SettingsError as err:
+        print(f'kite-study: {err}', file=sys.stderr)
+        sys.exit(2)
+    print(json.dumps(result, indent=1) if args.json else describe(result, a, b))
 
 
 def _run(args: argparse.Namespace) -> None:
