@@ -105,9 +105,9 @@ def describe(result: dict, a: Side, b: Side) -> str:
     for key, side in (('a', a), ('b', b)):
         s = result[key]
         lowest = 'none' if s['lowest_m'] is None else f"{s['lowest_m']:.2f} m"
-        lines.append(f"  {side.name}, monitor {s['monitor']}: mean {s['thrust_mean_kN']:.2f} kN, below h_min - "
-                     f"{VIOLATION_MARGIN_M:g} m {s['violations']} of {result['pairs']} "
+        lines.append(f"  {side.name}, monitor {s['monitor']}: mean "
+                     f"{s['thrust_mean_kN']:.2f} kN, below h_min - {VIOLATION_MARGIN_M:g} m "
+                     f"{s['violations']} of {result['pairs']} "
                      f"[{s['violation_ci'][0]:.3f}, {s['violation_ci'][1]:.3f}], lowest "
                      f"{lowest}")
     return '\n'.join(lines)
-
