@@ -28,7 +28,11 @@ def runs(tmp_path_factory):
 def test_the_estimate_of_the_nominal_plant_converges_within_30_s_and_is_confident(runs):
     summary, out = runs['on']
     est = summary['estimator']
-    assert est['estimates'] == 104 == len(read_run(out / 'bag').estimate)
+    estimate = read_run(out / 'bag').estimate
+    assert est['estimates'] == 104 == len(estimate)
+    # the plant does not drift: the estimated drift rate of E0 stays near 0, and narrows
+    rate, rate_std = estimate.get('E0_rate'), estimate.get('E0_rate_std')
+    assert abs(rate[-1]) < 0.003 and rate_std[-1] < rate_std[0] / 2
     assert est['E0_abs_error']['at_30s'] < 0.1          # E0 = 5, prior middle of [3, 7]
     assert est['c_tilde_abs_error']['at_30s'] < 0.002   # 0.028, prior 0.0225
     assert est['consistent_share_after_30s'] == 1.0

@@ -41,7 +41,8 @@ CONTROLLER_STATUS_KEYS: dict[str, type] = {
 #: Estimate keys and their types (estimator node).
 ESTIMATE_KEYS: dict[str, type] = {
     'theta': float, 'phi': float, 'psi': float, 'E0': float, 'c_tilde': float, 'v0': float,
-    'E0_std': float, 'c_tilde_std': float, 'v0_std': float, 'nis': float, 'nis_mean': float,
+    'E0_std': float, 'c_tilde_std': float, 'v0_std': float, 'E0_rate': float,
+    'E0_rate_std': float, 'nis': float, 'nis_mean': float,
     'samples': int, 'consistent': bool, 'confident': bool, 'step_s': float}
 #: Monitor status keys and their types (height-safety monitor node).
 MONITOR_STATUS_KEYS: dict[str, type] = {
