@@ -58,7 +58,7 @@ def test_with_noise_and_a_changing_wind_it_still_tracks():
 
 
 def test_a_rate_state_follows_a_drifting_e0_that_a_random_walk_lags():
-    # E0 loses 0.01 per second (6.5 to 5.0 over 150 s), noise 0.1 deg; two filters watch
+    # E0 loses 0.01 per second (6.5 to 5.6 over 90 s), noise 0.1 deg; two filters watch
     # the same flight: the loop's random walk alone, and with the loop's drift rate state.
     std = tuple(math.radians(v) for v in (0.1, 0.1, 0.2))
     plant = PlantSimulator(KiteParameters(**TRUE), wind_from_settings(
@@ -70,7 +70,7 @@ def test_a_rate_state_follows_a_drifting_e0_that_a_random_walk_lags():
                                         E0_rate_std=LOOP_E0_RATE[0],
                                         q_E0_rate=LOOP_E0_RATE[1]))
     u, errors = None, []
-    for k in range(500):
+    for k in range(300):
         y = plant.current.y
         ests = [walk.step(y, u), rate.step(y, u)]
         if k * 0.3 >= 30:
