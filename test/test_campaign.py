@@ -12,7 +12,7 @@ import yaml
 from kite_control.experiments.campaign import (INSIDE, OUTSIDE, START_DEG, StartCheck,
                                                draw_campaign, grid_file, paired_bootstrap,
                                                wilson)
-from kite_control.experiments.campaign_report import campaign_report, write_report
+from kite_control.experiments.campaign_report import campaign_report, markdown, write_report
 from kite_control.experiments.study import load_grid
 
 H_MIN = 100.0
@@ -99,7 +99,7 @@ def test_the_report_counts_violations_and_pairs_thrust(tmp_path):
     report = campaign_report(draws, results, ['standard_1', 'multistage_1',
                                               'multistage_1_fast@realtime'])
     s1, ms = (report['controllers'][c]['inside'] for c in ('standard_1', 'multistage_1'))
-    assert report['draws'] == {'inside': 3, 'outside': 1}
+    assert report['draws'] == {'inside': 3, 'drifts_out': 0, 'outside': 1}
     assert s1['violations'] == 3 and ms['violations'] == 0
     assert ms['violation']['wilson_high'] == pytest.approx(wilson(0, 3)[2])
     assert ms['paired_diff_kN']['mean'] == pytest.approx(-10.0)
@@ -248,6 +248,20 @@ def test_a_drifting_campaign_flies_the_same_draws_with_the_drift_in_every_run(tm
     assert run.config()['drift'] == {'E0_rate': -0.01}
     (_, still), = CampaignPlan(draws=plain[:1], controllers=['standard_1']).runs()[0]
     assert 'drift' not in still.config()        # the runs of earlier campaigns stay finished
+    # The report keeps a draw apart whose drift takes its plant out of the box within
+    # the flight: of seed 6's first six, E0 4.35, 4.22 and 4.19 end below 3 after 150 s.
+    six = draw_campaign(6, seed=6, drift={'E0_rate': -0.01, 'c_tilde_rate': 0.0})
+    results = {(d.id, 'standard_1'): {'avg_thrust_kN': 100.0, 'min_height_m': 98.0 if
+                                      d.E0 + -0.01 * 150 < 3.0 else 100.0} for d in six}
+    report = campaign_report(six, results, ['standard_1'], meta={'duration_s': 150.0})
+    assert report['draws'] == {'inside': 3, 'drifts_out': 3, 'outside': 0}
+    assert [d.id for d in six if d.drifts_out(150.0)] == ['draw0001', 'draw0002', 'draw0003']
+    figures = report['controllers']['standard_1']
+    assert figures['inside']['violations'] == 0 and figures['drifts_out']['violations'] == 3
+    assert campaign_report(six, results, ['standard_1'], meta={'duration_s': 60.0})[
+        'draws']['drifts_out'] == 0                       # E0 >= 3.59 after 60 s
+    assert 'drifts out of the box within the flight' in markdown(report)
+    assert not any(d.drifts_out(150.0) for d in draw_campaign(6, seed=6))   # no drift
     path = tmp_path / 'draws.yaml'
     path.write_text(yaml.safe_dump(grid_file(drifting, ['standard_1'], 15.0, 5)))
     assert load_grid(path)[1][0]['drift'] == {'E0_rate': -0.01}

@@ -28,7 +28,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from kite_plant.params import DEFAULTS, UNCERTAINTY_BOX
+from kite_plant.params import DEFAULTS, TS_DEFAULT, UNCERTAINTY_BOX
 from kite_plant.simulator import check_drift
 
 #: Where the plants of the "inside" draws lie, and the wider box of the "outside" ones.
@@ -62,6 +62,17 @@ class Draw:
     noise_seed: int = 0
     #: Linear drift of the true plant from its drawn values [1/s] (``E0_rate``...).
     drift: dict = field(default_factory=dict)
+
+    def drifts_out(self, duration_s: float, Ts: float = TS_DEFAULT) -> bool:
+        """Whether the drift takes the plant, drawn inside the tree's box, out of it
+        within a flight of ``duration_s``: its E0 or c_tilde outside at the last sample
+        the controller acts on (``duration_s - Ts``)."""
+        if self.outside or not any(self.drift.values()):
+            return False
+        t = max(duration_s - Ts, 0.0)
+        end = {'E0': self.E0 + self.drift.get('E0_rate', 0.0) * t,
+               'c_tilde': max(self.c_tilde + self.drift.get('c_tilde_rate', 0.0) * t, 0.0)}
+        return any(not lo <= end[k] <= hi for k, (lo, hi) in INSIDE.items())
 
     def case(self) -> dict[str, Any]:
         """The draw as a case of a ``kite-study grid`` file."""

@@ -2,7 +2,9 @@
 whose minimum height is below h_min - 0.5 m) with its Wilson interval, time below h_min
 and the lowest height; thrust (mean, median, p5, p95) and the paired difference to a
 reference controller with a bootstrap interval; infeasible, failed and fallback steps;
-solve time per step. Inside the tree's box and just outside it separately. Each design
+solve time per step. Inside the tree's box, drifted out of it within the flight (a
+drifting campaign's plant drawn inside whose drift takes it out), and just outside it,
+separately. Each design
 variant is also paired with the design it varies (``multistage_1_adaptive`` with
 ``multistage_1``, ``multistage_1_fast@realtime`` with ``multistage_1_fast``): the
 thrust difference over the draws both flew and the violations of each there. Where the
@@ -125,11 +127,16 @@ def estimator_accuracy(draws: Sequence[Draw], results: Results, controller: str)
 
 def campaign_report(draws: Sequence[Draw], results: Results, controllers: Sequence[str],
                     reference: str = 'standard_1', h_min: float = DEFAULTS.h_min,
-                    meta: dict | None = None) -> dict:
-    """Per controller its figures over the draws inside the box and, if any, outside;
-    each variant against its base design (:func:`variant_pair`), and the estimator's
-    accuracy where it flew (:func:`estimator_accuracy`), inside the box."""
-    groups = {'inside': [d for d in draws if not d.outside],
+                    meta: dict | None = None, duration_s: float | None = None) -> dict:
+    """Per controller its figures over the draws inside the box and, if any, those
+    drifted out of it within the flight (``duration_s``, default the meta's) and those
+    outside; each variant against its base design (:func:`variant_pair`), and the
+    estimator's accuracy where it flew (:func:`estimator_accuracy`), inside the box."""
+    duration = float(duration_s if duration_s is not None
+                     else (meta or {}).get('duration_s') or 0.0)
+    drifted = {d.id for d in draws if d.drifts_out(duration)}
+    groups = {'inside': [d for d in draws if not d.outside and d.id not in drifted],
+              'drifts_out': [d for d in draws if d.id in drifted],
               'outside': [d for d in draws if d.outside]}
     out = {'meta': dict(meta or {}), 'reference': reference, 'h_min_m': h_min,
            'violation_margin_m': VIOLATION_MARGIN_M,
@@ -165,12 +172,17 @@ def _table(title: str, columns: Sequence[str], rows: Sequence[Sequence[str]]) ->
 
 
 def markdown(report: dict) -> str:
+    drifted = report['draws'].get('drifts_out', 0)
     lines = [f"Campaign: {report['draws']['inside']} draws inside the tree's box, "
-             f"{report['draws']['outside']} just outside; {report['redrawn_starts']} starts "
+             + (f"{drifted} drawn inside whose drift takes the plant out of it within the "
+                "flight, " if drifted else '')
+             + f"{report['draws']['outside']} just outside; {report['redrawn_starts']} starts "
              f"redrawn. Violation: minimum height below h_min - "
              f"{report['violation_margin_m']:g} m (95 % Wilson interval). Paired thrust "
              f"difference to {report['reference']} (95 % bootstrap interval).", '']
-    for group in ('inside', 'outside'):
+    titles = {'inside': 'inside', 'drifts_out': 'drifts out of the box within the flight',
+              'outside': 'outside'}
+    for group in titles:
         figures = [(c, g[group]) for c, g in report['controllers'].items() if group in g]
         if not figures:
             continue
@@ -188,9 +200,10 @@ def markdown(report: dict) -> str:
                 f"{f['steps'].get('infeasible_steps', 0)} / "
                 f"{f['steps'].get('fallback_steps', 0)}",
                 _fmt(solve * 1e3 if solve is not None else None, '.0f')])
-        lines += _table(group, ['controller', 'runs', 'violations [95 % CI]', 'lowest h [m]',
-                                'thrust mean / p5 / p95 [kN]', 'paired diff [kN] [95 % CI]',
-                                'infeasible / fallback steps', 'solve median [ms]'], rows)
+        lines += _table(titles[group], [
+            'controller', 'runs', 'violations [95 % CI]', 'lowest h [m]',
+            'thrust mean / p5 / p95 [kN]', 'paired diff [kN] [95 % CI]',
+            'infeasible / fallback steps', 'solve median [ms]'], rows)
     if report.get('variants'):
         lines += _table(
             'variants against their base design (inside, paired)',
@@ -224,13 +237,16 @@ def write_report(report: dict, draws: Sequence[Draw], results: Results, out: Pat
     by_id = {d.id: d for d in draws}
     with open(out / 'campaign.csv', 'w', newline='', encoding='utf-8') as fh:
         w = csv.writer(fh)
-        w.writerow(['draw', 'controller', 'outside', 'E0', 'c_tilde', 'avg_thrust_kN',
+        duration = float(report.get('meta', {}).get('duration_s') or 0.0)
+        w.writerow(['draw', 'controller', 'outside', 'drifts_out', 'E0', 'c_tilde',
+                    'avg_thrust_kN',
                     'min_height_m', 'time_below_hmin_s', 'infeasible_steps', 'complete'])
         for (draw_id, c), s in sorted(results.items()):
             d = by_id.get(draw_id)
             if d is None:
                 continue
-            w.writerow([draw_id, c, d.outside, d.E0, d.c_tilde, s.get('avg_thrust_kN'),
+            w.writerow([draw_id, c, d.outside, d.drifts_out(duration), d.E0, d.c_tilde,
+                        s.get('avg_thrust_kN'),
                         s.get('min_height_m'), s.get('time_below_hmin_s'),
                         s.get('infeasible_steps'), s.get('complete')])
     plot_campaign(report, draws, results, out)
