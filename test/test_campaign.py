@@ -333,7 +333,7 @@ def test_a_small_campaign_over_ros_writes_its_files_and_resumes(tmp_path):
     first = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     assert first.returncode == 0, first.stderr
     report = json.loads(first.stdout)
-    assert report['draws'] == {'inside': 2, 'outside': 0}
+    assert report['draws'] == {'inside': 2, 'drifts_out': 0, 'outside': 0}
     assert report['meta']['runs_finished'] == 2 == report['meta']['runs_planned']
     fig = report['controllers']['standard_1']['inside']
     assert fig['runs'] == 2 and fig['steps']['steps'] == 100
