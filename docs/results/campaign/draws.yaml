@@ -17,8 +17,11 @@ campaign:
   limits:
     multistage_2: 20
     multistage_1_weighted: 20
+    multistage_1_fast@realtime_4x: 10
   realtime:
   - multistage_1_fast
+  slowed:
+    multistage_1_fast: 4.0
 cases:
 - id: draw0000
   E0: 3.7157392547017447
