@@ -2,6 +2,7 @@ controllers:
 - standard_1
 - standard_2
 - standard_3
+- multistage_1_fast
 duration: 150.0
 campaign:
   seed: 2026
@@ -9,8 +10,11 @@ campaign:
   outside: []
   redrawn_starts: 4
   outside_share: 0.0
-  limits: {}
-  realtime: []
+  limits:
+    multistage_1_fast: 5
+    multistage_1_fast@realtime: 5
+  realtime:
+  - multistage_1_fast
 cases:
 - id: draw0000
   E0: 3.7157392547017447
